@@ -1,0 +1,169 @@
+"""Binary collisions: two spheres, or a sphere on a flat wall, and what they measure.
+
+`collision_setup` builds the scene; `measure` is jittable and differentiable in every
+parameter (the contact entry and exit times are interpolated linearly between steps,
+so e_n and t_c are smooth in k_n, gamma_n, ...); `collide` is the host-level call that
+the CLI uses. Definitions (n: unit normal from partner to sphere 0 at entry/exit;
+v: relative velocity of the centres; c: contact-point velocity
+v - (R_0 w_0 + R_1 w_1) x n; subscript t: tangential part, t-hat its incoming direction):
+  e_n = -(v_after . n_exit) / (v_before . n_entry)
+  t_c = t_exit - t_entry (tau), from the zero crossings of the overlap
+  e_t = -(c_t,after . t-hat) / |c_t,before|   (+1: tangential reversal, 0: rolling)
+  rebound_angle = atan2(v_after . t-hat, v_after . n_exit) in degrees from the normal
+e_t and rebound_angle's sign need an incoming tangential velocity: e_t is None
+(NaN in `measure`) for a head-on impact.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import validate as V
+from .integrate import step
+from .params import Params, make_params
+from .scene import PlaneWall, Scene
+from .simulate import init_state
+from .state import State
+
+
+class Collision(NamedTuple):
+    scene: Scene
+    params: Params
+    state: State
+    n_steps: int
+    wall: bool
+
+
+def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
+                    v_normal=1.0, v_tangential=0.0, omega=0.0, radius_ratio=1.0, dt=1e-4,
+                    wall=False, friction=None, limit_damping=False, integrator="extrapolated",
+                    force_dt=False, entry_phase=0.5) -> Collision:
+    """Builds a collision of sphere 0 (d = 1, m = 1) with sphere 1 (radius ratio
+    R_1/R_0, same density, at rest) or with the wall z = 0.
+
+    Args:
+      v_normal: approach speed along the normal (d/tau), > 0.  v_tangential: tangential
+      speed of sphere 0 (d/tau).  omega: spin of sphere 0 (rad/tau) about the axis
+      normal x tangent (z for spheres, y for the wall; + reduces contact-point slip).
+      friction: default mu > 0.  entry_phase: fraction of a step at which the contact
+      starts (the gap is entry_phase * dt * v_normal).
+    """
+    V.check_range("v_normal", v_normal, 0.0, low_open=True)
+    V.check_finite("v_tangential", v_tangential)
+    V.check_finite("omega", omega)
+    V.check_range("radius_ratio", radius_ratio, 0.0, 1e3, low_open=True)
+    V.check_range("entry_phase", entry_phase, 0.0, 1.0, low_open=True)
+    friction = bool(mu > 0) if friction is None else friction
+    r0 = 0.5
+    r1 = 0.5 * radius_ratio
+    walls = (PlaneWall((0.0, 0.0, 1.0)),) if wall else ()
+    d_max = 1.0 if wall else 2 * max(r0, r1)
+    scene = Scene(box=(1e3, 1e3, 1e3), boundary="free", normal=model, friction=friction,
+                  limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
+                  neighbor_method="all_pairs", integrator=integrator)
+    params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
+                         gravity=(0.0, 0.0, 0.0))
+    gap = entry_phase * dt * v_normal
+    if wall:
+        position = [[0.0, 0.0, r0 + gap]]
+        velocity = [[v_tangential, 0.0, -v_normal]]
+        spin = [[0.0, omega, 0.0]]
+        radius, m_eff = [r0], 1.0
+    else:
+        position = [[0.0, 0.0, 0.0], [r0 + r1 + gap, 0.0, 0.0]]
+        velocity = [[v_normal, v_tangential, 0.0], [0.0, 0.0, 0.0]]
+        spin = [[0.0, 0.0, -omega], [0.0, 0.0, 0.0]]
+        radius = [r0, r1]
+        m1 = radius_ratio ** 3
+        m_eff = m1 / (1.0 + m1)
+    state = init_state(scene, params, np.asarray(position), np.asarray(radius), velocity=np.asarray(velocity),
+                       angular_velocity=np.asarray(spin), force_dt=force_dt, overlap_tolerance=0.0)
+    r_eff = r0 if wall else r0 * r1 / (r0 + r1)
+    t_c = float(V.contact_time(scene, float(k_n), float(gamma_n), m_eff, r_eff=r_eff, impact_speed=v_normal))
+    overdamped = model == "hooke" and gamma_n ** 2 / 4 >= k_n / m_eff
+    n_steps = int(math.ceil((gap / v_normal + (20.0 if overdamped else 3.0) * t_c) / dt)) + 20
+    return Collision(scene, params, state, n_steps, wall)
+
+
+def _frame(col: Collision, state: State):
+    """Overlap, normal, relative centre velocity and contact-point velocity."""
+    x, v = state.position, state.velocity
+    w = state.angular_velocity
+    r = state.radius
+    if col.wall:
+        n = jnp.array([0.0, 0.0, 1.0], x.dtype)
+        overlap = r[0] - x[0, 2]
+        vrel = v[0]
+        rw = r[0] * w[0] if w is not None else jnp.zeros(3, x.dtype)
+    else:
+        d = x[0] - x[1]
+        dist = jnp.sqrt(jnp.sum(d * d))
+        n = d / dist
+        overlap = r[0] + r[1] - dist
+        vrel = v[0] - v[1]
+        rw = r[0] * w[0] + r[1] * w[1] if w is not None else jnp.zeros(3, x.dtype)
+    c = vrel - jnp.cross(rw, n)
+    return overlap, n, vrel, c
+
+
+def measure(col: Collision, params: Params = None, state: State = None):
+    """Runs the collision and returns e_n, t_c, e_t, rebound_angle, max_overlap, separated.
+
+    Jittable and differentiable in `params` (and `state`); n_steps is static.
+    """
+    params = col.params if params is None else params
+    state = col.state if state is None else state
+    scene = col.scene
+
+    def body(s, _):
+        s = step(scene, params, s)
+        return s, _frame(col, s)[0]
+
+    final, overlaps = jax.lax.scan(body, state, None, length=col.n_steps)
+    overlaps = jnp.concatenate([_frame(col, state)[0][None], overlaps])
+    touching = overlaps > 0
+    k_in = jnp.argmax(touching)
+    after = touching | (jnp.arange(touching.shape[0]) < k_in)
+    k_out = jnp.argmax(~after)
+    separated = jnp.any(touching) & jnp.any(~after)
+
+    def crossing(k):  # time where the overlap changes sign between samples k-1 and k
+        a, b = overlaps[k - 1], overlaps[k]
+        return params.dt * (k - 1 + a / (a - b))
+
+    t_c = crossing(k_out) - crossing(k_in)
+    _, n_in, v_in, c_in = _frame(col, state)
+    _, n_out, v_out, c_out = _frame(col, final)
+    e_n = -jnp.dot(v_out, n_out) / jnp.dot(v_in, n_in)
+    c_t_in = c_in - jnp.dot(c_in, n_in) * n_in
+    c_t_mag2 = jnp.sum(c_t_in ** 2)
+    has_t = c_t_mag2 > 0
+    c_t_mag = jnp.sqrt(jnp.where(has_t, c_t_mag2, 1.0))
+    t_hat = jnp.where(has_t, c_t_in / c_t_mag, 0.0)
+    v_t_in = v_in - jnp.dot(v_in, n_in) * n_in
+    v_t_mag2 = jnp.sum(v_t_in ** 2)
+    # the rebound angle is signed along the incoming centre velocity (contact-point slip if none)
+    t_ref = jnp.where(v_t_mag2 > 0, v_t_in / jnp.sqrt(jnp.where(v_t_mag2 > 0, v_t_mag2, 1.0)), t_hat)
+    e_t = jnp.where(has_t, -jnp.dot(c_out, t_hat) / c_t_mag, jnp.nan)
+    rebound = jnp.degrees(jnp.arctan2(jnp.dot(v_out, t_ref), jnp.dot(v_out, n_out)))
+    return dict(e_n=e_n, t_c=t_c, e_t=e_t, rebound_angle=rebound, max_overlap=jnp.max(overlaps),
+                separated=separated)
+
+
+def collide(**kwargs) -> dict:
+    """Host call: `collision_setup(**kwargs)`, `measure`, plain floats (e_t None if undefined)."""
+    col = collision_setup(**kwargs)
+    out = jax.jit(lambda p: measure(col, p))(col.params)
+    res = {k: float(v) for k, v in out.items() if k != "separated"}
+    res["separated"] = bool(out["separated"])
+    if not math.isfinite(res["e_t"]):
+        res["e_t"] = None
+    if not res["separated"]:
+        res["t_c"] = None
+    res["dt"] = float(kwargs.get("dt", 1e-4))
+    res["n_steps"] = col.n_steps
+    return res

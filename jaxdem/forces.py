@@ -1,0 +1,161 @@
+"""Forces and torques on every grain from grain-grain and grain-wall contacts.
+
+Data flow: positions, half-step velocities (slip integration) and damping velocities
+-> gather partner data over the Dense neighbour list (N, K) -> `contact.contact_force`
+-> sum over slots -> (N, 3) force, torque and the new (N, K, 3) history. Walls do the
+same on (N, W). Each grain's row is summed on its own (full list, no scatter), so
+the forces on i and j are exact negatives of each other.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax.numpy as jnp
+
+from . import contact as C
+from .params import Params
+from .scene import Scene
+from .space import minimum_image
+
+
+class Kinematics(NamedTuple):
+    """Per-grain data the contact law needs, as (N,) component tuples.
+    v_step/w_step: half-step velocities (integrated into the slip);
+    v_damp/w_damp: velocities seen by the dashpots."""
+
+    position: tuple
+    v_step: tuple
+    v_damp: tuple
+    w_step: Optional[tuple]
+    w_damp: Optional[tuple]
+    radius: jnp.ndarray
+    inv_mass: jnp.ndarray
+    frozen: jnp.ndarray
+
+
+class Forces(NamedTuple):
+    force: jnp.ndarray            # (N, 3) contact force, mg
+    torque: Optional[jnp.ndarray]  # (N, 3)
+    history: Optional[jnp.ndarray]
+    wall_history: Optional[jnp.ndarray]
+
+
+def _split(a):
+    return (a[:, 0], a[:, 1], a[:, 2])
+
+
+def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen) -> Kinematics:
+    inv_mass = jnp.where(frozen, 0.0, 1.0 / mass)
+    sp = lambda a: None if a is None else _split(a)
+    return Kinematics(_split(position), _split(v_step), _split(v_damp), sp(w_step), sp(w_damp),
+                      radius, inv_mass, frozen)
+
+
+def _slip(scene, dv, n, r_i, w_i, r_j=None, w_j=None):
+    """Tangential relative velocity of the contact point, v_t - (R_i w_i + R_j w_j) x n."""
+    v_t = C.sub(dv, C.scale(C.dot(dv, n), n))
+    if not scene.rotation:
+        return v_t
+    rw = C.scale(r_i, w_i)
+    if w_j is not None:
+        rw = C.add(rw, C.scale(r_j, w_j))
+    return C.sub(v_t, C.cross(rw, n))
+
+
+def _row_sums(f_n, f_t, n, r_i):
+    f = C.scale(f_n, n)
+    if f_t is not None:
+        f = C.add(f, f_t)
+    force = jnp.stack([jnp.sum(c, axis=1) for c in f], axis=-1)
+    if r_i is None:
+        return force, None
+    tau = C.scale(-r_i, C.cross(n, f_t))
+    return force, jnp.stack([jnp.sum(c, axis=1) for c in tau], axis=-1)
+
+
+def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> Forces:
+    """Grain-grain contacts over a Dense neighbour list idx (N, K), padding index N."""
+    n_part = idx.shape[0]
+    valid = idx < n_part
+    g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
+    col = lambda a: a[:, None]
+    d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
+              for a in range(3))
+    r_i, r_j = col(kin.radius), g(kin.radius)
+    rsum = r_i + r_j
+    r2 = C.dot(d, d)
+    contact = valid & (r2 < rsum * rsum) & ~(col(kin.frozen) & g(kin.frozen))
+    r = C.safe_sqrt(r2, contact)
+    inv_r = jnp.where(contact, 1.0 / jnp.where(contact, r, 1.0), 0.0)
+    n = C.scale(inv_r, d)
+    overlap = jnp.where(contact, rsum - r, 0.0)
+    inv_m_sum = col(kin.inv_mass) + g(kin.inv_mass)
+    m_eff = jnp.where(contact, 1.0 / jnp.where(contact, inv_m_sum, 1.0), 0.0)
+    r_eff = r_i * r_j / rsum
+    geom = C.Geometry(n, overlap, contact, r_eff, m_eff)
+
+    dv_damp = tuple(col(kin.v_damp[a]) - g(kin.v_damp[a]) for a in range(3))
+    v_n = C.dot(dv_damp, n)
+    if scene.friction:
+        dv_step = tuple(col(kin.v_step[a]) - g(kin.v_step[a]) for a in range(3))
+        wi = lambda w: None if w is None else tuple(col(c) for c in w)
+        wj = lambda w: None if w is None else tuple(g(c) for c in w)
+        slip_step = _slip(scene, dv_step, n, r_i, wi(kin.w_step), r_j, wj(kin.w_step))
+        if scene.integrator == "lammps":
+            slip_damp = slip_step
+        else:
+            slip_damp = _slip(scene, dv_damp, n, r_i, wi(kin.w_damp), r_j, wj(kin.w_damp))
+        hist = (history[..., 0], history[..., 1], history[..., 2])
+    else:
+        slip_damp = slip_step = hist = None
+    out = C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
+    force, torque = _row_sums(out.f_n, out.f_t, n, r_i if scene.rotation else None)
+    new_hist = None if out.history is None else jnp.stack(out.history, axis=-1)
+    return Forces(force, torque, new_hist, None)
+
+
+def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> Forces:
+    """Grain-wall contacts on (N, W): same law, R_wall -> infinity, m_eff = m_i."""
+    normals = [w.normal for w in scene.walls]
+    n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
+    col = lambda a: a[:, None]
+    height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
+    r_i = col(kin.radius)
+    overlap_raw = r_i - height
+    contact = (overlap_raw > 0) & ~col(kin.frozen)
+    overlap = jnp.where(contact, overlap_raw, 0.0)
+    m_eff = jnp.where(contact, 1.0 / jnp.where(contact, col(kin.inv_mass), 1.0), 0.0)
+    n_full = tuple(jnp.broadcast_to(c, overlap.shape) for c in n)
+    geom = C.Geometry(n_full, overlap, contact, jnp.broadcast_to(r_i, overlap.shape), m_eff)
+    dv_damp = tuple(col(c) for c in kin.v_damp)
+    v_n = C.dot(dv_damp, n_full)
+    if scene.friction:
+        wi = lambda w: None if w is None else tuple(col(c) for c in w)
+        slip_step = _slip(scene, tuple(col(c) for c in kin.v_step), n_full, r_i, wi(kin.w_step))
+        slip_damp = slip_step if scene.integrator == "lammps" else _slip(scene, dv_damp, n_full, r_i, wi(kin.w_damp))
+        hist = (wall_history[..., 0], wall_history[..., 1], wall_history[..., 2])
+    else:
+        slip_damp = slip_step = hist = None
+    out = C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
+    force, torque = _row_sums(out.f_n, out.f_t, n_full, r_i if scene.rotation else None)
+    new_hist = None if out.history is None else jnp.stack(out.history, axis=-1)
+    return Forces(force, torque, None, new_hist)
+
+
+def total_forces(scene: Scene, params: Params, kin: Kinematics, neighbor, history, wall_history) -> Forces:
+    """All contact forces (N, 3), torques (N, 3) and updated histories."""
+    n_part = kin.radius.shape[0]
+    dtype = kin.radius.dtype
+    force = jnp.zeros((n_part, 3), dtype)
+    torque = jnp.zeros((n_part, 3), dtype) if scene.rotation else None
+    new_hist = new_wall_hist = None
+    if neighbor is not None:
+        pf = pair_forces(scene, params, kin, neighbor.idx, history)
+        force, torque, new_hist = pf.force, pf.torque, pf.history
+    if scene.walls:
+        wf = wall_forces(scene, params, kin, wall_history)
+        force = force + wf.force
+        if scene.rotation:
+            torque = torque + wf.torque
+        new_wall_hist = wf.wall_history
+    return Forces(force, torque, new_hist, new_wall_hist)

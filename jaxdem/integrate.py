@@ -1,0 +1,114 @@
+"""One time step: velocity Verlet for translation and rotation (LAMMPS `fix nve/sphere`).
+
+    v += dt/2 F/m;  w += dt/2 T/I;  x += dt v        (drift)
+    rebuild the neighbour list if some grain moved > skin/2; remap history (rebuild)
+    F, T = contacts(x, v, w) + m g;  v += dt/2 F/m;  w += dt/2 T/I   (kick)
+
+The phases are separate functions so that an ensemble can take one rebuild decision
+for the whole batch (`ensemble_step`), which keeps `lax.cond` a real branch under vmap.
+With `Scene.integrator == "extrapolated"` the dashpots see v + dt/2 (2F - F_prev)/m
+instead of the half-step v (second order in dt instead of first for damped contacts).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import neighbors as nb
+from .forces import kinematics, total_forces
+from .params import Params
+from .scene import Scene
+from .space import make_space
+
+INERTIA = 0.4  # solid sphere: I = 2/5 m R^2
+
+
+def _inv_mass(state):
+    return jnp.where(state.frozen, 0.0, 1.0 / state.mass)[:, None]
+
+
+def _inv_inertia(state):
+    return jnp.where(state.frozen, 0.0, 1.0 / (INERTIA * state.mass * state.radius ** 2))[:, None]
+
+
+def drift(scene: Scene, params: Params, state):
+    """First half-kick and the position update."""
+    _, shift_fn = make_space(scene.box, scene.periodic)
+    half = 0.5 * params.dt
+    v = state.velocity + half * state.force * _inv_mass(state)
+    x = shift_fn(state.position, params.dt * v)
+    changes = dict(position=x, velocity=v)
+    if scene.rotation:
+        changes["angular_velocity"] = state.angular_velocity + half * state.torque * _inv_inertia(state)
+    return state.replace(**changes)
+
+
+def needs_rebuild(scene: Scene, state):
+    if state.neighbor is None:
+        return jnp.zeros((), bool)
+    return nb.needs_rebuild(scene, state.position, state.neighbor)
+
+
+def rebuild(scene: Scene, state):
+    """Rebuilds the list at the current positions and carries history by partner id."""
+    new = state.neighbor.update(state.position)
+    if state.history is None:
+        return state.replace(neighbor=new)
+    return state.replace(neighbor=new, history=nb.remap_history(state.neighbor.idx, new.idx, state.history))
+
+
+def maybe_rebuild(scene: Scene, state, need):
+    if state.neighbor is None:
+        return state
+    return lax.cond(need, lambda s: rebuild(scene, s), lambda s: s, state)
+
+
+def kick(scene: Scene, params: Params, state):
+    """Forces at the new positions and the second half-kick."""
+    half = 0.5 * params.dt
+    inv_m = _inv_mass(state)
+    v_half, w_half = state.velocity, state.angular_velocity
+    if scene.integrator == "extrapolated":
+        v_damp = v_half + half * (2.0 * state.force - state.force_prev) * inv_m
+        w_damp = (w_half + half * (2.0 * state.torque - state.torque_prev) * _inv_inertia(state)
+                  if scene.rotation else None)
+    else:
+        v_damp, w_damp = v_half, w_half
+    kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass, state.frozen)
+    f = total_forces(scene, params, kin, state.neighbor, state.history, state.wall_history)
+    force = f.force + state.mass[:, None] * params.gravity[None, :]
+    changes = dict(force=force, velocity=v_half + half * force * inv_m, history=f.history,
+                   wall_history=f.wall_history, step=state.step + 1)
+    if scene.integrator == "extrapolated":
+        changes["force_prev"] = state.force
+        if scene.rotation:
+            changes["torque_prev"] = state.torque
+    if scene.rotation:
+        changes["torque"] = f.torque
+        changes["angular_velocity"] = w_half + half * f.torque * _inv_inertia(state)
+    return state.replace(**changes)
+
+
+def step(scene: Scene, params: Params, state):
+    """One velocity-Verlet step of a single system."""
+    state = drift(scene, params, state)
+    state = maybe_rebuild(scene, state, needs_rebuild(scene, state))
+    return kick(scene, params, state)
+
+
+def ensemble_step(scene: Scene, params: Params, state):
+    """One step of a batch (leading axis on every leaf of params and state).
+
+    One `lax.cond` for the whole batch: nothing is rebuilt on steps where no member
+    needs it; when some do, each member rebuilds only if it needs to, so every member
+    follows exactly the trajectory it would follow alone.
+    """
+    state = jax.vmap(lambda p, s: drift(scene, p, s))(params, state)
+    if state.neighbor is not None:
+        need = jax.vmap(lambda s: needs_rebuild(scene, s))(state)
+        state = lax.cond(
+            jnp.any(need),
+            lambda s: jax.vmap(lambda si, ni: maybe_rebuild(scene, si, ni))(s, need),
+            lambda s: s, state)
+    return jax.vmap(lambda p, s: kick(scene, p, s))(params, state)

@@ -1,0 +1,122 @@
+"""Neighbour lists on `jax_md.partition` with contact history that survives rebuilds.
+
+The jax-md list is built with `dr_threshold = 0` and cutoff `max_diameter + skin`,
+and the rebuild decision is ours (`needs_rebuild`): that is what lets the history be
+remapped only on steps that rebuilt, and lets an ensemble share one decision.
+Capacity never overflows silently: jax-md sets error bits, the host checks them after
+each chunk (`check_overflow`) and `grow` reallocates with more room.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from .scene import Scene
+from .space import make_space
+
+# jax-md 0.2.29 scatters int64 ids into int32 buffers under x64 (harmless, ids < 2^31).
+warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
+
+OVERFLOW_BITS = int(partition.PEC.NEIGHBOR_LIST_OVERFLOW | partition.PEC.CELL_LIST_OVERFLOW)
+
+
+def check_scene_box(scene: Scene):
+    """Fails loudly where jax-md would silently fall back to O(N^2) candidates."""
+    if scene.neighbor_method == "cell" and min(scene.box) < 3.0 * scene.cutoff:
+        raise ValueError(
+            f"Scene.box={scene.box} is too small for a cell list: every side must be at least "
+            f"3 x cutoff = {3 * scene.cutoff:.4g} d (cutoff = max_diameter + skin); "
+            "use Scene(neighbor_method='all_pairs') for small systems")
+
+
+@functools.lru_cache(maxsize=None)
+def neighbor_fn(scene: Scene):
+    """The jax-md `NeighborListFns` of a scene (cached so compiled code is reused)."""
+    check_scene_box(scene)
+    displacement_fn, _ = make_space(scene.box, scene.periodic)
+    return partition.neighbor_list(
+        displacement_fn, np.asarray(scene.box), r_cutoff=scene.cutoff, dr_threshold=0.0,
+        capacity_multiplier=1.0, disable_cell_list=scene.neighbor_method == "all_pairs",
+        format=partition.NeighborListFormat.Dense)
+
+
+_CANONICAL_CELL_FNS = {}
+
+
+def _canonical(scene: Scene, nbrs):
+    # jax-md makes a fresh cell-list closure at every allocation; the closure depends on
+    # the scene alone, so share one per scene to keep pytree structures (and jit caches) equal.
+    if nbrs.cell_list_fn is None:
+        return nbrs
+    fn = _CANONICAL_CELL_FNS.setdefault(scene, nbrs.cell_list_fn)
+    return dataclasses.replace(nbrs, cell_list_fn=fn)
+
+
+def allocate(scene: Scene, position, extra_capacity: int = 2, min_capacity: int = 0,
+             min_cell_capacity: int = 0, reference=None):
+    """Allocates a Dense list (host, not jittable).
+
+    Args:
+      position: (N, 3) positions the list is valid for.
+      extra_capacity: slots beyond the measured maximum (neighbours and cell occupancy).
+      min_capacity / min_cell_capacity: lower bounds on the capacities after growth.
+      reference: positions to build the list at (default `position`); rebuilding at a
+        previous list's reference keeps the rebuild schedule of a run unchanged.
+    """
+    build_at = position if reference is None else reference
+    fns = neighbor_fn(scene)
+    nbrs = fns.allocate(build_at, extra_capacity=extra_capacity)
+    n = position.shape[0]
+    cap = max(nbrs.max_occupancy, min(min_capacity, n - 1))
+    cell_cap = nbrs.cell_list_capacity
+    if cell_cap is not None:
+        cell_cap = max(cell_cap, min_cell_capacity)
+    if cap != nbrs.max_occupancy or cell_cap != nbrs.cell_list_capacity:
+        nbrs = dataclasses.replace(nbrs, max_occupancy=cap, cell_list_capacity=cell_cap)
+        nbrs = nbrs.update(build_at)
+    return _canonical(scene, nbrs)
+
+
+def needs_rebuild(scene: Scene, position, nbrs):
+    """True when some grain moved more than skin/2 since the list was built."""
+    displacement_fn, _ = make_space(scene.box, scene.periodic)
+    d = displacement_fn(position, nbrs.reference_position)
+    return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+
+
+def remap_history(old_idx, new_idx, history):
+    """Carries each persisting contact's history to its new slot (matched by partner id).
+
+    Args:
+      old_idx: (N, K_old) partner ids before the rebuild (padding = N).
+      new_idx: (N, K_new) partner ids after.
+      history: (N, K_old, 3).
+    Returns:
+      (N, K_new, 3), bit-identical for persisting partners, zero for new ones and padding.
+    """
+    n = old_idx.shape[0]
+    match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
+    return jnp.sum(jnp.where(match[..., None], history[:, None, :, :], 0.0), axis=2)
+
+
+def overflowed(nbrs) -> bool:
+    """Host check of the capacity error bits."""
+    return bool(int(nbrs.error.code) & OVERFLOW_BITS)
+
+
+def grow(scene: Scene, position, nbrs, factor: float = 1.5):
+    """Reallocates a list that overflowed with at least `factor` x its capacities.
+
+    The new list is built at the old list's reference positions, so a re-run of the
+    chunk rebuilds on exactly the same steps as a run that had room from the start.
+    """
+    cap = int(np.ceil(factor * nbrs.max_occupancy)) + 1
+    cell_cap = None if nbrs.cell_list_capacity is None else int(np.ceil(factor * nbrs.cell_list_capacity)) + 1
+    return allocate(scene, position, min_capacity=cap, min_cell_capacity=cell_cap or 0,
+                    reference=nbrs.reference_position)

@@ -1,0 +1,116 @@
+"""Static scene description: which force terms, walls and boundaries exist.
+
+A `Scene` is frozen and hashable. It is passed to jitted functions as a static
+argument, so Python branches on it decide what gets compiled: a frictionless
+scene has no tangential code and no history array, a scene without walls no wall
+code, a scene without rotation no angular state.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+
+Boundary = Literal["periodic_xy", "periodic", "free"]
+NormalLaw = Literal["hooke", "hertz", "hertz_lammps"]
+Integrator = Literal["extrapolated", "lammps"]
+
+_BOUNDARIES = ("periodic_xy", "periodic", "free")
+_NORMAL_LAWS = ("hooke", "hertz", "hertz_lammps")
+_INTEGRATORS = ("extrapolated", "lammps")
+_NEIGHBOR_METHODS = ("cell", "all_pairs")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaneWall:
+    """A flat frictional wall {x : normal . x = offset}; grains live on the + side.
+
+    `normal` is static (a unit 3-vector); the offset is a parameter
+    (`Params.wall_offset`, one entry per wall, in d) so it can be differentiated.
+    """
+
+    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    def __post_init__(self):
+        n = np.asarray(self.normal, dtype=float)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+            raise ValueError(f"PlaneWall.normal must be a finite non-zero 3-vector, got {self.normal}")
+        object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """What a simulation contains (static; hashable).
+
+    Attributes:
+      box: (Lx, Ly, Lz) in d. Periodic lengths along periodic axes; along free axes
+        the extent used to lay out the cell list (grains may leave it: cells wrap,
+        and the pair filter uses the true non-periodic distance).
+      boundary: "periodic_xy" (chute: x, y periodic, z free), "periodic" or "free".
+      normal: "hooke" (f = 1), "hertz" (f = sqrt(overlap/d), the talk's form) or
+        "hertz_lammps" (f = sqrt(overlap R_i R_j/(R_i+R_j)), LAMMPS gran/hertz/history).
+        For monodisperse d = 1, k_n(hertz_lammps) = 2 k_n(hertz) gives the same grain.
+      friction: tangential history spring with Coulomb cap (needs k_t, gamma_t, mu).
+      rotation: integrate angular velocity (torques from tangential forces).
+      limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`); default False as in LAMMPS.
+      walls: tuple of `PlaneWall`.
+      max_diameter: largest grain diameter in d (sets the neighbour cutoff).
+      skin: neighbour-list skin in d; the list is rebuilt when a grain moved > skin/2.
+      neighbor_method: "cell" (cell list, O(N)) or "all_pairs" (O(N^2), small N).
+      integrator: "lammps" is velocity Verlet exactly as LAMMPS `fix nve/sphere`
+        (damping sees half-step velocities, first order in dt for dashpots);
+        "extrapolated" (default) is the same scheme with the damping evaluated at a
+        full-step velocity extrapolated from the last two forces, second order.
+    """
+
+    box: tuple[float, float, float] = (20.0, 10.0, 40.0)
+    boundary: Boundary = "periodic_xy"
+    normal: NormalLaw = "hooke"
+    friction: bool = True
+    rotation: bool = True
+    limit_damping: bool = False
+    walls: tuple[PlaneWall, ...] = ()
+    max_diameter: float = 1.0
+    skin: float = 0.1
+    neighbor_method: Literal["cell", "all_pairs"] = "cell"
+    integrator: Integrator = "extrapolated"
+
+    def __post_init__(self):
+        box = tuple(float(b) for b in self.box)
+        object.__setattr__(self, "box", box)
+        object.__setattr__(self, "walls", tuple(self.walls))
+        if len(box) != 3 or not all(np.isfinite(b) and b > 0 for b in box):
+            raise ValueError(f"Scene.box must be three finite lengths > 0 (in d), got {self.box}")
+        if self.boundary not in _BOUNDARIES:
+            raise ValueError(f"Scene.boundary must be one of {_BOUNDARIES}, got {self.boundary!r}")
+        if self.normal not in _NORMAL_LAWS:
+            raise ValueError(f"Scene.normal must be one of {_NORMAL_LAWS}, got {self.normal!r}")
+        if self.integrator not in _INTEGRATORS:
+            raise ValueError(f"Scene.integrator must be one of {_INTEGRATORS}, got {self.integrator!r}")
+        if self.neighbor_method not in _NEIGHBOR_METHODS:
+            raise ValueError(
+                f"Scene.neighbor_method must be one of {_NEIGHBOR_METHODS}, got {self.neighbor_method!r}")
+        if not (np.isfinite(self.max_diameter) and self.max_diameter > 0):
+            raise ValueError(f"Scene.max_diameter must be > 0 (in d), got {self.max_diameter}")
+        if not (np.isfinite(self.skin) and self.skin >= 0):
+            raise ValueError(f"Scene.skin must be >= 0 (in d), got {self.skin}")
+        if not all(isinstance(w, PlaneWall) for w in self.walls):
+            raise ValueError("Scene.walls must be a tuple of PlaneWall")
+        if self.rotation and not self.friction:
+            # Without tangential forces nothing can exert a torque: drop the angular state.
+            object.__setattr__(self, "rotation", False)
+
+    @property
+    def periodic(self) -> tuple[bool, bool, bool]:
+        """Which axes are periodic."""
+        return {"periodic_xy": (True, True, False), "periodic": (True, True, True),
+                "free": (False, False, False)}[self.boundary]
+
+    @property
+    def cutoff(self) -> float:
+        """Neighbour-list cutoff in d: the largest contact distance plus the skin."""
+        return self.max_diameter + self.skin
+
+    def replace(self, **changes) -> "Scene":
+        return dataclasses.replace(self, **changes)

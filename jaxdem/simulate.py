@@ -1,0 +1,237 @@
+"""Initial states, `lax.scan` rollouts, chunked runs with overflow recovery, ensembles.
+
+- `init_state`: validates input and builds a `State` (host).
+- `rollout`: jittable, differentiable scan of `n_steps`, returning the final state and
+  only what `observe(state)` asks for, optionally with `jax.checkpoint` per step.
+- `run`: host loop over chunks; after each chunk checks the capacity error bits and
+  non-finite values, grows the neighbour list and re-runs the chunk when it overflowed.
+- `ensemble_rollout` / `run_ensemble`: the same for a batch (leading axis), with one
+  shared rebuild decision per step.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import integrate
+from . import neighbors as nb
+from . import validate as V
+from .forces import kinematics, total_forces
+from .params import Params
+from .scene import Scene
+from .state import State
+
+OVERLAP_TOLERANCE = 0.05  # initial overlap allowed, as a fraction of R_i + R_j
+
+
+def _check_initial_overlaps(scene, position, radius, tolerance):
+    """Rejects coincident grains and overlaps beyond `tolerance` (host, O(N K))."""
+    nbrs = None
+    if position.shape[0] > 1:
+        tmp_scene = scene.replace(skin=0.0) if scene.neighbor_method == "all_pairs" else scene
+        nbrs = nb.allocate(tmp_scene, jnp.asarray(position), extra_capacity=0)
+        idx = np.asarray(nbrs.idx)
+        n = position.shape[0]
+        from .space import make_space
+        disp, _ = make_space(scene.box, scene.periodic)
+        j = np.where(idx < n, idx, 0)
+        d = np.asarray(disp(jnp.asarray(position)[:, None, :], jnp.asarray(position)[j]))
+        r = np.sqrt((d ** 2).sum(-1))
+        rsum = radius[:, None] + radius[j]
+        real = idx < n
+        if np.any(real & (r < 1e-9 * rsum)):
+            i = int(np.argwhere(real & (r < 1e-9 * rsum))[0, 0])
+            raise ValueError(f"position: grains {i} and {int(idx[i][np.argmin(np.where(real[i], r[i], np.inf))])} "
+                             "coincide (distance 0); initial grains must be separated")
+        rel = np.where(real, (rsum - r) / rsum, -np.inf)
+        worst = rel.max(initial=-np.inf)
+        if worst > tolerance:
+            i, k = np.unravel_index(np.argmax(rel), rel.shape)
+            raise ValueError(
+                f"position: grains {i} and {int(idx[i, k])} overlap by {worst:.3g} of their contact "
+                f"distance; initial overlaps must be <= overlap_tolerance = {tolerance} "
+                "(pass a larger overlap_tolerance to accept compressed starts)")
+
+
+def init_state(scene: Scene, params: Params, position, radius, mass=None, velocity=None,
+               angular_velocity=None, frozen=None, *, overlap_tolerance: float = OVERLAP_TOLERANCE,
+               extra_capacity: int = 2, force_dt: bool = False, dtype=None) -> State:
+    """Validates inputs and builds the initial `State`.
+
+    Args:
+      position: (N, 3) d.  radius: (N,) or scalar, d.  mass: (N,) m (default: density
+        of a unit-diameter grain of mass 1, m = (2R)^3).  velocity, angular_velocity: (N, 3).
+      frozen: (N,) bool, grains that are not integrated (rough walls).
+      overlap_tolerance: largest initial overlap as a fraction of R_i + R_j.
+      extra_capacity: neighbour slots beyond the measured maximum.
+      force_dt: accept dt > t_c/5.
+    """
+    if dtype is None:
+        dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    V.check_params(scene, params)
+    position = np.asarray(position, dtype=float)
+    if position.ndim != 2 or position.shape[1] != 3 or position.shape[0] < 1:
+        raise ValueError(f"position must have shape (N, 3) with N >= 1, got {position.shape}")
+    n = position.shape[0]
+    V.check_finite("position", position)
+    radius = np.broadcast_to(np.asarray(radius, dtype=float), (n,)).copy()
+    V.check_range("radius", radius, 0.0, scene.max_diameter / 2, low_open=True)
+    mass = (2.0 * radius) ** 3 if mass is None else np.broadcast_to(np.asarray(mass, dtype=float), (n,)).copy()
+    V.check_range("mass", mass, 0.0, low_open=True)
+    velocity = np.zeros((n, 3)) if velocity is None else np.asarray(velocity, dtype=float).reshape(n, 3)
+    V.check_finite("velocity", velocity)
+    frozen = np.zeros(n, bool) if frozen is None else np.asarray(frozen, dtype=bool).reshape(n)
+    if angular_velocity is not None:
+        angular_velocity = np.asarray(angular_velocity, dtype=float).reshape(n, 3)
+        V.check_finite("angular_velocity", angular_velocity)
+    V.check_range("overlap_tolerance", overlap_tolerance, 0.0, 1.0)
+    for a, periodic in enumerate(scene.periodic):
+        if periodic:
+            position[:, a] = np.mod(position[:, a], scene.box[a])
+    _check_initial_overlaps(scene, position, radius, overlap_tolerance)
+    V.check_time_step(scene, params, mass, radius, frozen, force=force_dt,
+                      impact_speed=max(1.0, float(np.abs(velocity).max()) * 2))
+
+    f = lambda a: jnp.asarray(a, dtype=dtype)
+    x = f(position)
+    neighbor = nb.allocate(scene, x, extra_capacity=extra_capacity) if n > 1 else None
+    k = 0 if neighbor is None else neighbor.idx.shape[1]
+    zeros = jnp.zeros((n, 3), dtype)
+    rot = scene.rotation
+    w = (f(angular_velocity) if angular_velocity is not None else zeros) if rot else None
+    state = State(
+        position=x, velocity=f(velocity), angular_velocity=w, force=zeros,
+        torque=zeros if rot else None, force_prev=None, torque_prev=None,
+        history=jnp.zeros((n, k, 3), dtype) if scene.friction and neighbor is not None else None,
+        wall_history=jnp.zeros((n, len(scene.walls), 3), dtype) if scene.friction and scene.walls else None,
+        radius=f(radius), mass=f(mass), frozen=jnp.asarray(frozen), neighbor=neighbor,
+        step=jnp.zeros((), jnp.int32))
+    return initial_forces(scene, params, state)
+
+
+def initial_forces(scene: Scene, params: Params, state: State) -> State:
+    """Fills `force`/`torque` at the current positions (history unchanged)."""
+    kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
+                     state.angular_velocity, state.radius, state.mass, state.frozen)
+    # Zero dt: forces of the current contacts without integrating their slip again.
+    f = total_forces(scene, params.replace(dt=jnp.zeros_like(params.dt)), kin, state.neighbor,
+                     state.history, state.wall_history)
+    force = f.force + state.mass[:, None] * params.gravity[None, :]
+    changes = dict(force=force)
+    if scene.rotation:
+        changes["torque"] = f.torque
+    if scene.integrator == "extrapolated":
+        changes["force_prev"] = force
+        if scene.rotation:
+            changes["torque_prev"] = f.torque
+    return state.replace(**changes)
+
+
+def rollout(scene: Scene, params: Params, state: State, n_steps: int,
+            observe: Optional[Callable] = None, checkpoint: bool = False, ensemble: bool = False):
+    """Scans `n_steps` steps (jittable and differentiable; capacity fixed).
+
+    Args:
+      observe: `observe(state) -> pytree`, recorded after every step (None: nothing).
+      checkpoint: wrap the step in `jax.checkpoint` (reverse-mode memory O(state) per step).
+      ensemble: params and state carry a leading batch axis (`integrate.ensemble_step`);
+        `observe` is then applied per member.
+    Returns:
+      (final state, stacked observations or None).
+    """
+    step = integrate.ensemble_step if ensemble else integrate.step
+    obs_fn = None if observe is None else (jax.vmap(observe) if ensemble else observe)
+
+    def body(s, _):
+        s = step(scene, params, s)
+        return s, (None if obs_fn is None else obs_fn(s))
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    return lax.scan(body, state, None, length=n_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble"), donate_argnums=(2,))
+def _rollout_jit(scene, params, state, n_steps, observe, ensemble):
+    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble)
+
+
+def _error_code(state):
+    if state.neighbor is None:
+        return 0
+    return int(np.bitwise_or.reduce(np.asarray(state.neighbor.error.code).reshape(-1)))
+
+
+def _grow(scene, state, ensemble):
+    """Reallocates the neighbour list(s) with more room; history carried by partner id."""
+    if not ensemble:
+        new = nb.grow(scene, state.position, state.neighbor)
+        hist = None if state.history is None else nb.remap_history(state.neighbor.idx, new.idx, state.history)
+        return state.replace(neighbor=new, history=hist)
+    members = [jax.tree.map(lambda a: a[b], state) for b in range(state.position.shape[0])]
+    grown = [_grow(scene, m, False) for m in members]
+    return stack_states(scene, grown)
+
+
+def stack_states(scene: Scene, states):
+    """Stacks states into a batch with common neighbour capacities (lists rebuilt at
+    each member's reference positions, history carried by partner id)."""
+    nbrs = [s.neighbor for s in states]
+    if nbrs[0] is not None:
+        cap = max(n.max_occupancy for n in nbrs)
+        cell = None if nbrs[0].cell_list_capacity is None else max(n.cell_list_capacity for n in nbrs)
+        fixed = []
+        for s in states:
+            new = nb.allocate(scene, s.position, min_capacity=cap, min_cell_capacity=cell or 0,
+                              reference=s.neighbor.reference_position)
+            hist = None if s.history is None else nb.remap_history(s.neighbor.idx, new.idx, s.history)
+            fixed.append(s.replace(neighbor=new, history=hist))
+        states = fixed
+    return jax.tree.map(lambda *a: jnp.stack(a), *states)
+
+
+def run(scene: Scene, params: Params, state: State, n_steps: int, observe: Optional[Callable] = None,
+        chunk: int = 1000, ensemble: bool = False, progress: Optional[Callable] = None):
+    """Runs `n_steps` in jitted chunks; never loses contacts to a full buffer.
+
+    After each chunk the host checks the overflow bits: on overflow the list grows and
+    the chunk is re-run from its start. Non-finite positions or velocities raise
+    FloatingPointError naming the chunk.
+
+    Args:
+      progress: optional `progress(steps_done, state)` called after each chunk.
+    Returns:
+      (final state, observations concatenated over chunks (None if `observe` is None),
+       number of capacity regrowths).
+    """
+    if n_steps < 0:
+        raise ValueError(f"n_steps must be >= 0, got {n_steps}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    done, obs, regrowths = 0, [], 0
+    while done < n_steps:
+        n = min(chunk, n_steps - done)
+        start = state
+        keep = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, start)
+        new, o = _rollout_jit(scene, params, start, n, observe, ensemble)
+        if _error_code(new) & nb.OVERFLOW_BITS:
+            state = _grow(scene, keep, ensemble)
+            regrowths += 1
+            continue
+        if not (np.all(np.isfinite(np.asarray(new.position))) and np.all(np.isfinite(np.asarray(new.velocity)))):
+            raise FloatingPointError(
+                f"non-finite positions or velocities in steps {done}..{done + n}: the time step is "
+                "too large for the contact stiffness or the input is invalid")
+        state = new
+        if o is not None:
+            obs.append(o)
+        done += n
+        if progress is not None:
+            progress(done, state)
+    observations = None if not obs else jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *obs)
+    return state, observations, regrowths

@@ -1,0 +1,96 @@
+"""Input checks: bad input raises a ValueError naming the argument and its valid range.
+
+Checks run on the host with concrete values; under a transformation (grad, vmap)
+values are tracers and the checks that need numbers are skipped.
+"""
+from __future__ import annotations
+
+import warnings
+
+import jax
+import numpy as np
+
+WARN_DT_FRACTION = 1.0 / 20.0   # warn when dt > t_c / 20
+MAX_DT_FRACTION = 1.0 / 5.0     # refuse when dt > t_c / 5 (unless forced)
+HERTZ_IMPACT_SPEED = 1.0        # d/tau, speed used to estimate a Hertzian contact time
+
+
+def _concrete(x):
+    try:
+        return np.asarray(x, dtype=float)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError, TypeError):
+        return None
+
+
+def check_finite(name, value):
+    v = _concrete(value)
+    if v is not None and not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite (no NaN/inf), got {value if v.size < 8 else 'an array with non-finite entries'}")
+    return v
+
+
+def check_range(name, value, low=None, high=None, low_open=False):
+    """Requires low <= value (low < value if low_open) and value <= high."""
+    v = check_finite(name, value)
+    if v is None:
+        return
+    if low is not None and (np.any(v <= low) if low_open else np.any(v < low)):
+        op = ">" if low_open else ">="
+        raise ValueError(f"{name} must be {op} {low}{'' if high is None else f' and <= {high}'}, got {value if v.size < 8 else v.min()}")
+    if high is not None and np.any(v > high):
+        raise ValueError(f"{name} must be <= {high}, got {value if v.size < 8 else v.max()}")
+
+
+def check_params(scene, params):
+    check_range("k_n", params.normal.k_n, 0.0, low_open=True)
+    check_range("gamma_n", params.normal.gamma_n, 0.0)
+    check_range("dt", params.dt, 0.0, low_open=True)
+    check_finite("gravity", params.gravity)
+    check_finite("wall_offset", params.wall_offset)
+    if params.tangential is not None:
+        check_range("k_t", params.tangential.k_t, 0.0)
+        check_range("gamma_t", params.tangential.gamma_t, 0.0)
+        check_range("mu", params.tangential.mu, 0.0)
+
+
+def contact_time(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):
+    """Binary contact time (tau). Hooke: pi / sqrt(k_n/m_eff - gamma_n^2/4) (undamped
+    value when overdamped). Hertz: undamped 3.218 (m_eff/k)^(2/5) v^(-1/5) at `impact_speed`,
+    with k = k_n (hertz) or k_n sqrt(r_eff) (hertz_lammps)."""
+    if scene.normal == "hooke":
+        w2 = k_n / m_eff - 0.25 * gamma_n ** 2
+        w2 = np.where(w2 > 0, w2, k_n / m_eff)
+        return np.pi / np.sqrt(w2)
+    k = k_n if scene.normal == "hertz" else k_n * np.sqrt(r_eff)
+    return 3.218 * (m_eff / k) ** 0.4 * impact_speed ** -0.2
+
+
+def check_time_step(scene, params, mass, radius, frozen, force: bool = False, impact_speed=None):
+    """Warns when dt > t_c/20 and refuses dt > t_c/5 unless `force`.
+
+    t_c is the shortest binary contact time of the system (lightest pair)."""
+    dt = _concrete(params.dt)
+    k_n = _concrete(params.normal.k_n)
+    gamma_n = _concrete(params.normal.gamma_n)
+    m = _concrete(mass)
+    if dt is None or k_n is None or gamma_n is None or m is None:
+        return None
+    mobile = ~np.asarray(frozen)
+    if not mobile.any():
+        return None
+    m_min = m[mobile].min()
+    m_eff = m_min / 2 if mobile.sum() > 1 else m_min  # lightest pair: shortest t_c
+    r_min = float(np.min(_concrete(radius)))
+    t_c = float(np.min(contact_time(scene, k_n, gamma_n, m_eff, r_eff=r_min / 2,
+                                    impact_speed=impact_speed or HERTZ_IMPACT_SPEED)))
+    ratio = float(np.max(dt)) / t_c
+    if ratio > MAX_DT_FRACTION and not force:
+        raise ValueError(
+            f"dt = {float(np.max(dt)):.3g} tau is {ratio:.3g} contact times (t_c = {t_c:.3g} tau); "
+            f"dt must be <= t_c/5 = {t_c * MAX_DT_FRACTION:.3g} (and <= t_c/20 = {t_c * WARN_DT_FRACTION:.3g} "
+            "for accurate contacts): contacts would be resolved by fewer than 5 steps and "
+            "overlaps blow up. Pass force=True (CLI: --force) to run anyway.")
+    if ratio > WARN_DT_FRACTION:
+        warnings.warn(f"dt = {float(np.max(dt)):.3g} tau is more than t_c/20 (t_c = {t_c:.3g} tau): "
+                      "contact dynamics are resolved coarsely", stacklevel=3)
+    return t_c
