@@ -156,7 +156,7 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
     return lax.scan(body, state, None, length=n_steps)
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble"), donate_argnums=(2,))
+@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble"))
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble):
     return rollout(scene, params, state, n_steps, observe, ensemble=ensemble)
 
@@ -216,11 +216,9 @@ def run(scene: Scene, params: Params, state: State, n_steps: int, observe: Optio
     done, obs, regrowths = 0, [], 0
     while done < n_steps:
         n = min(chunk, n_steps - done)
-        start = state
-        keep = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, start)
-        new, o = _rollout_jit(scene, params, start, n, observe, ensemble)
+        new, o = _rollout_jit(scene, params, state, n, observe, ensemble)
         if _error_code(new) & nb.OVERFLOW_BITS:
-            state = _grow(scene, keep, ensemble)
+            state = _grow(scene, state, ensemble)
             regrowths += 1
             continue
         if not (np.all(np.isfinite(np.asarray(new.position))) and np.all(np.isfinite(np.asarray(new.velocity)))):

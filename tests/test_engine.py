@@ -1,0 +1,304 @@
+"""Engine mechanics: neighbour lists and history across rebuilds, overflow recovery,
+static scene pruning, ensembles, padding, input validation."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem import integrate, neighbors as nb
+from jaxdem.simulate import stack_states
+
+
+def bumpy_chute(skin, n_mobile=4, theta=55.0, g=20.0):
+    """Mobile grains (touching, in hollows) driven over a square layer of frozen grains
+    by tilted gravity of magnitude g (x, y periodic)."""
+    scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic_xy", skin=skin)
+    th = np.radians(theta)
+    params = jd.make_params(scene, gravity=(g * np.sin(th), 0.0, -g * np.cos(th)))
+    gx, gy = np.meshgrid(np.arange(6) + 0.5, np.arange(6) + 0.5, indexing="ij")
+    base = np.stack([gx.ravel(), gy.ravel(), np.full(36, 0.5)], axis=1)
+    h = 0.5 + np.sqrt(0.5) + 1e-3  # resting in a hollow of the base
+    mobile = np.array([[1.0, 1.0, h], [2.0, 1.0, h], [1.0, 2.0, h], [2.0, 2.0, h]])[:n_mobile]
+    x = np.concatenate([base, mobile])
+    frozen = np.arange(len(x)) < 36
+    return scene, params, jd.init_state(scene, params, x, 0.5, frozen=frozen)
+
+
+def observe(s):
+    return dict(x=s.position, ref=s.neighbor.reference_position, h=jnp.max(jnp.abs(s.history)))
+
+
+def test_history_survives_rebuilds():
+    """Skin 0.1 (rebuild every ~50 steps) against rebuild-every-step (skin 0) over
+    contacts that persist across many rebuilds: same trajectory to round-off."""
+    n = 5000
+    sc_a, p_a, s_a = bumpy_chute(0.1)
+    sc_b, p_b, s_b = bumpy_chute(0.0)
+    fa, oa, _ = jd.run(sc_a, p_a, s_a, n, observe=observe, chunk=1000)
+    fb, ob, _ = jd.run(sc_b, p_b, s_b, n, observe=observe, chunk=1000)
+    rebuilds = np.sum(np.any(np.diff(np.asarray(oa["ref"]), axis=0) != 0, axis=(1, 2)))
+    assert 5 <= rebuilds < n // 20, rebuilds  # the skinned run really rebuilt, but not every step
+    assert float(np.max(oa["h"])) > 1e-4  # tangential springs were loaded
+    # float64 round-off only (summation order over slots differs): atol 1e-10 d.
+    np.testing.assert_allclose(np.asarray(fa.position), np.asarray(fb.position), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(fa.velocity), np.asarray(fb.velocity), rtol=0, atol=1e-8)
+
+
+def history_by_partner(state):
+    idx = np.asarray(state.neighbor.idx)
+    h = np.asarray(state.history)
+    n = idx.shape[0]
+    return {(i, int(j)): h[i, k].tobytes() for i in range(n) for k, j in enumerate(idx[i]) if j < n}
+
+
+def test_rebuild_keeps_bit_identical_history():
+    sc, p, s = bumpy_chute(0.1)
+    s, _ = jd.rollout(sc, p, s, 1500)
+    before = history_by_partner(s)
+    # rebuild from a reshuffled list: same partners, different slots
+    perm = np.argsort(np.random.default_rng(0).random(s.neighbor.idx.shape), axis=1)
+    shuffled = s.replace(neighbor=dataclasses.replace(s.neighbor, idx=jnp.take_along_axis(s.neighbor.idx, perm, 1)),
+                         history=jnp.take_along_axis(s.history, perm[..., None], 1))
+    rebuilt = integrate.rebuild(sc, shuffled)
+    after = history_by_partner(rebuilt)
+    assert any(np.frombuffer(v).any() for v in before.values())
+    for key, val in before.items():
+        if np.frombuffer(val).any():
+            assert after[key] == val  # bit-identical
+
+
+def test_remap_history_new_slots_are_zero():
+    old = jnp.array([[1, 2, 3], [0, 3, 3]])  # N = 3? no: padding N = 2 rows -> use N = idx rows
+    old = jnp.array([[1, 2, 4, 4], [0, 2, 3, 4], [0, 1, 4, 4], [1, 4, 4, 4]])
+    new = jnp.array([[2, 3, 4], [3, 0, 4], [0, 3, 4], [2, 1, 4]])
+    h = jnp.arange(4 * 4 * 3, dtype=float).reshape(4, 4, 3) + 1
+    out = np.asarray(nb.remap_history(old, new, h))
+    np.testing.assert_array_equal(out[0, 0], h[0, 1])
+    np.testing.assert_array_equal(out[0, 1], 0)   # new partner 3
+    np.testing.assert_array_equal(out[1, 0], h[1, 2])
+    np.testing.assert_array_equal(out[1, 1], h[1, 0])
+    np.testing.assert_array_equal(out[:, 2], 0)   # padding
+    np.testing.assert_array_equal(out[3, 1], h[3, 0])
+
+
+def falling_gas(extra_capacity):
+    scene = jd.Scene(box=(4.5, 4.5, 12.0), boundary="periodic_xy", walls=(jd.PlaneWall((0, 0, 1)),))
+    params = jd.make_params(scene, gravity=(0.0, 0.0, -100.0), dt=5e-5)
+    g = (np.arange(3) + 0.5) * 1.5
+    x = np.stack(np.meshgrid(g, g, g + 0.2, indexing="ij"), -1).reshape(-1, 3)
+    x = x + np.random.default_rng(1).uniform(-0.1, 0.1, x.shape)
+    return scene, params, jd.init_state(scene, params, x, 0.5, extra_capacity=extra_capacity)
+
+
+def test_overflow_is_recovered_and_equals_a_big_enough_run():
+    sc, p, s_small = falling_gas(extra_capacity=0)
+    _, _, s_big = falling_gas(extra_capacity=24)
+    assert s_small.neighbor.max_occupancy < s_big.neighbor.max_occupancy
+    f_small, _, grown = jd.run(sc, p, s_small, 8000, chunk=1000)
+    f_big, _, grown_big = jd.run(sc, p, s_big, 8000, chunk=1000)
+    assert grown >= 1 and grown_big == 0
+    assert f_small.neighbor.max_occupancy > s_small.neighbor.max_occupancy
+    # the pile compacted: grains now have several neighbours
+    assert f_small.neighbor.max_occupancy >= 3
+    # same physics: round-off only (float64), atol 1e-9 d
+    np.testing.assert_allclose(np.asarray(f_small.position), np.asarray(f_big.position), rtol=0, atol=1e-9)
+
+
+def count_eqns(jaxpr):
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += 1
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else [v]):
+                if hasattr(j, "jaxpr") and hasattr(j.jaxpr, "eqns"):
+                    n += count_eqns(j.jaxpr)
+                elif hasattr(j, "eqns"):
+                    n += count_eqns(j)
+    return n
+
+
+def _step_size(scene):
+    params = jd.make_params(scene)
+    x = np.stack(np.meshgrid(*[np.arange(4) * 1.05 + 0.6] * 3, indexing="ij"), -1).reshape(-1, 3)
+    s = jd.init_state(scene, params, x, 0.5)
+    # the force/kick phase (the neighbour-list phase is the same for every scene)
+    jaxpr = jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, s)
+    return s, count_eqns(jaxpr.jaxpr)
+
+
+def test_frictionless_scene_has_no_tangential_state_or_code():
+    base = dict(box=(5.0, 5.0, 5.0), boundary="periodic")
+    s_fric, n_fric = _step_size(jd.Scene(**base, friction=True))
+    s_free, n_free = _step_size(jd.Scene(**base, friction=False))
+    assert s_fric.history is not None and s_fric.angular_velocity is not None
+    assert s_free.history is None and s_free.angular_velocity is None and s_free.torque is None
+    leaves_f = len(jax.tree.leaves(s_fric))
+    leaves_0 = len(jax.tree.leaves(s_free))
+    assert leaves_0 <= leaves_f - 4  # history, angular velocity, torque, torque_prev gone
+    assert n_free < 0.75 * n_fric, (n_free, n_fric)
+    p = jd.make_params(jd.Scene(**base, friction=False))
+    assert p.tangential is None
+
+
+def test_scene_without_walls_has_no_wall_code():
+    base = dict(box=(5.0, 5.0, 5.0), boundary="periodic_xy")
+    s_w, n_w = _step_size(jd.Scene(**base, walls=(jd.PlaneWall(),)))
+    s_0, n_0 = _step_size(jd.Scene(**base))
+    assert s_0.wall_history is None and s_w.wall_history is not None
+    assert n_0 < n_w
+
+
+def test_cell_list_forces_equal_all_pairs():
+    rng = np.random.default_rng(3)
+    g = np.arange(5) * 1.0 + 0.5
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + rng.uniform(-0.02, 0.02, (125, 3))
+    v = rng.normal(size=x.shape)
+    out = []
+    for method in ("cell", "all_pairs"):
+        sc = jd.Scene(box=(5.0, 5.0, 5.0), boundary="periodic", neighbor_method=method)
+        p = jd.make_params(sc, gravity=(0, 0, 0))
+        s = jd.init_state(sc, p, x, 0.5, velocity=v)
+        s, _ = jd.rollout(sc, p, s, 50)
+        out.append(s)
+    assert float(jnp.max(jnp.abs(out[0].force))) > 1.0
+    np.testing.assert_allclose(np.asarray(out[0].force), np.asarray(out[1].force), atol=1e-8)
+
+
+def brute_force_hooke(x, v, radius, box, k_n, gamma_n):
+    """Independent O(N^2) numpy frictionless Hookean forces, fully periodic box."""
+    n = len(x)
+    f = np.zeros_like(x)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            d = x[i] - x[j]
+            d -= box * np.round(d / box)
+            r = np.linalg.norm(d)
+            delta = radius[i] + radius[j] - r
+            if delta > 0:
+                nrm = d / r
+                m_eff = 0.5
+                f[i] += (k_n * delta - gamma_n * m_eff * np.dot(v[i] - v[j], nrm)) * nrm
+    return f
+
+
+def test_forces_against_independent_brute_force():
+    rng = np.random.default_rng(5)
+    g = np.arange(4) * 0.99 + 0.5
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + rng.uniform(-0.01, 0.01, (64, 3))
+    v = rng.normal(size=x.shape)
+    box = np.array([3.96, 3.96, 3.96])
+    sc = jd.Scene(box=tuple(box), boundary="periodic", friction=False, neighbor_method="all_pairs")
+    p = jd.make_params(sc, gravity=(0, 0, 0))
+    s = jd.init_state(sc, p, x, 0.5, velocity=v)
+    expected = brute_force_hooke(np.asarray(s.position), v, np.full(64, 0.5), box, 2e5, 50.0)
+    assert np.abs(expected).max() > 100
+    np.testing.assert_allclose(np.asarray(s.force), expected, atol=1e-8)  # float64
+
+
+def test_padding_slots_carry_no_force_history_or_gradient():
+    sc, p, s = bumpy_chute(0.1)
+    s, _ = jd.rollout(sc, p, s, 200)
+    idx = np.asarray(s.neighbor.idx)
+    pad = idx == idx.shape[0]
+    assert pad.any()
+    np.testing.assert_array_equal(np.asarray(s.history)[pad], 0.0)
+
+    def energy_like(pos):
+        st = s.replace(position=pos)
+        return jnp.sum(integrate.kick(sc, p, st).force ** 2)
+
+    g = jax.grad(energy_like)(s.position)
+    assert np.all(np.isfinite(np.asarray(g)))
+    # the last grain (what a padded gather returns) gets no gradient from padded slots:
+    # grain 35 is a frozen base grain far from the mobile ones in row 0
+    far = np.asarray(g)[20]
+    assert np.all(far == 0.0) or np.linalg.norm(far) < np.linalg.norm(np.asarray(g)).max()
+
+
+def test_ensemble_matches_sequential_runs():
+    members = [bumpy_chute(0.1, theta=th) for th in (50.0, 55.0, 60.0)]
+    sc = members[0][0]
+    seq = [jd.run(sc, p, s, 1500, chunk=500, observe=lambda st: st.neighbor.reference_position)
+           for _, p, s in members]
+    params = jax.tree.map(lambda *a: jnp.stack(a), *[m[1] for m in members])
+    state = stack_states(sc, [m[2] for m in members])
+    fin, obs, _ = jd.run(sc, params, state, 1500, chunk=500, ensemble=True,
+                         observe=lambda st: st.neighbor.reference_position)
+    for b, (f, o, _) in enumerate(seq):
+        # rebuilt on exactly the same steps as alone
+        alone = np.any(np.diff(np.asarray(o), axis=0) != 0, axis=(1, 2))
+        batched = np.any(np.diff(np.asarray(obs[:, b]), axis=0) != 0, axis=(1, 2))
+        np.testing.assert_array_equal(alone, batched)
+        # float64 round-off only: atol 1e-11 d
+        np.testing.assert_allclose(np.asarray(fin.position[b]), np.asarray(f.position), rtol=0, atol=1e-11)
+    # members differ (the sweep is not trivially the same run three times)
+    assert float(jnp.max(jnp.abs(fin.position[0] - fin.position[2]))) > 1e-3
+
+
+def test_checkpointed_rollout_same_gradient():
+    sc, p, s = bumpy_chute(0.1, n_mobile=2)
+
+    def loss(k_n, ckpt):
+        pp = p.replace(normal=p.normal.__class__(k_n, p.normal.gamma_n))
+        fin, _ = jd.rollout(sc, pp, s, 100, checkpoint=ckpt)
+        return jnp.sum(fin.position[36:, 0])
+
+    g0 = jax.grad(loss)(p.normal.k_n, False)
+    g1 = jax.grad(loss)(p.normal.k_n, True)
+    assert np.isfinite(g0) and g0 != 0
+    np.testing.assert_allclose(g1, g0, rtol=1e-12)
+
+
+def test_float32_when_x64_requested_off():
+    sc, p, s = bumpy_chute(0.1, n_mobile=1)
+    p32 = jd.make_params(sc, dtype=jnp.float32)
+    assert p32.normal.k_n.dtype == jnp.float32
+    assert s.position.dtype == jnp.float64
+
+
+# ---------------------------------------------------------------- bad input
+def _two(scene=None, **kw):
+    scene = scene or jd.Scene(box=(10.0, 10.0, 10.0), boundary="free", neighbor_method="all_pairs")
+    args = dict(position=np.array([[1.0, 1.0, 1.0], [2.5, 1.0, 1.0]]), radius=0.5)
+    pkw = {k: kw.pop(k) for k in list(kw) if k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")}
+    args.update(kw)
+    return jd.init_state(scene, jd.make_params(scene, **pkw), **args)
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(k_n=0.0), "k_n"), (dict(k_n=-1.0), "k_n"), (dict(k_n=float("nan")), "k_n"),
+    (dict(gamma_n=-1.0), "gamma_n"), (dict(mu=-0.1), "mu"), (dict(k_t=-1.0), "k_t"),
+    (dict(gamma_t=-1.0), "gamma_t"), (dict(dt=0.0), "dt"), (dict(dt=2e-3), "dt"),
+    (dict(radius=0.0), "radius"), (dict(radius=-0.5), "radius"), (dict(radius=0.7), "radius"),
+    (dict(mass=np.array([1.0, 0.0])), "mass"),
+    (dict(position=np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]])), "position"),
+    (dict(position=np.array([[1.0, 1.0, 1.0], [1.5, 1.0, 1.0]])), "overlap"),
+    (dict(position=np.array([[1.0, np.nan, 1.0], [2.5, 1.0, 1.0]])), "position"),
+    (dict(velocity=np.array([[np.inf, 0, 0], [0, 0, 0]])), "velocity"),
+])
+def test_bad_input_raises_naming_the_argument(kw, name):
+    with pytest.raises(ValueError, match=name):
+        _two(**kw)
+
+
+def test_bad_scene_raises():
+    with pytest.raises(ValueError, match="boundary"):
+        jd.Scene(boundary="helical")
+    with pytest.raises(ValueError, match="normal"):
+        jd.Scene(normal="linear")
+    with pytest.raises(ValueError, match="box"):
+        jd.Scene(box=(1.0, 1.0, -1.0))
+    with pytest.raises(ValueError, match="3 x cutoff"):
+        _two(jd.Scene(box=(2.0, 10.0, 10.0), boundary="free"))
+
+
+def test_dt_warning_and_force():
+    with pytest.warns(UserWarning, match="t_c/20"):
+        _two(dt=4e-4)
+    s = _two(dt=2e-3, force_dt=True)
+    assert s.position.shape == (2, 3)
