@@ -84,12 +84,12 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     r_i, r_j = col(kin.radius), g(kin.radius)
     rsum = r_i + r_j
     r2 = C.dot(d, d)
-    contact = valid & (r2 < rsum * rsum) & ~(col(kin.frozen) & g(kin.frozen))
+    inv_m_sum = col(kin.inv_mass) + g(kin.inv_mass)  # 0 only for frozen-frozen pairs
+    contact = valid & (r2 < rsum * rsum) & (inv_m_sum > 0)
     r = C.safe_sqrt(r2, contact)
     inv_r = jnp.where(contact, 1.0 / jnp.where(contact, r, 1.0), 0.0)
     n = C.scale(inv_r, d)
     overlap = jnp.where(contact, rsum - r, 0.0)
-    inv_m_sum = col(kin.inv_mass) + g(kin.inv_mass)
     m_eff = jnp.where(contact, 1.0 / jnp.where(contact, inv_m_sum, 1.0), 0.0)
     r_eff = r_i * r_j / rsum
     geom = C.Geometry(n, overlap, contact, r_eff, m_eff)
