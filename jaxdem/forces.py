@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 
 from . import contact as C
@@ -77,7 +78,10 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     """Grain-grain contacts over a Dense neighbour list idx (N, K), padding index N."""
     n_part = idx.shape[0]
     valid = idx < n_part
-    g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
+    # Partner data gathered once and materialised (optimization_barrier): left to itself
+    # XLA's CPU backend re-gathers inside every fusion that uses a value (measured 2.5x).
+    def g(a):  # padding gathers particle N-1; masked by `valid` below
+        return jax.lax.optimization_barrier(a[idx])
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
