@@ -20,6 +20,7 @@ ap.add_argument("--frictionless", action="store_true")
 ap.add_argument("--integrator", default="extrapolated")
 ap.add_argument("--reps", type=int, default=20)
 ap.add_argument("--scan", type=int, default=200)
+ap.add_argument("--max-wait", type=float, default=10.0, help="seconds to wait for a quiet machine per rep")
 args = ap.parse_args()
 
 import jax
@@ -34,7 +35,7 @@ from jaxdem import integrate as I
 from jaxdem import neighbors as nb
 from jaxdem import simulate
 from bench_config import cached_pack
-from cpu_load import LoadMeter
+from cpu_load import LoadMeter, wait_for_quiet
 import shutil
 
 pos, vel, omega, box, info = cached_pack(args.n, 0.58, 20.0, cache_dir=os.path.join(HERE, "results", "cache"),
@@ -50,17 +51,22 @@ print(f"N={args.n} {'float64' if args.x64 else 'float32'} {'history' if fr else 
       f"integrator={args.integrator} K={state.neighbor.idx.shape[1]}")
 
 
-def bench(name, fn, *a, reps=args.reps):
+def bench(name, fn, *a, reps=None):
+    reps = reps or args.reps
     out = fn(*a)
     jax.block_until_ready(out)
-    ts = []
-    m = LoadMeter()
+    ts, quiet = [], []
     for _ in range(reps):
+        wait_for_quiet(max_wait_s=args.max_wait)
+        m = LoadMeter()
         t = time.perf_counter()
         jax.block_until_ready(fn(*a))
         ts.append(time.perf_counter() - t)
-    t = float(np.min(ts))
-    print(f"  {name:38s} {1e3 * t:8.3f} ms   ({args.n / t / 1e6:7.2f} M p/s; other load {m.foreign_cores():.2f})")
+        quiet.append(m.foreign_cores() < 0.2)
+    ts, quiet = np.asarray(ts), np.asarray(quiet)
+    t = float(np.min(ts[quiet])) if quiet.any() else float(np.min(ts))
+    print(f"  {name:38s} {1e3 * t:8.3f} ms   ({args.n / t / 1e6:7.2f} M p/s; quiet reps {quiet.sum()}/{reps})"
+          f"{'' if quiet.any() else ' CONTENDED'}")
     return t
 
 
