@@ -14,11 +14,12 @@ Cases: N in --sizes; "frictionless" (Scene(friction=False)) and "history"
 of this script (x64 enabled at process start only for float64).
 
 Per case: the first call of the jitted chunk (`jaxdem.simulate._rollout_jit`: trace +
-compile + one chunk) is timed on its own, then --chunks more chunks with
-block_until_ready; throughput = (timed steps x N) / timed seconds, compile = first call
-- mean chunk. Neighbour rebuilds are counted through a cheap observable (sum of the
-reference positions of <= 64 sampled grains, which changes exactly when the list is
-rebuilt), over the first and the timed chunks.
+compile + one chunk) is timed on its own, then the planned chunks (FULL_PLAN /
+QUICK_PLAN) with block_until_ready; throughput = (steps x N) / seconds over the quiet
+timed chunks; compile = trace + lowering + XLA compile from jax.monitoring. Neighbour
+rebuilds are counted through a cheap observable (sum of the reference positions of
+<= 64 sampled grains, which changes exactly when the list is rebuilt), over the first
+and the timed chunks.
 
 The machine may be shared: before each case the script waits (bounded) for other
 processes to go quiet and records how many cores they kept busy while it measured
@@ -29,7 +30,8 @@ data file, 1 MPI rank, OMP_NUM_THREADS=1, the same number of steps as jaxdem's f
 timed chunks, atom-steps/s from its "Loop time" line. LAMMPS is double precision.
 
 Usage:
-  python experiments/bench_step.py              # full run (< ~10 min on 2 cores, configs cached)
+  python experiments/bench_step.py              # full run: ~4.5 min on 2 quiet cores, ~7 min the
+                                                # first time (FIRE + LAMMPS settling, then cached)
   python experiments/bench_step.py --quick      # smoke test (N = 2000, 10000; short chunks)
   python experiments/bench_step.py --sizes 2000 10000 --dtypes float32
 Writes experiments/results/bench_step.md (+ .json with every number); --out to change.
@@ -113,8 +115,18 @@ def machine_info():
         load = os.getloadavg()
     except OSError:
         load = None
+    git = None
+    try:
+        root = os.path.dirname(HERE)
+        rev = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--", "jaxdem"], capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+        git = f"{rev}{' + uncommitted changes in jaxdem/' if dirty else ''}" if rev else None
+    except Exception:  # noqa: BLE001
+        pass
     return dict(cpu=cpu, cpu_flags=flags, cores=os.cpu_count(), python=platform.python_version(),
-                platform=platform.platform(), versions=vers, lammps=lmp_version, lmp=lmp,
+                platform=platform.platform(), versions=vers, lammps=lmp_version, lmp=lmp, git=git,
                 loadavg_start=load, date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"))
 
 
@@ -248,7 +260,7 @@ def make_report(machine, configs, jres, lres, args, notes):
              f"{', '.join(f'{x:.2f}' for x in machine['loadavg_start'] or [])}")
     v = machine["versions"]
     L.append(f"- jax {v['jax']}, jaxlib {v['jaxlib']}, jax-md {v['jax-md']}, numpy {v['numpy']}; "
-             f"LAMMPS {machine['lammps'] or 'not found'}")
+             f"LAMMPS {machine['lammps'] or 'not found'}; jaxdem at git {machine['git'] or 'unknown'}")
     L.append(f"- run: {'--quick' if args.quick else 'full'}; jaxdem: XLA CPU on all {machine['cores']} cores; "
              "LAMMPS: 1 MPI rank x 1 OpenMP thread, double precision")
     L.append("- system: unit spheres (m = 1), x,y-periodic slab above a PlaneWall floor at z = 0, gravity "
@@ -404,6 +416,10 @@ def main():
                      "exists; it still evaluates the tangential terms and integrates rotation); 'history' = "
                      "gran/hooke/history 2e5 NULL 50 0 0.5 1, fix wall/gran with the same law.")
         notes.append("LAMMPS runs on 1 core, jaxdem on 2: the ratio is per machine, not per core.")
+    git_end = machine_info()["git"]
+    if git_end != machine["git"]:
+        notes.append(f"WARNING: the library changed during the run (git {machine['git']} -> {git_end}); "
+                     "cases may have run different code")
     notes.append(f"rebuild counting adds one (64-row) observable per step to the timed chunks; total benchmark "
                  f"wall time {time.perf_counter() - t_start:.0f} s")
     report = make_report(machine, configs, jres, lres, args, notes)

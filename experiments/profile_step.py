@@ -18,7 +18,8 @@ ap.add_argument("--n", type=int, default=10000)
 ap.add_argument("--x64", action="store_true")
 ap.add_argument("--frictionless", action="store_true")
 ap.add_argument("--integrator", default="extrapolated")
-ap.add_argument("--reps", type=int, default=20)
+ap.add_argument("--reps", type=int, default=10, help="calls per round (best is kept)")
+ap.add_argument("--rounds", type=int, default=3, help="rounds, each after waiting for a quiet machine")
 ap.add_argument("--scan", type=int, default=200)
 ap.add_argument("--max-wait", type=float, default=10.0, help="seconds to wait for a quiet machine per rep")
 args = ap.parse_args()
@@ -51,22 +52,27 @@ print(f"N={args.n} {'float64' if args.x64 else 'float32'} {'history' if fr else 
       f"integrator={args.integrator} K={state.neighbor.idx.shape[1]}")
 
 
-def bench(name, fn, *a, reps=None):
+def bench(name, fn, *a, reps=None, steps=1):
     reps = reps or args.reps
     out = fn(*a)
     jax.block_until_ready(out)
-    ts, quiet = [], []
-    for _ in range(reps):
+    best_q, best_any, n_quiet = float("inf"), float("inf"), 0
+    for _ in range(args.rounds):
         wait_for_quiet(max_wait_s=args.max_wait)
+        jax.block_until_ready(fn(*a))  # wake the thread pool, warm the caches
         m = LoadMeter()
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*a))
-        ts.append(time.perf_counter() - t)
-        quiet.append(m.foreign_cores() < 0.2)
-    ts, quiet = np.asarray(ts), np.asarray(quiet)
-    t = float(np.min(ts[quiet])) if quiet.any() else float(np.min(ts))
-    print(f"  {name:38s} {1e3 * t:8.3f} ms   ({args.n / t / 1e6:7.2f} M p/s; quiet reps {quiet.sum()}/{reps})"
-          f"{'' if quiet.any() else ' CONTENDED'}")
+        ts = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            ts.append(time.perf_counter() - t)
+        best_any = min(best_any, min(ts))
+        if m.foreign_cores() < 0.2:
+            n_quiet += 1
+            best_q = min(best_q, min(ts))
+    t = best_q if n_quiet else best_any
+    print(f"  {name:38s} {1e3 * t / steps:8.3f} ms   ({args.n * steps / t / 1e6:7.2f} M p/s; quiet rounds {n_quiet}/{args.rounds})"
+          f"{'' if n_quiet else ' CONTENDED'}")
     return t
 
 
@@ -89,10 +95,10 @@ cond_only = jax.jit(lambda s: I.maybe_rebuild(scene, s, jnp.zeros((), bool)))
 t_drift = bench("drift", drift, params, state)
 t_need = bench("needs_rebuild", need, state)
 t_cond = bench("maybe_rebuild(False) (cond, no rebuild)", cond_only, state)
-t_reb = bench("rebuild (jax-md update + remap)", rebuild, state, reps=5)
-bench("  jax-md neighbor.update alone", nl_update, state, reps=5)
+t_reb = bench("rebuild (jax-md update + remap)", rebuild, state, reps=3)
+bench("  jax-md neighbor.update alone", nl_update, state, reps=3)
 if fr:
-    bench("  remap_history alone", remap, state, reps=5)
+    bench("  remap_history alone", remap, state, reps=3)
 t_kick = bench("kick (all forces + half kick)", kick, params, state)
 bench("  pair_forces alone", pair, params, state)
 bench("  wall_forces alone", wall, params, state)
@@ -104,7 +110,8 @@ def scan_steps(p, s):
 
 
 scan = jax.jit(scan_steps)
-t_scan = bench(f"scan of {args.scan} steps, per step", lambda p, s: scan(p, s), params, state, reps=3) / args.scan
+t_scan = bench(f"scan of {args.scan} steps, per step", lambda p, s: scan(p, s), params, state, reps=3,
+               steps=args.scan) / args.scan
 print(f"  => scan step {1e3 * t_scan:.3f} ms = {args.n / t_scan / 1e6:.2f} M p-steps/s; "
       f"drift+need+kick = {1e3 * (t_drift + t_need + t_kick):.3f} ms; one rebuild = "
       f"{t_reb / t_scan:.1f} scan steps")

@@ -7,9 +7,9 @@ point slip velocities); 's_barrier' = contact_force with a barrier on the projec
 spring s, the damping vector and f_n; 'both' = slip_barrier + s_barrier (barriers stop
 XLA from re-fusing the whole tangential chain into every f_t / history output);
 (XLA CPU drops optimization_barrier: these equal base); 'mat_slip' / 'mat_s' /
-'mat_both': the same points materialised through a lax.cond on a runtime predicate
+'mat_both': the same points materialised ('mat_all': mat_s + contact_force's outputs) through a lax.cond on a runtime predicate
 (a real fusion boundary); 'lammps' integrator; 'norot' friction without rotation;
-'frictionless'.
+'frictionless'. Tokens combine with '+', e.g. 'mat_s+lammps'.
 Runs are interleaved (A B C ... A B C ...) and the best of --reps is reported, because
 the machine is shared. Usage: python experiments/profile_variants.py [--n 10000] [--x64]
 """
@@ -25,7 +25,9 @@ ap.add_argument("--n", type=int, default=10000)
 ap.add_argument("--x64", action="store_true")
 ap.add_argument("--steps", type=int, default=100)
 ap.add_argument("--reps", type=int, default=4)
-ap.add_argument("--variants", nargs="+", default=["base", "barrier", "lammps", "norot", "frictionless"])
+ap.add_argument("--max-wait", type=float, default=20.0)
+ap.add_argument("--variants", nargs="+", default=["base", "mat_slip", "mat_s", "mat_both", "lammps", "norot",
+                                                 "frictionless"])
 args = ap.parse_args()
 
 import jax
@@ -40,7 +42,7 @@ from jaxdem import contact as C
 from jaxdem import forces as F
 from jaxdem import integrate as I
 from jaxdem import simulate
-from cpu_load import LoadMeter
+from cpu_load import LoadMeter, wait_for_quiet
 
 import glob
 path = sorted(glob.glob(os.path.join(HERE, "results", "cache", f"pack_N{args.n}_*settle15000.npz")))[0]
@@ -70,6 +72,10 @@ def materialise(x):
 
 def mat_slip(*a, **k):
     return materialise(orig_slip(*a, **k))
+
+
+def contact_force_mat_all(*a, **k):
+    return materialise(contact_force_s_barrier(*a, **k))
 
 
 def contact_force_s_barrier(scene, params, geom, v_damp, v_slip_damp, v_slip_step, history):
@@ -113,23 +119,32 @@ def contact_force_s_barrier(scene, params, geom, v_damp, v_slip_damp, v_slip_ste
 
 
 def make(variant):
-    fr = variant != "frictionless"
-    rot = fr and variant != "norot"
-    integ = "lammps" if variant == "lammps" else "extrapolated"
+    """`variant`: tokens joined by '+', e.g. 'mat_s+lammps' (see the module docstring)."""
+    tok = set(variant.split("+"))
+    fr = "frictionless" not in tok
+    rot = fr and "norot" not in tok
+    integ = "lammps" if "lammps" in tok else "extrapolated"
     scene = jaxdem.Scene(box=(box[0], box[1], box[2] + 2.0), friction=fr, rotation=rot,
                          walls=(jaxdem.PlaneWall(),), integrator=integ)
     params = jaxdem.make_params(scene)
     state = jaxdem.init_state(scene, params, pos, 0.5, velocity=vel, angular_velocity=omega if rot else None)
-    F.C.contact_force = {"barrier": barrier_contact_force, "s_barrier": contact_force_s_barrier,
-                         "both": contact_force_s_barrier, "mat_s": contact_force_s_barrier,
-                         "mat_both": contact_force_s_barrier}.get(variant, orig_contact_force)
-    F._slip = {"slip_barrier": barrier_slip, "both": barrier_slip, "mat_slip": mat_slip,
-               "mat_both": mat_slip}.get(variant, orig_slip)
+    cf = orig_contact_force
+    for name, fn_ in (("barrier", barrier_contact_force), ("s_barrier", contact_force_s_barrier),
+                      ("both", contact_force_s_barrier), ("mat_s", contact_force_s_barrier),
+                      ("mat_both", contact_force_s_barrier), ("mat_all", contact_force_mat_all)):
+        if name in tok:
+            cf = fn_
+    F.C.contact_force = cf
+    F._slip = orig_slip
+    for name, fn_ in (("slip_barrier", barrier_slip), ("both", barrier_slip), ("mat_slip", mat_slip),
+                      ("mat_both", mat_slip)):
+        if name in tok:
+            F._slip = fn_
     # runtime-true predicate for `materialise`: traced inside the step (dt > 0)
     orig_kick = I.kick
 
     def kick(scene_, params_, state_):
-        _MAT_PRED[0] = params_.dt > 0 if variant.startswith("mat") else None
+        _MAT_PRED[0] = params_.dt > 0 if any(t.startswith("mat") for t in tok) else None
         return orig_kick(scene_, params_, state_)
 
     I.kick = kick
@@ -143,23 +158,31 @@ def make(variant):
 
 fns = {v: make(v) for v in args.variants}
 best = {v: float("inf") for v in args.variants}
-loads = {v: [] for v in args.variants}
+best_any = {v: float("inf") for v in args.variants}
+quiet_n = {v: 0 for v in args.variants}
 for rep in range(args.reps):
+    wait_for_quiet(max_wait_s=args.max_wait)
     for v, (fn, p, s) in fns.items():
+        jax.block_until_ready(fn(p, s))  # warm
         m = LoadMeter()
         t = time.perf_counter()
         out = fn(p, s)
         jax.block_until_ready(out)
         dt = time.perf_counter() - t
-        loads[v].append(m.foreign_cores())
-        best[v] = min(best[v], dt)
+        best_any[v] = min(best_any[v], dt)
+        if m.foreign_cores() < 0.2:
+            quiet_n[v] += 1
+            best[v] = min(best[v], dt)
+for v in args.variants:
+    if not quiet_n[v]:
+        best[v] = best_any[v]
 ref = fns[args.variants[0]]
 out_ref = ref[0](ref[1], ref[2])
 print(f"N={args.n} {'float64' if args.x64 else 'float32'}, {args.steps} steps per call, best of {args.reps}")
 for v in args.variants:
     print(f"  {v:13s} {args.n * args.steps / best[v] / 1e6:6.3f} M p-steps/s  ({1e3 * best[v] / args.steps:6.3f} ms/step;"
-          f" other load {min(loads[v]):.2f}-{max(loads[v]):.2f} cores)")
-for v in ("barrier", "slip_barrier", "s_barrier", "both", "mat_slip", "mat_s", "mat_both"):
+          f" quiet reps {quiet_n[v]}/{args.reps}){'' if quiet_n[v] else ' CONTENDED'}")
+for v in ("barrier", "slip_barrier", "s_barrier", "both", "mat_slip", "mat_s", "mat_both", "mat_all"):
     if v in fns:
         o = fns[v][0](fns[v][1], fns[v][2])
         print(f"  {v} vs base: max |dx| =", float(jnp.max(jnp.abs(o.position - out_ref.position))),
