@@ -10,7 +10,9 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
+from jax import lax
 
 from .params import Params
 from .scene import Scene
@@ -39,6 +41,19 @@ def add(a, b):
 def safe_sqrt(x, mask):
     """sqrt(x) where mask, 0 elsewhere; the gradient is finite everywhere."""
     return jnp.where(mask, jnp.sqrt(jnp.where(mask, x, 1.0)), 0.0)
+
+
+def materialize(tree, always_true):
+    """Returns `tree` unchanged, written to memory once.
+
+    XLA's CPU backend fuses the whole tangential expression (slip, projection, Coulomb
+    cap) into each of its consumers and recomputes it there (five copies measured in the
+    pair kernel), and it drops `optimization_barrier`. A `lax.cond` on a runtime
+    predicate is a fusion boundary: measured 1.13 -> 1.78 M particle-steps/s at N = 10k
+    (experiments/profile_variants.py). `always_true` must be a traced boolean that is
+    true (we pass dt == dt: dt is validated finite, and is 0 in `initial_forces`); under vmap it becomes a select, which is still correct.
+    """
+    return lax.cond(always_true, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), tree)
 
 
 class Geometry(NamedTuple):
@@ -105,6 +120,7 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     s = add(history, scale(dt, v_slip_step))
     s = sub(s, scale(dot(s, n), n))
     damp = scale(tp.gamma_t * geom.m_eff, v_slip_damp)
+    s, damp, f_n = materialize((s, damp, f_n), dt == dt)
     f_t = scale(-1.0, add(scale(tp.k_t, s), damp))
     if pref is not None:
         f_t = scale(pref, f_t)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
-import jax
 import jax.numpy as jnp
 
 from . import contact as C
@@ -78,10 +77,7 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     """Grain-grain contacts over a Dense neighbour list idx (N, K), padding index N."""
     n_part = idx.shape[0]
     valid = idx < n_part
-    # Partner data gathered once and materialised (optimization_barrier): left to itself
-    # XLA's CPU backend re-gathers inside every fusion that uses a value (measured 2.5x).
-    def g(a):  # padding gathers particle N-1; masked by `valid` below
-        return jax.lax.optimization_barrier(a[idx])
+    g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
@@ -109,6 +105,7 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
             slip_damp = slip_step
         else:
             slip_damp = _slip(scene, dv_damp, n, r_i, wi(kin.w_damp), r_j, wj(kin.w_damp))
+        slip_step, slip_damp = C.materialize((slip_step, slip_damp), params.dt == params.dt)
         hist = (history[..., 0], history[..., 1], history[..., 2])
     else:
         slip_damp = slip_step = hist = None
