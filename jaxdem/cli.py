@@ -15,7 +15,8 @@ def _collide(args):
     res = collide(model=args.model, k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t,
                   mu=args.mu, v_normal=args.v_normal, v_tangential=args.v_tangential, omega=args.omega,
                   radius_ratio=args.radius_ratio, dt=args.dt, wall=args.wall, force_dt=args.force,
-                  integrator=args.integrator, limit_damping=args.limit_damping)
+                  integrator=args.integrator, limit_damping=args.limit_damping,
+                  contact_edges=args.contact_edges)
     res.update(model=args.model, wall=args.wall, float64=args.float64)
     if args.json:
         print(json.dumps(res))
@@ -44,6 +45,8 @@ def build_parser():
     c.add_argument("--dt", type=float, default=1e-4, help="time step (tau), <= t_c/5 unless --force")
     c.add_argument("--wall", action="store_true", help="sphere on a flat wall instead of two spheres")
     c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
+    c.add_argument("--contact-edges", choices=["sampled", "window"], default="sampled",
+                   help="window: weight contact forces by their impulse window (smooth e_n)")
     c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0")
     c.add_argument("--float64", action="store_true", help="double precision")
     c.add_argument("--force", action="store_true", help="accept dt > t_c/5")

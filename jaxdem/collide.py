@@ -1,13 +1,14 @@
 """Binary collisions: two spheres, or a sphere on a flat wall, and what they measure.
 
 `collision_setup` builds the scene; `measure` is jittable and differentiable in every
-parameter (the contact entry and exit times are interpolated linearly between steps,
-so e_n and t_c are smooth in k_n, gamma_n, ...); `collide` is the host-level call that
-the CLI uses. Definitions (n: unit normal from partner to sphere 0 at entry/exit;
+parameter (with the default integrator the contact forces are weighted by their
+impulse window, so e_n and t_c are smooth in k_n, gamma_n, ...); `collide` is the
+host-level call that the CLI uses. Definitions (n: unit normal from partner to sphere 0 at entry/exit;
 v: relative velocity of the centres; c: contact-point velocity
 v - (R_0 w_0 + R_1 w_1) x n; subscript t: tangential part, t-hat its incoming direction):
   e_n = -(v_after . n_exit) / (v_before . n_entry)
-  t_c = t_exit - t_entry (tau), from the zero crossings of the overlap
+  t_c = t_exit - t_entry (tau): where the force-free straight flights before and after
+        the collision reach zero overlap
   e_t = -(c_t,after . t-hat) / |c_t,before|   (+1: tangential reversal, 0: rolling)
   rebound_angle = atan2(v_after . t-hat, v_after . n_exit) in degrees from the normal
 e_t and rebound_angle's sign need an incoming tangential velocity: e_t is None
@@ -41,7 +42,7 @@ class Collision(NamedTuple):
 def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
                     v_normal=1.0, v_tangential=0.0, omega=0.0, radius_ratio=1.0, dt=1e-4,
                     wall=False, friction=None, limit_damping=False, integrator="extrapolated",
-                    force_dt=False, entry_phase=0.5) -> Collision:
+                    contact_edges="sampled", force_dt=False, entry_phase=0.5) -> Collision:
     """Builds a collision of sphere 0 (d = 1, m = 1) with sphere 1 (radius ratio
     R_1/R_0, same density, at rest) or with the wall z = 0.
 
@@ -64,7 +65,7 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
     d_max = 1.0 if wall else 2 * max(r0, r1)
     scene = Scene(box=(1e3, 1e3, 1e3), boundary="free", normal=model, friction=friction,
                   limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
-                  neighbor_method="all_pairs", integrator=integrator)
+                  neighbor_method="all_pairs", integrator=integrator, contact_edges=contact_edges)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, 0.0))
     gap = entry_phase * dt * v_normal
@@ -110,6 +111,22 @@ def _frame(col: Collision, state: State):
     return overlap, n, vrel, c
 
 
+def _touch_time(col: Collision, state: State, entering: bool):
+    """Time (tau, relative to `state`) at which straight-line motion of the centres from
+    `state` brings the overlap to 0: the first root when entering, the last when leaving."""
+    x, v, r = state.position, state.velocity, state.radius
+    if col.wall:
+        return (r[0] - x[0, 2]) / v[0, 2]
+    d, u = x[0] - x[1], v[0] - v[1]
+    s = r[0] + r[1]
+    a, b, c = jnp.dot(u, u), jnp.dot(d, u), jnp.dot(d, d) - s * s
+    disc = b * b - a * c
+    ok = (disc > 0) & (a > 0)
+    root = jnp.sqrt(jnp.where(ok, disc, 1.0))
+    tau = (-b - root) / jnp.where(ok, a, 1.0) if entering else (-b + root) / jnp.where(ok, a, 1.0)
+    return jnp.where(ok, tau, jnp.nan)
+
+
 def measure(col: Collision, params: Params = None, state: State = None):
     """Runs the collision and returns e_n, t_c, e_t, rebound_angle, max_overlap, separated.
 
@@ -128,14 +145,14 @@ def measure(col: Collision, params: Params = None, state: State = None):
     touching = overlaps > 0
     k_in = jnp.argmax(touching)
     after = touching | (jnp.arange(touching.shape[0]) < k_in)
-    k_out = jnp.argmax(~after)
     separated = jnp.any(touching) & jnp.any(~after)
-
-    def crossing(k):  # time where the overlap changes sign between samples k-1 and k
-        a, b = overlaps[k - 1], overlaps[k]
-        return params.dt * (k - 1 + a / (a - b))
-
-    t_c = crossing(k_out) - crossing(k_in)
+    # Contact entry and exit: where the force-free straight flights before and after the
+    # collision (exact for the integrator) reach overlap 0. Interpolating sampled
+    # overlaps instead adds an O(dt^2) phase-dependent error whose derivative in the
+    # parameters is O(dt).
+    t_in = _touch_time(col, state, entering=True)
+    t_out = col.n_steps * params.dt + _touch_time(col, final, entering=False)
+    t_c = t_out - t_in
     _, n_in, v_in, c_in = _frame(col, state)
     _, n_out, v_out, c_out = _frame(col, final)
     e_n = -jnp.dot(v_out, n_out) / jnp.dot(v_in, n_in)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .params import Params
-from .scene import Scene
+from .scene import PRECONTACT_MARGIN, Scene
 
 
 def dot(a, b):
@@ -57,15 +57,45 @@ def materialize(tree, always_true):
 
 
 class Geometry(NamedTuple):
-    """Contact geometry. normal: unit vector from partner to grain i; overlap: d;
-    contact: bool mask (overlap > 0 and a real partner); r_eff: R_i R_j/(R_i+R_j), d;
-    m_eff: effective mass (m of the mobile grain against frozen grains/walls)."""
+    """Contact geometry. normal: unit vector from partner to grain i; overlap: d
+    (R_i + R_j - r, negative before contact, 0 outside `near`); contact: bool mask
+    (overlap > 0 and a real partner); near: `contact`, plus (with the extrapolated
+    integrator) pairs whose contact starts or ends within half a step; r_eff:
+    R_i R_j/(R_i+R_j), d; m_eff: effective mass (m of the mobile grain against frozen
+    grains/walls)."""
 
     normal: tuple
     overlap: jnp.ndarray
     contact: jnp.ndarray
+    near: jnp.ndarray
     r_eff: jnp.ndarray
     m_eff: jnp.ndarray
+
+
+def impulse_window(scene: Scene, overlap, v_n, dt, real):
+    """Fraction of the step's impulse window [t - dt/2, t + dt/2] spent in contact, and
+    the overlap at the middle of that part (overlap taken linear in t, rate -v_n).
+
+    Velocity Verlet applies F(t) as the impulse dt F(t) over that window; the dashpot
+    force jumps at overlap = 0, so a contact opening or closing inside the window is a
+    first-order error and makes e_n a sawtooth in the parameters at fixed dt. Weighting
+    the force by the in-contact fraction `phi` integrates the same law to second order.
+    `Scene.contact_edges == "sampled"` keeps LAMMPS's plain sampling (phi = 1 in
+    contact, 0 outside).
+
+    Returns:
+      (near mask, phi, overlap to evaluate the law at).
+    """
+    if scene.contact_edges == "sampled":
+        contact = real & (overlap > 0)
+        return contact, jnp.where(contact, 1.0, 0.0), overlap
+    travel = jnp.abs(v_n) * dt  # overlap change over one step
+    moving = real & (travel > 0)
+    phi_moving = jnp.clip(0.5 + overlap / jnp.where(moving, travel, 1.0), 0.0, 1.0)
+    phi = jnp.where(moving, phi_moving, jnp.where(real & (overlap > 0), 1.0, 0.0))
+    near = real & (phi > 0)
+    overlap_eval = jnp.where(phi < 1.0, 0.5 * phi * travel, overlap)
+    return near, phi, jnp.where(near, overlap_eval, 0.0)
 
 
 class ContactForce(NamedTuple):
@@ -78,14 +108,15 @@ class ContactForce(NamedTuple):
     history: Optional[tuple]
 
 
-def normal_prefactor(scene: Scene, geom: Geometry):
+def normal_prefactor(scene: Scene, overlap, mask, r_eff):
     """f(overlap) of PHYSICS.md: 1 (Hooke), sqrt(overlap/d) (Hertz),
     sqrt(overlap R_eff) (LAMMPS gran/hertz/history)."""
     if scene.normal == "hooke":
         return None
+    mask = mask & (overlap > 0)
     if scene.normal == "hertz":
-        return safe_sqrt(geom.overlap, geom.contact)
-    return safe_sqrt(geom.overlap * geom.r_eff, geom.contact)
+        return safe_sqrt(overlap, mask)
+    return safe_sqrt(overlap * r_eff, mask)
 
 
 def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_damp,
@@ -100,22 +131,24 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
         history this step (the half-step velocity, as LAMMPS).
       history: elastic tangential displacement Delta s_t (vector, d) before this step.
     Returns:
-      `ContactForce`, zero outside `geom.contact`.
+      `ContactForce` (already weighted by the impulse window), zero outside `geom.near`;
+      tangential force and history zero outside `geom.contact`.
     """
     k_n, gamma_n = params.normal.k_n, params.normal.gamma_n
-    pref = normal_prefactor(scene, geom)
-    f_n = k_n * geom.overlap - gamma_n * geom.m_eff * v_damp
+    dt = params.dt
+    near, phi, overlap = impulse_window(scene, geom.overlap, v_damp, dt, geom.near)
+    pref = normal_prefactor(scene, overlap, near, geom.r_eff)
+    f_n = k_n * overlap - gamma_n * geom.m_eff * v_damp
     if pref is not None:
         f_n = pref * f_n
     if scene.limit_damping:
         f_n = jnp.maximum(f_n, 0.0)
-    f_n = jnp.where(geom.contact, f_n, 0.0)
+    f_n = jnp.where(near, f_n, 0.0)  # the law's force; the impulse weight phi comes last
     if not scene.friction:
-        return ContactForce(f_n, None, None)
+        return ContactForce(phi * f_n, None, None)
 
     tp = params.tangential
     n = geom.normal
-    dt = params.dt
     # Integrate the slip, then project into the current tangent plane (LAMMPS).
     s = add(history, scale(dt, v_slip_step))
     s = sub(s, scale(dot(s, n), n))
@@ -134,7 +167,7 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     lever = scale(1.0 / k_t_safe, damp)
     s_cap = sub(scale(ratio, add(s, lever)), lever)
     s = tuple(jnp.where(slipping, sc, si) for sc, si in zip(s_cap, s))
-    f_t = scale(ratio, f_t)
+    f_t = scale(ratio * phi, f_t)
     f_t = tuple(jnp.where(geom.contact, c, 0.0) for c in f_t)
     s = tuple(jnp.where(geom.contact, c, 0.0) for c in s)
-    return ContactForce(f_n, f_t, s)
+    return ContactForce(phi * f_n, f_t, s)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from . import contact as C
 from .params import Params
-from .scene import Scene
+from .scene import PRECONTACT_MARGIN, Scene
 from .space import minimum_image
 
 
@@ -85,14 +85,17 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     rsum = r_i + r_j
     r2 = C.dot(d, d)
     inv_m_sum = col(kin.inv_mass) + g(kin.inv_mass)  # 0 only for frozen-frozen pairs
-    contact = valid & (r2 < rsum * rsum) & (inv_m_sum > 0)
-    r = C.safe_sqrt(r2, contact)
-    inv_r = jnp.where(contact, 1.0 / jnp.where(contact, r, 1.0), 0.0)
+    # every listed pair closer than the contact distance plus the pre-contact margin
+    reach = rsum + PRECONTACT_MARGIN * scene.max_diameter
+    real = valid & (r2 > 0) & (r2 < reach * reach) & (inv_m_sum > 0)
+    r = C.safe_sqrt(r2, real)
+    inv_r = jnp.where(real, 1.0 / jnp.where(real, r, 1.0), 0.0)
     n = C.scale(inv_r, d)
-    overlap = jnp.where(contact, rsum - r, 0.0)
-    m_eff = jnp.where(contact, 1.0 / jnp.where(contact, inv_m_sum, 1.0), 0.0)
+    overlap = jnp.where(real, rsum - r, 0.0)
+    contact = real & (overlap > 0)
+    m_eff = jnp.where(real, 1.0 / jnp.where(real, inv_m_sum, 1.0), 0.0)
     r_eff = r_i * r_j / rsum
-    geom = C.Geometry(n, overlap, contact, r_eff, m_eff)
+    geom = C.Geometry(n, overlap, contact, real, r_eff, m_eff)
 
     dv_damp = tuple(col(kin.v_damp[a]) - g(kin.v_damp[a]) for a in range(3))
     v_n = C.dot(dv_damp, n)
@@ -123,11 +126,12 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
     height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
     r_i = col(kin.radius)
     overlap_raw = r_i - height
-    contact = (overlap_raw > 0) & ~col(kin.frozen)
-    overlap = jnp.where(contact, overlap_raw, 0.0)
-    m_eff = jnp.where(contact, 1.0 / jnp.where(contact, col(kin.inv_mass), 1.0), 0.0)
+    real = (overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter) & ~col(kin.frozen)
+    overlap = jnp.where(real, overlap_raw, 0.0)
+    contact = real & (overlap > 0)
+    m_eff = jnp.where(real, 1.0 / jnp.where(real, col(kin.inv_mass), 1.0), 0.0)
     n_full = tuple(jnp.broadcast_to(c, overlap.shape) for c in n)
-    geom = C.Geometry(n_full, overlap, contact, jnp.broadcast_to(r_i, overlap.shape), m_eff)
+    geom = C.Geometry(n_full, overlap, contact, real, jnp.broadcast_to(r_i, overlap.shape), m_eff)
     dv_damp = tuple(col(c) for c in kin.v_damp)
     v_n = C.dot(dv_damp, n_full)
     if scene.friction:

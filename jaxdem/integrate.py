@@ -6,8 +6,10 @@
 
 The phases are separate functions so that an ensemble can take one rebuild decision
 for the whole batch (`ensemble_step`), which keeps `lax.cond` a real branch under vmap.
-With `Scene.integrator == "extrapolated"` the dashpots see v + dt/2 (2F - F_prev)/m
-instead of the half-step v (second order in dt instead of first for damped contacts).
+With `Scene.integrator == "extrapolated"` the dashpots see v + dt/2 F_next/m, F_next
+extrapolated from the last forces, instead of the half-step v (second order in dt for
+damped contacts instead of first); with `contact_edges="window"` contact forces are also
+weighted by their impulse window (`contact.impulse_window`).
 """
 from __future__ import annotations
 
@@ -64,14 +66,23 @@ def maybe_rebuild(scene: Scene, state, need):
     return lax.cond(need, lambda s: rebuild(scene, s), lambda s: s, state)
 
 
+def _extrapolate(scene, current, previous):
+    """Force one step ahead: linear 2 F_k - F_k-1, or with contact_edges="window"
+    quadratic 3 F_k - 3 F_k-1 + F_k-2 (measured 15% below the issue's e_n tolerance at
+    gamma_n = 498.5, dt = t_c/50, where linear is at it)."""
+    if scene.contact_edges == "window":
+        return 3.0 * current - 3.0 * previous[0] + previous[1]
+    return 2.0 * current - previous[0]
+
+
 def kick(scene: Scene, params: Params, state):
     """Forces at the new positions and the second half-kick."""
     half = 0.5 * params.dt
     inv_m = _inv_mass(state)
     v_half, w_half = state.velocity, state.angular_velocity
     if scene.integrator == "extrapolated":
-        v_damp = v_half + half * (2.0 * state.force - state.force_prev) * inv_m
-        w_damp = (w_half + half * (2.0 * state.torque - state.torque_prev) * _inv_inertia(state)
+        v_damp = v_half + half * _extrapolate(scene, state.force, state.force_prev) * inv_m
+        w_damp = (w_half + half * _extrapolate(scene, state.torque, state.torque_prev) * _inv_inertia(state)
                   if scene.rotation else None)
     else:
         v_damp, w_damp = v_half, w_half
@@ -81,9 +92,9 @@ def kick(scene: Scene, params: Params, state):
     changes = dict(force=force, velocity=v_half + half * force * inv_m, history=f.history,
                    wall_history=f.wall_history, step=state.step + 1)
     if scene.integrator == "extrapolated":
-        changes["force_prev"] = state.force
+        changes["force_prev"] = jnp.stack([state.force, state.force_prev[0]])
         if scene.rotation:
-            changes["torque_prev"] = state.torque
+            changes["torque_prev"] = jnp.stack([state.torque, state.torque_prev[0]])
     if scene.rotation:
         changes["torque"] = f.torque
         changes["angular_velocity"] = w_half + half * f.torque * _inv_inertia(state)

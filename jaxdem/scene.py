@@ -15,10 +15,18 @@ import numpy as np
 Boundary = Literal["periodic_xy", "periodic", "free"]
 NormalLaw = Literal["hooke", "hertz", "hertz_lammps"]
 Integrator = Literal["extrapolated", "lammps"]
+ContactEdges = Literal["sampled", "window"]
+
+# Pairs up to this fraction of max_diameter beyond contact are evaluated, so that a
+# contact starting within the next half step gets its share of the impulse
+# (contact.impulse_window); it covers approach speeds |v_n| < 2 PRECONTACT_MARGIN d/dt
+# (200 d/tau at dt = 1e-4).
+PRECONTACT_MARGIN = 0.01
 
 _BOUNDARIES = ("periodic_xy", "periodic", "free")
 _NORMAL_LAWS = ("hooke", "hertz", "hertz_lammps")
 _INTEGRATORS = ("extrapolated", "lammps")
+_CONTACT_EDGES = ("sampled", "window")
 _NEIGHBOR_METHODS = ("cell", "all_pairs")
 
 
@@ -61,7 +69,14 @@ class Scene:
       integrator: "lammps" is velocity Verlet exactly as LAMMPS `fix nve/sphere`
         (damping sees half-step velocities, first order in dt for dashpots);
         "extrapolated" (default) is the same scheme with the damping evaluated at a
-        full-step velocity extrapolated from the last two forces, second order.
+        full-step velocity extrapolated from the last forces (second order for t_c).
+      contact_edges: "sampled" (default, as LAMMPS): a contact force acts on the steps
+        where the overlap is positive; the dashpot's jump at contact opening then makes
+        e_n a sawtooth in the parameters at fixed dt. "window" (extrapolated integrator
+        only): each contact force is weighted by the part of the step's impulse window
+        spent in contact (`contact.impulse_window`): e_n second order at any dt and
+        smooth in the parameters; d t_c/d k_n at fixed dt is then off by O(dt)
+        (1.2e-3 relative at t_c/100).
     """
 
     box: tuple[float, float, float] = (20.0, 10.0, 40.0)
@@ -75,6 +90,7 @@ class Scene:
     skin: float = 0.1
     neighbor_method: Literal["cell", "all_pairs"] = "cell"
     integrator: Integrator = "extrapolated"
+    contact_edges: ContactEdges = "sampled"
 
     def __post_init__(self):
         box = tuple(float(b) for b in self.box)
@@ -88,6 +104,10 @@ class Scene:
             raise ValueError(f"Scene.normal must be one of {_NORMAL_LAWS}, got {self.normal!r}")
         if self.integrator not in _INTEGRATORS:
             raise ValueError(f"Scene.integrator must be one of {_INTEGRATORS}, got {self.integrator!r}")
+        if self.contact_edges not in _CONTACT_EDGES:
+            raise ValueError(f"Scene.contact_edges must be one of {_CONTACT_EDGES}, got {self.contact_edges!r}")
+        if self.contact_edges == "window" and self.integrator != "extrapolated":
+            raise ValueError("Scene.contact_edges='window' needs integrator='extrapolated'")
         if self.neighbor_method not in _NEIGHBOR_METHODS:
             raise ValueError(
                 f"Scene.neighbor_method must be one of {_NEIGHBOR_METHODS}, got {self.neighbor_method!r}")
@@ -109,8 +129,9 @@ class Scene:
 
     @property
     def cutoff(self) -> float:
-        """Neighbour-list cutoff in d: the largest contact distance plus the skin."""
-        return self.max_diameter + self.skin
+        """Neighbour-list cutoff in d: the largest contact distance, the pre-contact
+        margin and the skin."""
+        return self.max_diameter * (1.0 + PRECONTACT_MARGIN) + self.skin
 
     def replace(self, **changes) -> "Scene":
         return dataclasses.replace(self, **changes)

@@ -126,9 +126,9 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
     if scene.rotation:
         changes["torque"] = f.torque
     if scene.integrator == "extrapolated":
-        changes["force_prev"] = force
+        changes["force_prev"] = jnp.stack([force, force])
         if scene.rotation:
-            changes["torque_prev"] = f.torque
+            changes["torque_prev"] = jnp.stack([f.torque, f.torque])
     return state.replace(**changes)
 
 

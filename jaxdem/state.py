@@ -22,8 +22,8 @@ class State:
       angular_velocity: (N, 3) rad/tau, or None.
       force: (N, 3) total force at the current positions (contacts + gravity), mg.
       torque: (N, 3), or None.
-      force_prev: (N, 3) force one step earlier (extrapolated integrator), or None.
-      torque_prev: (N, 3), or None.
+      force_prev: (2, N, 3) forces one and two steps earlier (extrapolated integrator), or None.
+      torque_prev: (2, N, 3), or None.
       history: (N, K, 3) elastic tangential displacement per neighbour slot, aligned
         with `neighbor.idx`, or None.
       wall_history: (N, W, 3), or None.

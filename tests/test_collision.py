@@ -218,3 +218,15 @@ def test_oblique_tangential_restitution_decreases_with_incidence(gamma_n):
         for p, et in zip(psis, e_t):
             if p >= 1.75:
                 assert abs(et - sliding_prediction(p, 1.0)[0]) <= 1e-3, (p, et)
+
+
+@pytest.mark.parametrize("k_n,gamma_n", HOOKE_CASES)
+def test_window_edges_second_order_at_any_step_fraction(k_n, gamma_n):
+    """contact_edges="window": e_n and t_c within 1e-3 at a non-integer t_c/dt = 50.5
+    (where the sampled default is first order) and shrinking ~4x per halving of dt."""
+    e1, t1 = _hooke_errors(k_n, gamma_n, 0.5, 50.5, contact_edges="window")
+    e2, t2 = _hooke_errors(k_n, gamma_n, 0.5, 101.0, contact_edges="window")
+    # tolerance: relative error <= 1e-3 at dt = t_c/50.5 (float64)
+    assert e1 <= 1e-3 and t1 <= 1e-3, (e1, t1)
+    # second order: halving dt divides the error by > 3
+    assert e1 / e2 > 3.0 and t1 / t2 > 3.0, (e1, e2, t1, t2)

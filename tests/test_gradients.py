@@ -11,7 +11,8 @@ e_n(k_n) is therefore a sawtooth: smooth pieces joined by jumps of relative size
 (what jax.grad and small finite differences see) differs from the closed form by O(1),
 for any dt: d e_n/d k_n even has the wrong sign.
 When dt is tied to t_c (fixed steps per contact, fixed entry phase) the sawtooth does not
-move and the gradients follow the closed form.
+move and the gradients follow the closed form. Scene(contact_edges="window") removes the
+sawtooth (test_window_restitution_gradient_closed_form_fixed_dt).
 """
 import math
 
@@ -209,3 +210,35 @@ def test_gradients_finite_when_contact_starts_on_a_step():
     finite, _ = _all_finite(g)
     assert finite, g
     assert g.normal.k_n != 0 and g.normal.gamma_n != 0
+
+
+# ---------------------------------------------------------------- contact_edges="window"
+def test_window_restitution_gradient_closed_form_fixed_dt():
+    """With contact forces weighted by their impulse window, e_n is smooth in the
+    parameters at a FIXED dt = t_c/200 (same check that the sampled default fails)."""
+    col = collision_setup(k_n=K_N, gamma_n=GAMMA_N, dt=float(tc_closed(K_N, GAMMA_N)) / 200,
+                          contact_edges="window")
+
+    def f(k, g, key):
+        return measure(col, _with_normal(col.params, k, g))[key]
+
+    # tolerance: rtol 2e-3 against the derivative of the closed form
+    np.testing.assert_allclose(_grad(f, "e_n"), _closed_grad(en_closed), rtol=2e-3)
+    # and jax.grad equals central differences of the same function (rtol 1e-4)
+    np.testing.assert_allclose(_grad(f, "e_n"), _central_fd(f, "e_n"), rtol=1e-4)
+
+
+def test_window_restitution_smooth_in_k_n():
+    """Fixed dt = 1e-4: e_n(k_n) over a range where t_c/dt crosses two integers is
+    monotone (the closed form increases with k_n), unlike the sampled default."""
+    ks = np.linspace(2.0e5, 2.04e5, 9)
+    out = {}
+    for edges in ("sampled", "window"):
+        col = collision_setup(k_n=K_N, gamma_n=GAMMA_N, dt=1e-4, contact_edges=edges)
+        fn = jax.jit(lambda k: measure(col, _with_normal(col.params, k, jnp.float64(GAMMA_N)))["e_n"])
+        out[edges] = np.array([float(fn(jnp.float64(k))) for k in ks])
+    assert np.all(np.diff(out["window"]) > 0), out["window"]
+    assert not np.all(np.diff(out["sampled"]) > 0)  # the sawtooth this mode removes
+    closed = np.array([float(en_closed(k, GAMMA_N)) for k in ks])
+    # relative error <= 1e-4 at every k_n (dt = 1e-4 ~ t_c/50, non-integer ratios)
+    assert np.max(np.abs(out["window"] / closed - 1)) <= 1e-4
