@@ -24,6 +24,7 @@ from . import validate as V
 from .forces import kinematics, total_forces
 from .params import Params
 from .scene import Scene
+from .space import make_space
 from .state import State
 
 OVERLAP_TOLERANCE = 0.05  # initial overlap allowed, as a fraction of R_i + R_j
@@ -37,7 +38,6 @@ def _check_initial_overlaps(scene, position, radius, tolerance):
         nbrs = nb.allocate(tmp_scene, jnp.asarray(position), extra_capacity=0)
         idx = np.asarray(nbrs.idx)
         n = position.shape[0]
-        from .space import make_space
         disp, _ = make_space(scene.box, scene.periodic)
         j = np.where(idx < n, idx, 0)
         d = np.asarray(disp(jnp.asarray(position)[:, None, :], jnp.asarray(position)[j]))
@@ -167,15 +167,18 @@ def _error_code(state):
     return int(np.bitwise_or.reduce(np.asarray(state.neighbor.error.code).reshape(-1)))
 
 
+def _with_neighbor(state, new):
+    """`state` with neighbour list `new`, history carried by partner id."""
+    hist = None if state.history is None else nb.remap_history(state.neighbor.idx, new.idx, state.history)
+    return state.replace(neighbor=new, history=hist)
+
+
 def _grow(scene, state, ensemble):
-    """Reallocates the neighbour list(s) with more room; history carried by partner id."""
+    """Reallocates the neighbour list(s) with more room."""
     if not ensemble:
-        new = nb.grow(scene, state.position, state.neighbor)
-        hist = None if state.history is None else nb.remap_history(state.neighbor.idx, new.idx, state.history)
-        return state.replace(neighbor=new, history=hist)
+        return _with_neighbor(state, nb.grow(scene, state.position, state.neighbor))
     members = [jax.tree.map(lambda a: a[b], state) for b in range(state.position.shape[0])]
-    grown = [_grow(scene, m, False) for m in members]
-    return stack_states(scene, grown)
+    return stack_states(scene, [_grow(scene, m, False) for m in members])
 
 
 def stack_states(scene: Scene, states):
@@ -185,13 +188,9 @@ def stack_states(scene: Scene, states):
     if nbrs[0] is not None:
         cap = max(n.max_occupancy for n in nbrs)
         cell = None if nbrs[0].cell_list_capacity is None else max(n.cell_list_capacity for n in nbrs)
-        fixed = []
-        for s in states:
-            new = nb.allocate(scene, s.position, min_capacity=cap, min_cell_capacity=cell or 0,
-                              reference=s.neighbor.reference_position)
-            hist = None if s.history is None else nb.remap_history(s.neighbor.idx, new.idx, s.history)
-            fixed.append(s.replace(neighbor=new, history=hist))
-        states = fixed
+        states = [_with_neighbor(s, nb.allocate(scene, s.position, min_capacity=cap, min_cell_capacity=cell or 0,
+                                                reference=s.neighbor.reference_position))
+                  for s in states]
     return jax.tree.map(lambda *a: jnp.stack(a), *states)
 
 

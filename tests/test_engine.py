@@ -71,7 +71,6 @@ def test_rebuild_keeps_bit_identical_history():
 
 
 def test_remap_history_new_slots_are_zero():
-    old = jnp.array([[1, 2, 3], [0, 3, 3]])  # N = 3? no: padding N = 2 rows -> use N = idx rows
     old = jnp.array([[1, 2, 4, 4], [0, 2, 3, 4], [0, 1, 4, 4], [1, 4, 4, 4]])
     new = jnp.array([[2, 3, 4], [3, 0, 4], [0, 3, 4], [2, 1, 4]])
     h = jnp.arange(4 * 4 * 3, dtype=float).reshape(4, 4, 3) + 1
@@ -214,8 +213,7 @@ def test_padding_slots_carry_no_force_history_or_gradient():
 
     g = jax.grad(energy_like)(s.position)
     assert np.all(np.isfinite(np.asarray(g)))
-    # the last grain (what a padded gather returns) gets no gradient from padded slots:
-    # grain 35 is a frozen base grain far from the mobile ones in row 0
+    # a base grain far from the mobile ones gets no more gradient than the grains in contact
     far = np.asarray(g)[20]
     assert np.all(far == 0.0) or np.linalg.norm(far) < np.linalg.norm(np.asarray(g)).max()
 
