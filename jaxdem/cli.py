@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+import numpy as np
+
 
 def _collide(args):
     if args.float64:
@@ -26,6 +28,130 @@ def _collide(args):
         print(f"{args.model} {'sphere-wall' if args.wall else 'sphere-sphere'} collision, dt = {args.dt:g} tau")
         print(f"  e_n = {res['e_n']:.6g}   t_c = {t_c}   e_t = {e_t}   "
               f"rebound_angle = {res['rebound_angle']:.4g} deg   max_overlap = {res['max_overlap']:.4g} d")
+
+
+PRESETS = {"small": dict(theta=24.0, height=10.0, lx=10.0, ly=5.0, steps=50_000)}
+CHUTE_DEFAULTS = dict(theta=24.0, height=20.0, lx=20.0, ly=10.0, steps=200_000)
+
+
+def _x64(args):
+    if args.float64:
+        import jax
+        jax.config.update("jax_enable_x64", True)
+
+
+def _chute_setup(args):
+    """ChuteConfig and built chute from the common chute/sweep arguments."""
+    from . import chute as CH
+    for key, value in {**CHUTE_DEFAULTS, **PRESETS.get(args.preset or "", {})}.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    theta = args.theta if isinstance(args.theta, float) else args.theta[0]
+    config = CH.ChuteConfig(theta=theta, height=args.height, lx=args.lx, ly=args.ly, base=args.base,
+                            polydispersity=args.polydispersity, seed=args.seed)
+    if not args.quiet:
+        print(f"building chute: {config}", file=sys.stderr)
+    chute = CH.build(config, k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu,
+                     dt=args.dt, normal=args.model, integrator=args.integrator, limit_damping=args.limit_damping,
+                     settle_steps=args.settle_steps)
+    return config, chute
+
+
+def _run_chute_job(args, thetas=None):
+    import dataclasses
+    from . import chute as CH
+    from . import io
+    _x64(args)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    config, chute = _chute_setup(args)
+    meta = dict(job="sweep" if thetas is not None else "chute", config=json.dumps(dataclasses.asdict(config)),
+                steps=args.steps, sample_every=args.sample_every, dz=args.dz, z_base=chute.z_base,
+                settle_steps=chute.settle_steps)
+    if thetas is not None:
+        meta["thetas"] = np.asarray(thetas, float)
+    with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
+        res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
+                           snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas)
+        writer.write_final(res["profiles"], CH.summary_of(res))
+    out = CH.summary_of(res)
+    if args.plot:
+        from .plot import plot_file
+        out["figures"] = plot_file(args.out)
+    out["out"] = args.out
+    return out
+
+
+def _chute(args):
+    out = _run_chute_job(args)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"theta = {out['theta']:g} deg, h = {out['h']:.3g} d: regime {out['regime']}, <v_x> = {out['mean_vx']:.4g} "
+              f"d/tau, phi_bulk = {out['phi_bulk']:.3f}, stress ratio = {out['stress_ratio']:.4f} "
+              f"(tan theta = {np.tan(np.deg2rad(out['theta'])):.4f}), Bagnold A = {out['bagnold_A']:.4g}; "
+              f"{out['particle_steps_per_s']:.3g} particle-steps/s; wrote {args.out}")
+
+
+def _parse_range(text):
+    """'a:b:n' -> n evenly spaced values from a to b; 'a,b,c' -> the list."""
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3 or int(parts[2]) < 1:
+            raise ValueError(f"--theta range must be start:stop:count with count >= 1, got {text!r}")
+        return list(np.linspace(float(parts[0]), float(parts[1]), int(parts[2])))
+    return [float(t) for t in text.split(",")]
+
+
+def _sweep(args):
+    thetas = _parse_range(args.theta_range)
+    args.theta = thetas[0]
+    out = _run_chute_job(args, thetas=thetas)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for th, reg, v in zip(out["theta"], out["regime"], out["mean_vx"]):
+            print(f"theta = {th:6.2f} deg: {reg:12s} <v_x> = {v:.4g} d/tau")
+        print(f"{out['particle_steps_per_s']:.3g} particle-steps/s; wrote {args.out}")
+
+
+def _plot(args):
+    from .plot import plot_file
+    paths = plot_file(args.file, args.out_dir)
+    if args.json:
+        print(json.dumps({"figures": paths}))
+    else:
+        print("\n".join(paths))
+
+
+def _chute_arguments(c):
+    c.add_argument("--height", type=float, default=None, help="pile height h (d), > 0 (default 20)")
+    c.add_argument("--lx", type=float, default=None, help="box length along the flow (d), >= 3.5 (default 20)")
+    c.add_argument("--ly", type=float, default=None, help="box width (d), >= 3.5 (default 10)")
+    c.add_argument("--steps", type=int, default=None, help="time steps after settling (default 200000)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="small: theta 24, h 10, 10 x 5, 50000 steps (minutes on 2 cores)")
+    c.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough")
+    c.add_argument("--polydispersity", type=float, default=0.0, help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
+    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke")
+    c.add_argument("--k-n", type=float, default=2e5, help="normal stiffness (mg/d), > 0")
+    c.add_argument("--gamma-n", type=float, default=50.0, help="normal damping (1/tau), >= 0")
+    c.add_argument("--k-t", type=float, default=None, help="tangential stiffness (default 2/7 k_n)")
+    c.add_argument("--gamma-t", type=float, default=0.0, help="tangential damping (1/tau), >= 0")
+    c.add_argument("--mu", type=float, default=0.5, help="friction coefficient, >= 0 (0: frictionless)")
+    c.add_argument("--dt", type=float, default=1e-4, help="time step (tau)")
+    c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
+    c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0")
+    c.add_argument("--settle-steps", type=int, default=100_000, help="bound on the settling run before tilting")
+    c.add_argument("--sample-every", type=int, default=1000, help="steps per chunk and per sample")
+    c.add_argument("--dz", type=float, default=1.0, help="profile slab width (d)")
+    c.add_argument("--snapshot-every", type=int, default=None, help="steps between HDF5 snapshots")
+    c.add_argument("--out", default="chute.h5", help="HDF5 run file")
+    c.add_argument("--plot", action="store_true", help="also write the PNG figures (jaxdem plot)")
+    c.add_argument("--float64", action="store_true", help="double precision")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
 def build_parser():
@@ -52,6 +178,23 @@ def build_parser():
     c.add_argument("--force", action="store_true", help="accept dt > t_c/5")
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     c.set_defaults(func=_collide)
+
+    c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
+    c.add_argument("--theta", type=float, default=None, help="tilt angle (degrees), 0 <= theta < 90 (default 24)")
+    _chute_arguments(c)
+    c.set_defaults(func=_chute)
+
+    c = sub.add_parser("sweep", help="ensemble of chutes over tilt angles in one compiled call")
+    c.add_argument("--theta", dest="theta_range", default="18:28:11",
+                   help="tilt angles: start:stop:count or a comma list (degrees)")
+    _chute_arguments(c)
+    c.set_defaults(func=_sweep, theta=None)
+
+    c = sub.add_parser("plot", help="PNG figures of a chute or sweep HDF5 file")
+    c.add_argument("file")
+    c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=_plot)
     return p
 
 

@@ -73,8 +73,14 @@ def _row_sums(f_n, f_t, n, r_i):
     return force, jnp.stack([jnp.sum(c, axis=1) for c in tau], axis=-1)
 
 
-def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> Forces:
-    """Grain-grain contacts over a Dense neighbour list idx (N, K), padding index N."""
+def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
+    """Per-slot grain-grain contacts over a Dense neighbour list idx (N, K), padding N.
+
+    Returns:
+      (branch vector x_i - x_j (minimum image) as an (N, K) component tuple, d;
+       unit normal tuple; `contact.ContactForce` on grain i from slot k, zero on
+       padding and non-contacts).
+    """
     n_part = idx.shape[0]
     valid = idx < n_part
     g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
@@ -112,8 +118,14 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
         hist = (history[..., 0], history[..., 1], history[..., 2])
     else:
         slip_damp = slip_step = hist = None
-    out = C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
-    force, torque = _row_sums(out.f_n, out.f_t, n, r_i if scene.rotation else None)
+    return d, n, C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
+
+
+def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> Forces:
+    """Grain-grain contact forces summed per grain over the Dense list idx (N, K)."""
+    _, n, out = pair_contacts(scene, params, kin, idx, history)
+    r_i = kin.radius[:, None] if scene.rotation else None
+    force, torque = _row_sums(out.f_n, out.f_t, n, r_i)
     new_hist = None if out.history is None else jnp.stack(out.history, axis=-1)
     return Forces(force, torque, new_hist, None)
 

@@ -1,0 +1,171 @@
+"""The same chute in jaxdem and in LAMMPS, side by side.
+
+jaxdem builds and settles a pile over a rough frozen base, writes it as a LAMMPS data
+file, and both codes run it tilted to theta from that configuration: LAMMPS with
+`pair_style gran/hooke/history` (k_t = 2/7 k_n, gamma_t = 0, mu = 0.5), `fix
+nve/sphere` on the flowing grains and `fix freeze` on the base (so a base contact uses
+m_eff = m of the flowing grain, as jaxdem does); jaxdem with `integrator="lammps"`
+(the same velocity Verlet). Profiles of both are binned by the same code
+(`jaxdem.measure` definitions: centre binning, mass-weighted v_x). Prints and writes
+experiments/results/vs_lammps.{md,json}: steady mean velocity, profiles, and
+particle-steps per second of each. Skips (exit 0) where `lmp` is not installed.
+
+    python experiments/vs_lammps.py [--theta 24 --height 10 --lx 10 --ly 5 --steps 200000]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+
+
+def lammps_input(theta, steps, dump_every, k_n, gamma_n, mu, dt):
+    th = np.deg2rad(theta)
+    return f"""units lj
+atom_style sphere
+atom_modify map array
+boundary p p fm
+newton off
+comm_modify vel yes
+processors * * 1
+read_data chute.data
+pair_style gran/hooke/history {k_n!r} NULL {gamma_n!r} 0.0 {mu!r} 1
+pair_coeff * *
+neighbor 0.1 bin
+neigh_modify delay 0 every 1 check yes exclude type 2 2
+group flow type 1
+group base type 2
+fix freeze base freeze
+fix integrate flow nve/sphere
+fix g flow gravity 1.0 vector {np.sin(th)!r} 0.0 {-np.cos(th)!r}
+timestep {dt!r}
+compute vx flow reduce ave vx
+thermo_style custom step c_vx
+thermo {dump_every}
+dump d flow custom {dump_every} traj.dump id x y z vx vy vz radius
+dump_modify d sort id
+run {steps}
+"""
+
+
+def read_dump(path):
+    """Frames of a LAMMPS custom dump: list of (step, (n, cols) array)."""
+    frames, lines = [], open(path).read().split("\n")
+    i = 0
+    while i < len(lines) and lines[i].startswith("ITEM: TIMESTEP"):
+        step, n = int(lines[i + 1]), int(lines[i + 3])
+        frames.append((step, np.loadtxt(lines[i + 9:i + 9 + n], ndmin=2)))
+        i += 9 + n
+    return frames
+
+
+def binned(z, vx, radius, z0, dz, n_bins, area):
+    """phi(z) and mass-weighted v_x(z) (mass = d^3), centre binning as jaxdem.measure."""
+    b = np.floor((z - z0) / dz).astype(int)
+    ok = (b >= 0) & (b < n_bins)
+    vol = 4.0 / 3.0 * np.pi * radius ** 3
+    m = (2 * radius) ** 3
+    phi = np.bincount(b[ok], vol[ok], n_bins) / (area * dz)
+    msum = np.bincount(b[ok], m[ok], n_bins)
+    v = np.bincount(b[ok], (m * vx)[ok], n_bins) / np.where(msum > 0, msum, 1)
+    return phi, v, msum
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--theta", type=float, default=24.0)
+    ap.add_argument("--height", type=float, default=10.0)
+    ap.add_argument("--lx", type=float, default=10.0)
+    ap.add_argument("--ly", type=float, default=5.0)
+    ap.add_argument("--steps", type=int, default=200_000)
+    ap.add_argument("--sample-every", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    lmp = shutil.which("lmp") or shutil.which("lmp_serial")
+    if lmp is None:
+        print("vs_lammps: `lmp` not found (apt-get install -y lammps); skipped")
+        return
+    from jaxdem import chute as CH
+    from jaxdem import io
+    k_n, gamma_n, mu, dt = 2e5, 50.0, 0.5, 1e-4
+    cfg = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed)
+    chute = CH.build(cfg, k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt, integrator="lammps")
+    area, dz = cfg.lx * cfg.ly, 1.0
+    n_bins = int(np.ceil((chute.scene.box[2] + 2.0) / dz))
+    n_flow = int(np.sum(~np.asarray(chute.state.frozen)))
+
+    t0 = time.perf_counter()
+    res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=dz)
+    jax_wall = time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        io.write_lammps_data(os.path.join(tmp, "chute.data"), chute.state, chute.scene)
+        with open(os.path.join(tmp, "in.chute"), "w") as f:
+            f.write(lammps_input(args.theta, args.steps, args.sample_every, k_n, gamma_n, mu, dt))
+        t0 = time.perf_counter()
+        proc = subprocess.run([lmp, "-in", "in.chute", "-log", "log.lammps", "-screen", "none"], cwd=tmp,
+                              capture_output=True, text=True)
+        lmp_wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"LAMMPS failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+        log = open(os.path.join(tmp, "log.lammps")).read()
+        frames = read_dump(os.path.join(tmp, "traj.dump"))
+        loop = [line for line in log.splitlines() if line.startswith("Loop time")]
+    lmp_series = np.asarray([fr[:, 4].mean() for _, fr in frames[1:]])
+    half = len(frames) // 2
+    acc = [binned(fr[:, 3], fr[:, 4], fr[:, 7], chute.z_base, dz, n_bins, area) for _, fr in frames[half + 1:]]
+    msum = np.sum([a[2] for a in acc], axis=0)
+    lmp_phi = np.mean([a[0] for a in acc], axis=0)
+    lmp_vx = np.sum([a[1] * a[2] for a in acc], axis=0) / np.where(msum > 0, msum, 1)
+    prof = res["profiles"]
+    window = res["window"]
+    lmp_mean = float(np.mean(lmp_series[-window:]))
+    top, surface = CH.M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
+    bulk = CH.M.bulk_slice(prof, 0.0, surface)
+    out = dict(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
+               jaxdem=dict(mean_vx=res["mean_vx"], regime=res["regime"], phi_bulk=res["phi_bulk"],
+                           particle_steps_per_s=n_flow * args.steps / jax_wall, wall_s=jax_wall,
+                           series=res["series"]["mean_vx"].tolist(), vx=prof["vx"].tolist(), phi=prof["phi"].tolist()),
+               lammps=dict(mean_vx=lmp_mean, regime=CH.M.flow_regime(lmp_series, window),
+                           phi_bulk=float(np.mean(lmp_phi[bulk])), particle_steps_per_s=n_flow * args.steps / lmp_wall,
+                           wall_s=lmp_wall, loop=loop, series=lmp_series.tolist(), vx=lmp_vx.tolist(),
+                           phi=lmp_phi.tolist()),
+               z=prof["z"].tolist(), machine=f"{platform.machine()}, {os.cpu_count()} cores; {proc.args[0]}")
+    rel = abs(out["jaxdem"]["mean_vx"] - lmp_mean) / abs(lmp_mean)
+    dphi = abs(out["jaxdem"]["phi_bulk"] - out["lammps"]["phi_bulk"])
+    out.update(mean_vx_rel_diff=rel, phi_bulk_diff=dphi)
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, "vs_lammps.json"), "w") as f:
+        json.dump(CH._jsonable(out), f, indent=1)
+    j, l = out["jaxdem"], out["lammps"]
+    lines = [f"# jaxdem vs LAMMPS: chute theta = {args.theta:g}, h = {args.height:g}, {args.lx:g} x {args.ly:g} d, "
+             f"{n_flow} flowing grains, {args.steps} steps", "",
+             f"Machine: {out['machine']}. `python experiments/vs_lammps.py` (defaults). Means over the last "
+             f"{window} samples (of {args.sample_every} steps); profiles over the second half.", "",
+             "| | jaxdem (integrator=lammps) | LAMMPS | difference |", "|---|---|---|---|",
+             f"| <v_x> (d/tau) | {j['mean_vx']:.4f} | {l['mean_vx']:.4f} | {100 * rel:.1f}% |",
+             f"| regime | {j['regime']} | {l['regime']} | |",
+             f"| phi bulk | {j['phi_bulk']:.4f} | {l['phi_bulk']:.4f} | {dphi:.4f} |",
+             f"| particle-steps/s | {j['particle_steps_per_s']:.3g} | {l['particle_steps_per_s']:.3g} | |",
+             f"| wall time (s) | {j['wall_s']:.1f} | {l['wall_s']:.1f} | |", "",
+             "| z (d) | v_x jaxdem | v_x LAMMPS | phi jaxdem | phi LAMMPS |", "|---|---|---|---|---|"]
+    for k in range(top + 1):
+        lines.append(f"| {prof['z'][k]:.1f} | {prof['vx'][k]:.4f} | {lmp_vx[k]:.4f} | {prof['phi'][k]:.3f} | {lmp_phi[k]:.3f} |")
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(RESULTS, "vs_lammps.md"), "w") as f:
+        f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,400 @@
+"""Chute flow down an inclined plane (Silbert et al. 2001): building, running, sweeping.
+
+A chute is a box periodic in x (flow) and y, free in z, over a base at z = 0:
+- "rough": frozen grains cut from a random packing (a slab of thickness
+  `ROUGH_BASE_THICKNESS` d of a frictionless packing poured on a flat floor), as Silbert;
+- "ordered": a frozen triangular monolayer of touching grains;
+- "smooth": a flat frictional wall (`PlaneWall`) at z = 0.
+The pile is filled by placing grains at random on a loose lattice above the base and
+settling them under gravity normal to the base; then gravity is tilted to
+g = (sin theta, 0, -cos theta). Grain diameters are 1 (monodisperse) or uniform in
+[1 - p, 1 + p] (mean 1, `polydispersity` p); mass = d^3 (unit density of a unit grain).
+Everything is seeded and reproducible.
+
+The pile height h (d) sets the number of flowing grains: N = h Lx Ly PHI_NOMINAL /
+<pi d^3/6>, so that a settled pile at PHI_NOMINAL is h deep. Profiles take z from the
+base surface (`Chute.z_base`: mean top of the base grains, 0 for the smooth wall).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Literal, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import measure as M
+from .params import Params, make_params
+from .scene import PlaneWall, Scene
+from .simulate import init_state, run, stack_states
+from .state import State
+
+PHI_NOMINAL = 0.58           # packing fraction of a settled pile, sets N from h
+ROUGH_BASE_THICKNESS = 1.2   # d, slab of the random packing kept as the rough base
+FILL_SPACING = 1.05          # lattice spacing of the random fill, in max diameters (phi 0.45)
+SETTLE_KE = 1e-5            # translational kinetic energy per grain (mg d) judged settled
+
+Base = Literal["rough", "ordered", "smooth"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ChuteConfig:
+    """Geometry of a chute (lengths in d, angle in degrees)."""
+
+    theta: float = 24.0
+    height: float = 20.0
+    lx: float = 20.0
+    ly: float = 10.0
+    base: Base = "rough"
+    polydispersity: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.0 <= self.theta < 90.0:
+            raise ValueError(f"theta must be in [0, 90) degrees, got {self.theta}")
+        if not self.height > 0:
+            raise ValueError(f"height must be > 0 (in d), got {self.height}")
+        if self.base not in ("rough", "ordered", "smooth"):
+            raise ValueError(f"base must be 'rough', 'ordered' or 'smooth', got {self.base!r}")
+        if not 0.0 <= self.polydispersity < 0.5:
+            raise ValueError(f"polydispersity must be in [0, 0.5), got {self.polydispersity}")
+        for name in ("lx", "ly"):
+            if not getattr(self, name) >= 3.5:
+                raise ValueError(f"{name} must be >= 3.5 d (3 neighbour cutoffs), got {getattr(self, name)}")
+
+    @property
+    def max_diameter(self) -> float:
+        return 1.0 + self.polydispersity
+
+
+@dataclasses.dataclass(frozen=True)
+class Chute:
+    """A built chute: static scene, parameters (gravity tilted), settled state (step
+    counter reset), the base surface height z_base (d) that profiles are measured from,
+    and the number of settling steps it took."""
+
+    config: ChuteConfig
+    scene: Scene
+    params: Params
+    state: State
+    z_base: float
+    settle_steps: int = 0
+
+
+def gravity(theta_deg):
+    """g = (sin theta, 0, -cos theta) for tilt angles theta (degrees), shape (..., 3)."""
+    t = jnp.deg2rad(jnp.asarray(theta_deg))
+    return jnp.stack([jnp.sin(t), jnp.zeros_like(t), -jnp.cos(t)], axis=-1)
+
+
+def _loose_lattice(rng, lx, ly, z_start, n, spacing, jitter):
+    """n points on a jittered simple-cubic lattice filling (lx, ly) from z_start up,
+    in random order of the lattice sites of each layer."""
+    nx, ny = int(lx // spacing), int(ly // spacing)
+    if nx < 1 or ny < 1:
+        raise ValueError(f"box ({lx}, {ly}) is smaller than one lattice spacing {spacing}")
+    n_layers = -(-n // (nx * ny))
+    i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(n_layers), indexing="ij")
+    sites = np.stack([(i.ravel() + 0.5) * lx / nx, (j.ravel() + 0.5) * ly / ny,
+                      z_start + k.ravel() * spacing], axis=1)
+    sites = sites[np.lexsort((rng.random(len(sites)), sites[:, 2]))][:n]
+    return sites + rng.uniform(-jitter, jitter, size=sites.shape)
+
+
+def _settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE):
+    """Runs until translational kinetic energy per mobile grain < `ke` (mg d, checked per
+    chunk) or max_steps. Returns (state, steps)."""
+    done = 0
+    while done < max_steps:
+        state, _, _ = run(scene, params, state, chunk, chunk=chunk)
+        done += chunk
+        v = np.asarray(state.velocity)[~np.asarray(state.frozen)]
+        if 0.5 * np.mean(np.sum(v * v, axis=1)) < ke:
+            break
+    return state, done
+
+
+def rough_base(lx, ly, seed=0, thickness=ROUGH_BASE_THICKNESS):
+    """Frozen base grain centres (M, 3): a slab of a random packing poured on a floor.
+
+    A frictionless, strongly damped packing of ~4 layers is settled on a flat wall; the
+    grains with centres in a slab of `thickness` d taken 1.5 d above the floor (away
+    from the wall's layering) are kept and shifted so their mean centre is at z = -0.5
+    (mean top surface at z = 0).
+    """
+    rng = np.random.default_rng([seed, 1])
+    n = int(4.0 * lx * ly * 0.6 / (np.pi / 6))
+    scene = Scene(box=(lx, ly, 8.0), boundary="periodic_xy", friction=False, walls=(PlaneWall(),),
+                  limit_damping=True)
+    k_n, gamma_n = 2e4, 200.0  # soft and overdamped-ish: only the structure matters
+    params = make_params(scene, k_n=k_n, gamma_n=gamma_n, dt=5e-4)
+    x = _loose_lattice(rng, lx, ly, 0.6, n, FILL_SPACING, 0.04)
+    state = init_state(scene, params, x, 0.5)
+    state, _ = _settle(scene, params, state, max_steps=40_000, ke=1e-3)  # structure only
+    z = np.asarray(state.position)
+    keep = (z[:, 2] >= 1.5) & (z[:, 2] < 1.5 + thickness)
+    base = z[keep]
+    base[:, 2] -= base[:, 2].mean() + 0.5
+    return base
+
+
+def ordered_base(lx, ly):
+    """Frozen triangular monolayer of touching unit grains (nearest spacing adjusted to
+    fit the periodic box), centres at z = -0.5."""
+    nx = max(int(round(lx)), 1)
+    ny = max(2 * int(round(ly / np.sqrt(3.0))), 2)
+    ax, ay = lx / nx, ly / ny
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    x = (i + 0.5 * (j % 2) + 0.25) * ax
+    y = (j + 0.5) * ay
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, -0.5)], axis=1)
+
+
+def _scene(config: ChuteConfig, friction, normal, integrator, limit_damping, box_z):
+    walls = (PlaneWall(),) if config.base == "smooth" else ()
+    return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
+                 friction=friction, rotation=friction, limit_damping=limit_damping, walls=walls,
+                 max_diameter=config.max_diameter, integrator=integrator)
+
+
+def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
+          dt=1e-4, normal="hooke", integrator="extrapolated", limit_damping=False,
+          settle_steps=100_000, dtype=None) -> Chute:
+    """Builds a chute: base, random fill, settling under normal gravity, tilt.
+
+    Material defaults are the Silbert reference grain (PHYSICS.md); mu = 0 gives a
+    frictionless scene. `settle_steps` bounds the settling run (it stops earlier once
+    the translational kinetic energy per grain is below SETTLE_KE).
+    """
+    rng = np.random.default_rng([config.seed, 2])
+    if config.base == "rough":
+        base = rough_base(config.lx, config.ly, config.seed)
+    elif config.base == "ordered":
+        base = ordered_base(config.lx, config.ly)
+    else:
+        base = np.zeros((0, 3))
+    z_base = 0.0
+    p = config.polydispersity
+    mean_d3 = 1.0 + p * p if p > 0 else 1.0  # <d^3> for d uniform in [1-p, 1+p]
+    n_flow = int(round(config.height * config.lx * config.ly * PHI_NOMINAL / (np.pi / 6 * mean_d3)))
+    spacing = FILL_SPACING * config.max_diameter
+    z_fill = (base[:, 2].max() if len(base) else -0.5) + 0.5 + 0.6 * spacing
+    fill = _loose_lattice(rng, config.lx, config.ly, z_fill, n_flow, spacing,
+                          0.5 * (spacing - config.max_diameter))
+    diam = rng.uniform(1.0 - p, 1.0 + p, n_flow) if p > 0 else np.ones(n_flow)
+    position = np.concatenate([base, fill])
+    radius = np.concatenate([np.full(len(base), 0.5), 0.5 * diam])
+    frozen = np.concatenate([np.ones(len(base), bool), np.zeros(n_flow, bool)])
+    box_z = float(max(fill[:, 2].max() + 2.0, 4.0 * (config.max_diameter + 0.2)))
+    friction = mu > 0
+    scene = _scene(config, friction, normal, integrator, limit_damping, box_z)
+    params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
+                         gravity=(0.0, 0.0, -1.0), dtype=dtype)
+    state = init_state(scene, params, position, radius, frozen=frozen, dtype=dtype)
+    state, settled_in = _settle(scene, params, state, settle_steps)
+    z = np.asarray(state.position)[:, 2]
+    if np.any(z[~frozen] < (base[:, 2].min() if len(base) else 0.0)):
+        raise RuntimeError("a grain fell through the base during filling; use a thicker rough base")
+    return Chute(config, scene, params.replace(gravity=gravity(config.theta).astype(params.gravity.dtype)),
+                 state.replace(step=jnp.zeros_like(state.step)), z_base, settled_in)
+
+
+def tilt(chute: Chute, theta) -> Chute:
+    """The same settled chute at another tilt angle (degrees)."""
+    config = dataclasses.replace(chute.config, theta=float(theta))
+    return dataclasses.replace(chute, config=config,
+                               params=chute.params.replace(gravity=gravity(theta).astype(chute.params.gravity.dtype)))
+
+
+def _shard_batch(tree, n_members):
+    """Places a batched pytree with its leading axis split over all JAX devices (the
+    batch is padded by repeating the last member to a multiple of the device count).
+    Returns (tree, padded batch size)."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return tree, n_members
+    pad = -n_members % len(devices)
+    if pad:
+        tree = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), tree)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, sharding), n_members + pad
+
+
+def ensemble(chutes, thetas=None):
+    """Stacks chutes (same scene; e.g. different seeds) into one batch, optionally each at
+    every tilt angle in `thetas` (members ordered seed-major). Returns (scene, params,
+    state, list of (seed, theta) per member)."""
+    members = [(c, float(t)) for c in chutes for t in (thetas if thetas is not None else [c.config.theta])]
+    scene = members[0][0].scene
+    if any(c.scene != scene for c, _ in members):
+        raise ValueError("chutes of one ensemble must share a scene (box, base, material switches)")
+    state = stack_states(scene, [c.state for c, _ in members])
+    params = jax.tree.map(lambda *a: jnp.stack(a), *[tilt(c, t).params for c, t in members])
+    return scene, params, state, [(c.config.seed, t) for c, t in members]
+
+
+def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float = 1.0,
+              window: Optional[int] = None, average_last: float = 0.5, writer=None,
+              snapshot_every: Optional[int] = None, progress: bool = False, thetas=None, seeds=None):
+    """Runs a chute (or a tilt/seed ensemble) and measures it.
+
+    Every `sample_every` steps (one jitted chunk) the bulk series (mean_vx,
+    kinetic_energy, flow_rate) and the slab sums are taken; profiles are averaged over
+    the last `average_last` fraction of the samples; steady state and regime use windows
+    of `window` samples (default: a fifth of the samples, at least 1).
+
+    Args:
+      thetas: tilt angles (degrees) for an ensemble over the same settled pile in one
+        compiled call (leading batch axis; sharded over JAX devices when there are
+        several); `seeds`: more `Chute`s (other seeds) to include, each at every theta.
+      writer: an `io.RunFile` receiving series and profile windows after every chunk,
+        and (single systems) snapshots every `snapshot_every` steps and a restart
+        checkpoint after every chunk, so an interrupted run keeps everything done.
+    Returns:
+      dict (numpy) with series, profiles, and per run (lists for an ensemble):
+      mean_vx, regime, phi_bulk, bagnold_A, bagnold_r2, stress_ratio, h, plus
+      particle_steps_per_s and the final state.
+    """
+    if n_steps < sample_every or sample_every < 1:
+        raise ValueError(f"n_steps ({n_steps}) must be >= sample_every ({sample_every}) >= 1")
+    cfg = chute.config
+    area = cfg.lx * cfg.ly
+    n_bins = int(np.ceil((chute.scene.box[2] + 2.0) / dz))
+    batched = thetas is not None or seeds is not None
+    if batched:
+        scene, params, state, members = ensemble([chute] + list(seeds or []), thetas)
+        n_members = len(members)
+        params, _ = _shard_batch(params, n_members)
+        state, _ = _shard_batch(state, n_members)
+    else:
+        scene, params, state = chute.scene, chute.params, chute.state
+    sums_fn = lambda p, s: M.slab_sums(scene, p, s, chute.z_base, dz, n_bins)
+    series_fn = lambda s: M.bulk_series(s, area)
+    if batched:
+        sums_fn, series_fn = jax.vmap(sums_fn), jax.vmap(series_fn)
+    n_samples = n_steps // sample_every
+    first_avg = int(np.floor(n_samples * (1.0 - average_last)))
+    series, acc, window_acc = [], None, None
+    window = window or max(n_samples // 5, 1)
+    n_mobile = int(np.sum(~np.asarray(chute.state.frozen)))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_steps, unit="step", dynamic_ncols=True)
+    timing = dict(t0=None, steps=0)
+    dt = float(np.asarray(params.dt).reshape(-1)[0])
+
+    def on_chunk(done, s):
+        nonlocal acc, window_acc
+        if timing["t0"] is None:  # the first chunk includes compilation
+            timing["t0"] = time.perf_counter()
+        else:
+            timing["steps"] += sample_every
+        k = done // sample_every
+        ser = {key: np.asarray(v) for key, v in series_fn(s).items()}
+        ser["time"] = np.asarray(done * dt)
+        series.append(ser)
+        sums = sums_fn(params, s)
+        if k > first_avg:
+            acc = M.add_sums(acc, sums)
+        window_acc = M.add_sums(window_acc, sums)
+        if writer is not None:
+            writer.append_series({key: np.asarray(v)[None] for key, v in ser.items()})
+            if k % window == 0:
+                writer.append_profiles(_profiles(window_acc, window, batched))
+            if not batched:  # snapshots and restart checkpoints are per system
+                if snapshot_every and done % snapshot_every == 0:
+                    writer.write_snapshot(s, done * dt)
+                writer.write_checkpoint(s)
+        if k % window == 0:
+            window_acc = None
+        if bar is not None:
+            el = time.perf_counter() - timing["t0"]
+            rate = n_mobile * timing["steps"] * (n_members if batched else 1) / el if el > 0 else float("nan")
+            bar.set_postfix_str(f"t={done * dt:.2f} tau, "
+                                f"{rate:.3g} particle-steps/s")
+            bar.update(sample_every)
+
+    def _profiles(sums, n, is_batch):
+        prof = lambda su: M.profiles(su, n, chute.z_base, dz, area)
+        if not is_batch:
+            return prof(sums)
+        per = [prof(jax.tree.map(lambda a: a[b], sums)) for b in range(n_members)]
+        return {key: per[0][key] if key == "z" else np.stack([p[key] for p in per]) for key in per[0]}
+
+    try:
+        final, _, regrowths = run(scene, params, state, n_samples * sample_every, chunk=sample_every,
+                                  ensemble=batched, progress=on_chunk)
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - timing["t0"] if timing["t0"] is not None else float("nan")
+    ser = {key: np.stack([s[key] for s in series]) for key in series[0]}
+    n_avg = n_samples - first_avg
+    prof = _profiles(acc, n_avg, batched)
+    rate = n_mobile * timing["steps"] * (n_members if batched else 1) / elapsed if timing["steps"] else float("nan")
+    out = dict(series=ser, profiles=prof, state=final, regrowths=regrowths, particle_steps_per_s=rate,
+               n_mobile=n_mobile, dz=dz, window=window, sample_every=sample_every)
+    if batched:
+        per = [summarize({k: v if k == "z" else v[b] for k, v in prof.items()}, ser["mean_vx"][:, b], window, cfg, t)
+               for b, (_, t) in enumerate(members)]
+        out.update({key: [p[key] for p in per] for key in per[0]})
+        out["members"] = members
+    else:
+        out.update(summarize(prof, ser["mean_vx"], window, cfg, cfg.theta))
+    return out
+
+
+def summarize(prof, mean_vx, window, config: ChuteConfig, theta):
+    """Run scalars from averaged profiles and the mean-velocity series: mean_vx (last
+    window), regime, h (free surface above the base, phi at half maximum), phi_bulk and
+    stress_ratio (bulk slabs: 3 d from base and surface; NaN if the pile is thinner),
+    bagnold_A and bagnold_r2 (fit over the pile), theta."""
+    _, surface = M.pile_extent(prof)
+    bulk = M.bulk_slice(prof, 0.0, surface)
+    inside = (prof["z"] > 0) & (prof["z"] < surface)
+    try:
+        a, r2 = M.bagnold_fit(prof["z"][inside], prof["vx"][inside], surface)
+    except ValueError:
+        a, r2 = float("nan"), float("nan")
+    w = M.window_means(mean_vx, window)
+    szz = prof["sigma_zz"][bulk]
+    return dict(mean_vx=float(w[-1]) if len(w) else float(np.mean(mean_vx)),
+                regime=M.flow_regime(mean_vx, window), h=surface,
+                phi_bulk=float(np.mean(prof["phi"][bulk])) if bulk.any() else float("nan"),
+                stress_ratio=float(-np.sum(prof["sigma_xz"][bulk]) / np.sum(szz)) if bulk.any() else float("nan"),
+                bagnold_A=a, bagnold_r2=r2, theta=float(theta))
+
+
+SUMMARY_KEYS = ("mean_vx", "regime", "phi_bulk", "bagnold_A", "bagnold_r2", "stress_ratio", "h", "theta")
+
+
+def summary_of(result) -> dict:
+    """The JSON-ready summary of a `run_chute` result (the CLI's `--json` keys):
+    SUMMARY_KEYS (lists for an ensemble), particle_steps_per_s, n_grains (mobile),
+    regrowths, and the averaged profiles z, vx, phi (per member for an ensemble)."""
+    out = {k: result[k] for k in SUMMARY_KEYS}
+    prof = result["profiles"]
+    out.update(particle_steps_per_s=result["particle_steps_per_s"], n_grains=result["n_mobile"],
+               regrowths=result["regrowths"], z=prof["z"],
+               vx=prof["vx"], phi=prof["phi"])
+    return _jsonable(out)
+
+
+def _jsonable(x):
+    """Lists, floats and strings only; NaN becomes None (JSON has no NaN)."""
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    if isinstance(x, str) or x is None:
+        return x
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    x = float(x)
+    return x if np.isfinite(x) else None

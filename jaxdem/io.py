@@ -1,0 +1,431 @@
+"""Run files (HDF5), bit-exact restarts, and LAMMPS / extended-XYZ export.
+
+HDF5 run file schema (units in d, m, tau = sqrt(d/g), mg; every dataset has a `units`
+attribute, "1" for dimensionless and index data):
+
+    /                      attrs: jaxdem_version (str), scene (JSON of `Scene`, walls
+                           included), params (JSON: {"dtype": ..., "leaves": {"normal.k_n":
+                           2e5, "gravity": [0, 0, -1], ...}}), and the caller's `meta`
+                           items (e.g. theta, height, seed), one attribute each.
+    /series/<key>          (n_rows, ...) appendable (maxshape (None, ...)); all keys of a
+                           group share n_rows. attrs: length (committed rows).
+    /profiles/z            (B,) bin centres, d, written once.
+    /profiles/<key>        (n_windows, ...) appendable, one row per time-averaged
+                           window (e.g. phi, vx (B,)). attrs: length (committed windows).
+    /snapshots/<step:09d>  position (N, 3), velocity (N, 3), angular_velocity (N, 3) if
+                           rotating, radius (N,), mass (N,), frozen (N,) bool.
+                           attrs: step, time (tau).
+    /final                 the finished run's averaged profiles (name -> (B,), or
+                           (members, B) for a sweep); attrs: summary (JSON of the
+                           run's scalars, the CLI's --json keys).
+    /checkpoint            every non-None `State` leaf (position, velocity, ...,
+                           force_prev, torque_prev, history, wall_history, step) and
+                           neighbor/{idx (N, K), reference_position (N, 3), error_code}
+                           with neighbor attrs max_occupancy and cell_list_capacity (absent
+                           for all-pairs lists). attrs: step. Replaced at each write.
+
+Interruption: every write ends with a flush. Appends commit their new `length` only
+after all datasets of the group are written, and snapshots and checkpoints are written
+to `<name>.partial` and renamed when complete, so a KeyboardInterrupt (or any
+exception) at any point leaves every earlier chunk readable (`RunFile.__exit__` closes
+the file). A SIGKILL between writes loses nothing that was flushed; a SIGKILL during a
+write loses that write at worst, provided HDF5's own metadata survives (HDF5 gives no
+crash-consistency guarantee outside SWMR mode, which cannot create groups).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+from typing import Optional
+
+import h5py
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from . import neighbors as nb
+from .params import NormalParams, Params, TangentialParams
+from .scene import PlaneWall, Scene
+from .state import State
+
+UNITS = {  # default `units` attribute by dataset name
+    "time": "tau", "step": "1", "position": "d", "velocity": "d/tau", "angular_velocity": "rad/tau",
+    "force": "mg", "torque": "mgd", "force_prev": "mg", "torque_prev": "mgd", "history": "d",
+    "wall_history": "d", "radius": "d", "mass": "m", "frozen": "1", "idx": "1", "reference_position": "d",
+    "error_code": "1", "z": "d", "phi": "1", "vx": "d/tau", "vy": "d/tau", "vz": "d/tau",
+    "mean_vx": "d/tau", "kinetic_energy": "mgd", "flow_rate": "d^2/tau", "temperature": "gd",
+    "sigma_xx": "mg/d^2", "sigma_yy": "mg/d^2", "sigma_zz": "mg/d^2", "sigma_xz": "mg/d^2", "stress_ratio": "1",
+    "count": "1", "volume": "d^3", "momentum": "m d/tau", "momentum2": "m d^2/tau^2", "sigma_contact": "mgd",
+}
+_RESERVED = ("jaxdem_version", "scene", "params")
+
+
+def _units(name: str, units: Optional[dict]) -> str:
+    if units and name in units:
+        return units[name]
+    if name not in UNITS:
+        raise ValueError(f"no units known for {name!r}: pass units={{{name!r}: ...}}")
+    return UNITS[name]
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("jaxdem")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def scene_to_json(scene: Scene) -> str:
+    """JSON of every `Scene` field (walls as {"normal": [nx, ny, nz]})."""
+    return json.dumps(dataclasses.asdict(scene))
+
+
+def scene_from_json(text: str) -> Scene:
+    """Inverse of `scene_to_json`: equal (and same hash) as the saved `Scene`."""
+    d = json.loads(text)
+    walls = []
+    for w in d.pop("walls"):
+        wall = PlaneWall(tuple(w["normal"]))  # validates
+        # Re-normalising a unit vector can move it by an ulp (and change the scene hash).
+        object.__setattr__(wall, "normal", tuple(w["normal"]))
+        walls.append(wall)
+    return Scene(**{**d, "box": tuple(d["box"]), "walls": tuple(walls)})
+
+
+def _params_leaves(params: Params) -> dict:
+    leaves = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if dataclasses.is_dataclass(value):
+            leaves.update({f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)})
+        elif value is not None:
+            leaves[f.name] = value
+    return leaves
+
+
+def params_to_json(params: Params) -> str:
+    """JSON {"dtype": name, "leaves": {"normal.k_n": float or nested list, ...}} (exact)."""
+    leaves = _params_leaves(params)
+    dtype = np.asarray(leaves["dt"]).dtype.name
+    return json.dumps({"dtype": dtype, "leaves": {k: np.asarray(v).tolist() for k, v in leaves.items()}})
+
+
+def params_from_json(text: str) -> Params:
+    """Inverse of `params_to_json` (same values, shapes and dtype)."""
+    d = json.loads(text)
+    a = {k: jnp.asarray(np.asarray(v, dtype=d["dtype"])) for k, v in d["leaves"].items()}
+    tangential = (TangentialParams(a["tangential.k_t"], a["tangential.gamma_t"], a["tangential.mu"])
+                  if "tangential.k_t" in a else None)
+    return Params(NormalParams(a["normal.k_n"], a["normal.gamma_n"]), tangential, a["dt"], a["gravity"],
+                  a["wall_offset"])
+
+
+def _state_arrays(state: State) -> dict:
+    """name -> numpy array for every non-None leaf (neighbour list under neighbor/)."""
+    out = {f.name: np.asarray(getattr(state, f.name)) for f in dataclasses.fields(state)
+           if f.name != "neighbor" and getattr(state, f.name) is not None}
+    if state.neighbor is not None:
+        out.update({"neighbor/idx": np.asarray(state.neighbor.idx),
+                    "neighbor/reference_position": np.asarray(state.neighbor.reference_position),
+                    "neighbor/error_code": np.asarray(state.neighbor.error.code)})
+    return out
+
+
+class RunFile:
+    """An HDF5 run file (schema in the module docstring); use as a context manager.
+
+    Args:
+      path: file name.
+      scene, params: written as root attributes in mode "w"; in mode "a" on an existing
+        file they may be None, else must equal the stored ones.
+      meta: extra root attributes (values h5py can store: numbers, strings, arrays).
+      mode: "w" (create, truncate) or "a" (append to an existing run, or create).
+    """
+
+    def __init__(self, path, scene: Optional[Scene] = None, params: Optional[Params] = None,
+                 meta: Optional[dict] = None, mode: str = "w"):
+        if mode not in ("w", "a"):
+            raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
+        if meta and set(meta) & set(_RESERVED):
+            raise ValueError(f"meta keys {_RESERVED} are reserved")
+        self._file = h5py.File(path, mode)
+        attrs = self._file.attrs
+        try:
+            if "scene" in attrs:
+                if scene is not None and scene_from_json(attrs["scene"]) != scene:
+                    raise ValueError(f"{path}: scene differs from the stored run's scene")
+                if params is not None and params_to_json(params) != attrs["params"]:
+                    raise ValueError(f"{path}: params differ from the stored run's params")
+            else:
+                if scene is None or params is None:
+                    raise ValueError("a new run file needs scene and params")
+                attrs.update(jaxdem_version=_version(), scene=scene_to_json(scene), params=params_to_json(params))
+            attrs.update(meta or {})
+            self._file.flush()
+        except BaseException:
+            self._file.close()
+            raise
+
+    def __enter__(self) -> "RunFile":
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def flush(self):
+        self._file.flush()
+
+    def close(self):
+        if self._file.id.valid:
+            self._file.close()
+
+    def _append(self, group: str, data: dict, units: Optional[dict]):
+        g = self._file.require_group(group)
+        n = int(g.attrs.get("length", 0))
+        arrays = {k: np.asarray(v) for k, v in data.items()}
+        rows = {a.shape[0] for a in arrays.values()}
+        if len(rows) != 1:
+            raise ValueError(f"{group}: all arrays of a chunk need the same leading length, got {rows}")
+        appendable = {k for k in g if g[k].maxshape[0] is None}
+        if not n:  # first chunk (or after one torn before its commit)
+            for k in appendable - set(arrays):
+                del g[k]
+        elif set(arrays) != appendable:
+            raise ValueError(f"{group}: keys {sorted(arrays)} differ from the stored {sorted(appendable)}")
+        m = rows.pop()
+        for k, a in arrays.items():
+            if k not in g:
+                ds = g.create_dataset(k, shape=(0,) + a.shape[1:], maxshape=(None,) + a.shape[1:],
+                                      dtype=a.dtype, chunks=True)
+                ds.attrs["units"] = _units(k, units)
+            g[k].resize(n + m, axis=0)
+            g[k][n:] = a
+        g.attrs["length"] = n + m
+        self._file.flush()
+
+    def append_series(self, data: dict, units: Optional[dict] = None):
+        """Appends one chunk of time series.
+
+        Args:
+          data: name -> (n_rows, ...) array (0-d: one row); the same names every chunk.
+          units: name -> units string for new datasets (default `UNITS[name]`).
+        """
+        self._append("series", {k: np.atleast_1d(v) for k, v in data.items()}, units)
+
+    def append_profiles(self, profiles: dict, units: Optional[dict] = None):
+        """Appends one time-averaged profile window.
+
+        Args:
+          profiles: "z" -> (B,) bin centres (d; equal for every window) and name -> (B,)
+            (or any fixed shape) profile values, stacked into (n_windows, B).
+          units: as in `append_series`.
+        """
+        profiles = dict(profiles)
+        z = np.asarray(profiles.pop("z"))
+        g = self._file.require_group("profiles")
+        if "z" not in g:
+            g.create_dataset("z", data=z).attrs["units"] = _units("z", units)
+        elif not np.array_equal(g["z"][()], z):
+            raise ValueError("profiles: z differs from the stored bin centres")
+        self._append("profiles", {k: np.asarray(v)[None] for k, v in profiles.items()}, units)
+
+    def _write_group(self, name: str, arrays: dict, attrs: dict):
+        """Writes `<name>.partial` (arrays by relative path; attrs: relative group path
+        -> attributes, the group's own under "" and last), then renames it to `name`."""
+        f, tmp = self._file, name + ".partial"
+        if tmp in f:
+            del f[tmp]
+        g = f.create_group(tmp)
+        for k, a in arrays.items():
+            g.create_dataset(k, data=a).attrs["units"] = _units(k.rsplit("/", 1)[-1], None)
+        for sub in sorted(attrs, reverse=True):
+            (g[sub] if sub else g).attrs.update(attrs[sub])
+        f.flush()
+        if name in f:
+            del f[name]
+        f.move(tmp, name)
+        f.flush()
+
+    def write_snapshot(self, state: State, time: float):
+        """Writes /snapshots/<state.step:09d> (time in tau)."""
+        step = int(state.step)
+        names = ("position", "velocity", "angular_velocity", "radius", "mass", "frozen")
+        arrays = {k: np.asarray(getattr(state, k)) for k in names if getattr(state, k) is not None}
+        self._write_group(f"snapshots/{step:09d}", arrays, {"": {"step": step, "time": float(time)}})
+
+    def write_final(self, profiles: dict, summary: dict):
+        """Writes /final: the run's averaged profiles (name -> (B,) or (members, B)) and its
+        summary (JSON-ready dict, stored as the JSON attribute `summary`)."""
+        arrays = {k: np.asarray(v) for k, v in profiles.items()}
+        self._write_group("final", arrays, {"": {"summary": json.dumps(summary)}})
+
+    def write_checkpoint(self, state: State, extra: Optional[dict] = None):
+        """Replaces /checkpoint with everything `load_checkpoint` needs (single system),
+        plus the caller's `extra` arrays (name -> array, e.g. measurement accumulators)
+        under /checkpoint/extra, read back by `load_checkpoint_extra`."""
+        if state.position.ndim != 2:
+            raise ValueError("write_checkpoint takes one system, not an ensemble")
+        attrs = {"": {"step": int(state.step)}}
+        if state.neighbor is not None:
+            attrs["neighbor"] = {"max_occupancy": state.neighbor.max_occupancy}
+            if state.neighbor.cell_list_capacity is not None:
+                attrs["neighbor"]["cell_list_capacity"] = state.neighbor.cell_list_capacity
+        arrays = _state_arrays(state)
+        arrays.update({f"extra/{k}": np.asarray(v) for k, v in (extra or {}).items()})
+        self._write_group("checkpoint", arrays, attrs)
+
+
+def load_checkpoint(path, scene: Optional[Scene] = None):
+    """Reads /checkpoint into a `State` that continues the run bit-identically.
+
+    The neighbour list is reallocated with the saved capacities at the saved reference
+    positions, then its idx, reference positions and error code are set to the saved
+    arrays.
+
+    Args:
+      scene: the scene to continue with (default: the stored one).
+    Returns:
+      (scene, params, state).
+    """
+    with h5py.File(path, "r") as f:
+        scene = scene_from_json(f.attrs["scene"]) if scene is None else scene
+        params = params_from_json(f.attrs["params"])
+        # A .partial group alone is complete (interrupted before the rename) if it has its attrs.
+        g = f["checkpoint"] if "checkpoint" in f else f.get("checkpoint.partial")
+        if g is None or "step" not in g.attrs:
+            raise ValueError(f"{path} has no complete checkpoint")
+        a = {k: jnp.asarray(g[k][()]) for k in g if k not in ("neighbor", "extra")}
+        neighbor = None
+        if "neighbor" in g:
+            h = g["neighbor"]
+            idx, ref = jnp.asarray(h["idx"][()]), jnp.asarray(h["reference_position"][()])
+            cap, cell_cap = int(h.attrs["max_occupancy"]), h.attrs.get("cell_list_capacity")
+            cell_cap = None if cell_cap is None else int(cell_cap)
+            neighbor = nb.allocate(scene, a["position"], extra_capacity=0, min_capacity=cap,
+                                   min_cell_capacity=cell_cap or 0, reference=ref)
+            if (neighbor.max_occupancy, neighbor.cell_list_capacity) != (cap, cell_cap):
+                raise ValueError(f"{path}: the checkpoint's neighbour capacities do not fit its scene")
+            neighbor = dataclasses.replace(neighbor, idx=idx, reference_position=ref,
+                                           error=partition.PartitionError(jnp.asarray(h["error_code"][()])))
+    fields = {f.name: a.get(f.name) for f in dataclasses.fields(State) if f.name != "neighbor"}
+    return scene, params, State(neighbor=neighbor, **fields)
+
+
+def load_checkpoint_extra(path) -> dict:
+    """The `extra` arrays of the checkpoint (name -> numpy array; empty if none)."""
+    with h5py.File(path, "r") as f:
+        g = f["checkpoint"] if "checkpoint" in f else f.get("checkpoint.partial")
+        if g is None or "extra" not in g:
+            return {}
+        return {k: ds[()] for k, ds in g["extra"].items()}
+
+
+def read_run(path) -> dict:
+    """Reads a run file into memory for analysis.
+
+    Returns:
+      {"scene": Scene, "params": Params, "meta": {attr: value}, "jaxdem_version": str,
+       "series": {name: array (committed rows)}, "profiles": {"z": (B,), name: (n_windows, ...)},
+       "snapshots": {step: {name: array, "time": float}}, "units": {"series/time": "tau", ...}},
+      and, once a run finished, "final" (averaged profiles) and "summary" (dict).
+    """
+    with h5py.File(path, "r") as f:
+        out = {"scene": scene_from_json(f.attrs["scene"]), "params": params_from_json(f.attrs["params"]),
+               "jaxdem_version": f.attrs["jaxdem_version"],
+               "meta": {k: v for k, v in f.attrs.items() if k not in _RESERVED},
+               "series": {}, "profiles": {}, "snapshots": {}, "units": {}}
+        for group in ("series", "profiles"):
+            if group in f:
+                n = int(f[group].attrs.get("length", 0))
+                for k, ds in f[group].items():
+                    out[group][k] = ds[()] if ds.maxshape[0] is not None else ds[:n]
+                    out["units"][f"{group}/{k}"] = ds.attrs["units"]
+        if "final" in f:
+            out["final"] = {k: ds[()] for k, ds in f["final"].items()}
+            out["summary"] = json.loads(f["final"].attrs["summary"])
+        for name, g in f.get("snapshots", {}).items():
+            if name.isdigit():
+                out["snapshots"][int(g.attrs["step"])] = {"time": float(g.attrs["time"]),
+                                                          **{k: ds[()] for k, ds in g.items()}}
+    return out
+
+
+def _bounds(state: State, scene: Scene) -> np.ndarray:
+    """(3, 2) box bounds (d): [0, L] along periodic axes; along free axes the scene
+    extent widened to hold every grain (centre +- radius)."""
+    x, r = np.asarray(state.position, float), np.asarray(state.radius, float)[:, None]
+    lo = np.where(scene.periodic, 0.0, np.minimum(0.0, (x - r).min(0)))
+    hi = np.where(scene.periodic, scene.box, np.maximum(scene.box, (x + r).max(0)))
+    return np.stack([lo, hi], axis=1)
+
+
+def _columns(*arrays) -> np.ndarray:
+    return np.concatenate([np.asarray(a, float).reshape(len(arrays[0]), -1) for a in arrays], axis=1)
+
+
+def _write_rows(f, first_columns, values):
+    """Integer leading columns, then floats with round-trip precision."""
+    for ints, row in zip(first_columns, values):
+        f.write(" ".join([*map(str, ints), *(repr(float(v)) for v in row)]) + "\n")
+
+
+def write_lammps_dump(path, state: State, scene: Scene, step: Optional[int] = None, append: bool = False):
+    """Writes one LAMMPS text dump frame (`ITEM: ATOMS id type radius x y z vx vy vz`
+    [omegax omegay omegaz]; type 2 = frozen, 1 = mobile). `step` defaults to state.step."""
+    n = state.n_particles
+    ids = np.arange(1, n + 1)
+    types = np.where(np.asarray(state.frozen), 2, 1)
+    cols = [state.radius, state.position, state.velocity]
+    names = "id type radius x y z vx vy vz"
+    if state.angular_velocity is not None:
+        cols.append(state.angular_velocity)
+        names += " omegax omegay omegaz"
+    flags = " ".join("pp" if p else "ff" for p in scene.periodic)
+    with open(path, "a" if append else "w") as f:
+        f.write(f"ITEM: TIMESTEP\n{int(state.step) if step is None else step}\nITEM: NUMBER OF ATOMS\n{n}\n"
+                f"ITEM: BOX BOUNDS {flags}\n")
+        for lo, hi in _bounds(state, scene):
+            f.write(f"{float(lo)!r} {float(hi)!r}\n")
+        f.write(f"ITEM: ATOMS {names}\n")
+        _write_rows(f, zip(ids, types), _columns(*cols))
+
+
+def write_extxyz(path, state: State, scene: Scene, append: bool = False):
+    """Writes one extended-XYZ frame: species H (mobile) or He (frozen), symbols chosen
+    so that ASE reads the file; pos (d), velo (d/tau), radius (d), omega (rad/tau) when
+    rotating; Lattice = scene.box."""
+    lx, ly, lz = scene.box
+    props = "species:S:1:pos:R:3:velo:R:3:radius:R:1"
+    cols = [state.position, state.velocity, state.radius]
+    if state.angular_velocity is not None:
+        props += ":omega:R:3"
+        cols.append(state.angular_velocity)
+    pbc = " ".join("T" if p else "F" for p in scene.periodic)
+    species = np.where(np.asarray(state.frozen), "He", "H")
+    with open(path, "a" if append else "w") as f:
+        f.write(f'{state.n_particles}\nLattice="{lx!r} 0 0 0 {ly!r} 0 0 0 {lz!r}" Properties={props} '
+                f'pbc="{pbc}" step={int(state.step)}\n')
+        _write_rows(f, ((s,) for s in species), _columns(*cols))
+
+
+def write_lammps_data(path, state: State, scene: Scene):
+    """Writes a LAMMPS `atom_style sphere` data file (units lj, d = m = 1 in this
+    package's units): Atoms `id type diameter density x y z` with density =
+    mass / (pi/6 diameter^3), and Velocities `id vx vy vz wx wy wz` (zero spin when not
+    rotating). Types: 1 mobile, 2 frozen. Box bounds as in `write_lammps_dump`."""
+    n = state.n_particles
+    ids = np.arange(1, n + 1)
+    types = np.where(np.asarray(state.frozen), 2, 1)
+    diameter = 2.0 * np.asarray(state.radius, float)
+    density = np.asarray(state.mass, float) / (np.pi / 6.0 * diameter ** 3)
+    omega = np.zeros((n, 3)) if state.angular_velocity is None else state.angular_velocity
+    with open(path, "w") as f:
+        f.write(f"LAMMPS data file written by jaxdem {_version()}\n\n{n} atoms\n2 atom types\n\n")
+        for (lo, hi), axis in zip(_bounds(state, scene), "xyz"):
+            f.write(f"{float(lo)!r} {float(hi)!r} {axis}lo {axis}hi\n")
+        f.write("\nAtoms # sphere\n\n")
+        _write_rows(f, zip(ids, types), _columns(diameter, density, state.position))
+        f.write("\nVelocities\n\n")
+        _write_rows(f, ((i,) for i in ids), _columns(state.velocity, omega))

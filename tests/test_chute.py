@@ -1,0 +1,202 @@
+"""Chute scene, measurements, sweeps and the chute CLI.
+
+The physics checks run a small but honest chute (5.25 x 5.25 d, h = 8, rough base of
+frozen grains, reference grain): built once per module.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem import chute as CH
+from jaxdem import measure as M
+from jaxdem import PlaneWall, Scene, init_state, make_params, rollout
+from jaxdem.forces import kinematics, pair_contacts
+
+SMALL = CH.ChuteConfig(theta=24.0, height=8.0, lx=5.25, ly=5.25, seed=3)
+
+
+@pytest.fixture(scope="module")
+def chute():
+    return CH.build(SMALL, settle_steps=200_000)
+
+
+def _pile(n=40, seed=0):
+    """A loose random frictional configuration with some contacts (no dynamics)."""
+    rng = np.random.default_rng(seed)
+    scene = Scene(box=(5.0, 5.0, 8.0), boundary="periodic_xy", neighbor_method="cell")
+    params = make_params(scene)
+    x = []
+    while len(x) < n:
+        p = rng.uniform([0, 0, 0.5], [5, 5, 6.0])
+        d = np.asarray(x) - p if x else np.zeros((0, 3))
+        d[:, :2] -= 5.0 * np.round(d[:, :2] / 5.0)
+        if not x or np.min(np.linalg.norm(d, axis=1)) > 0.99:
+            x.append(p)
+    x = np.asarray(x)
+    v = rng.normal(size=(n, 3))
+    state = init_state(scene, params, x, 0.5, velocity=v, angular_velocity=rng.normal(size=(n, 3)),
+                       frozen=np.arange(n) < 4)
+    return scene, params, state
+
+
+def test_slab_sums_match_direct_computation():
+    """Binning, mass-weighted means, kinetic and contact stress (branch-vector split)
+    against a per-grain / per-pair numpy loop (forces from the pair kernel)."""
+    scene, params, state = _pile()
+    z0, dz, nb = 0.0, 1.5, 5
+    sums = M.slab_sums(scene, params, state, z0, dz, nb)
+    prof = M.profiles(sums, 1, z0, dz, 25.0)
+    x, v = np.asarray(state.position), np.asarray(state.velocity)
+    m, r, fr = np.asarray(state.mass), np.asarray(state.radius), np.asarray(state.frozen)
+    b = np.floor((x[:, 2] - z0) / dz).astype(int)
+    vol = 25.0 * dz
+    # the force on i from j, from the kernel; the branch vector recomputed here
+    kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
+                     state.angular_velocity, state.radius, state.mass, state.frozen)
+    d, n, out = pair_contacts(scene, params.replace(dt=jnp.zeros(())), kin, state.neighbor.idx, state.history)
+    idx = np.asarray(state.neighbor.idx)
+    f = np.stack([np.asarray(out.f_n) * np.asarray(c) for c in n], -1) + np.stack([np.asarray(c) for c in out.f_t], -1)
+    sigma_c = np.zeros((nb, 3, 3))
+    n_contacts = 0
+    for i in range(len(x)):
+        for k, j in enumerate(idx[i]):
+            if j >= len(x) or j < i or not np.any(f[i, k]):
+                continue  # each pair once
+            rij = x[i] - x[j]
+            rij[:2] -= 5.0 * np.round(rij[:2] / 5.0)
+            assert np.linalg.norm(rij) < r[i] + r[j]  # only touching pairs carry force
+            n_contacts += 1
+            lo, hi = sorted((x[i, 2] - rij[2], x[i, 2]))  # the branch segment's z range
+            for g in range(nb):
+                a, c = z0 + g * dz, z0 + (g + 1) * dz
+                sigma_c[g] += max(0.0, min(hi, c) - max(lo, a)) / (hi - lo) * np.outer(rij, f[i, k])
+    assert n_contacts > 0
+    for g in range(nb):
+        sel = (b == g) & ~fr
+        if not sel.any():
+            continue
+        mass = m[sel].sum()
+        vbar = (m[sel, None] * v[sel]).sum(0) / mass
+        dv = v[sel] - vbar
+        kin_s = (m[sel, None, None] * dv[:, :, None] * dv[:, None, :]).sum(0)
+        sig = (kin_s + sigma_c[g]) / vol
+        sig = 0.5 * (sig + sig.T)
+        np.testing.assert_allclose(prof["vx"][g], vbar[0], rtol=1e-12)
+        np.testing.assert_allclose(prof["phi"][g], (np.pi / 6 * (2 * r[sel]) ** 3).sum() / vol, rtol=1e-12)
+        np.testing.assert_allclose(prof["temperature"][g], np.sum(m[sel] * (dv ** 2).sum(1)) / (3 * mass), rtol=1e-10)
+        np.testing.assert_allclose(prof["sigma_zz"][g], sig[2, 2], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(prof["sigma_xz"][g], sig[0, 2], rtol=1e-10, atol=1e-12)
+
+
+def test_contact_stress_gradient_matches_finite_differences():
+    """d(total contact sigma_zz)/d(k_n, gamma_n) from jax.grad vs central differences."""
+    scene, params, state = _pile()
+
+    def szz(k_n, gamma_n):
+        p = params.replace(normal=params.normal.__class__(k_n, gamma_n))
+        return jnp.sum(M.slab_sums(scene, p, state, 0.0, 1.5, 5)["sigma_contact"][:, 2, 2])
+
+    k, g = params.normal.k_n, params.normal.gamma_n
+    grad = jax.grad(szz, argnums=(0, 1))(k, g)
+    for i, (h, a) in enumerate(((1e-2 * k, (k, g)), (1e-3 * g, (k, g)))):
+        plus = list(a); minus = list(a)
+        plus[i] = a[i] + h; minus[i] = a[i] - h
+        fd = (szz(*plus) - szz(*minus)) / (2 * h)
+        np.testing.assert_allclose(grad[i], fd, rtol=1e-6)  # linear in both: FD exact to round-off
+        assert abs(float(grad[i])) > 0
+
+
+def test_bagnold_fit_recovers_the_profile():
+    """A and R^2 = 1 for an exact Bagnold profile; a linear profile fits worse."""
+    h, a = 17.0, 0.037
+    z = np.arange(0.5, 17.0, 1.0)
+    fit_a, r2 = M.bagnold_fit(z, a * (h ** 1.5 - (h - z) ** 1.5), h)
+    np.testing.assert_allclose(fit_a, a, rtol=1e-12)
+    np.testing.assert_allclose(r2, 1.0, atol=1e-12)
+    _, r2_lin = M.bagnold_fit(z, 0.1 * z, h)
+    assert r2_lin < 0.99
+    with pytest.raises(ValueError, match="h = 3"):
+        M.bagnold_fit(np.array([5.0, 6.0]), np.array([1.0, 2.0]), 3.0)
+
+
+def test_flow_regime_classification():
+    """The stated criteria on constructed series."""
+    t = np.arange(300)
+    assert M.flow_regime(np.full(300, 0.8) + 1e-4 * np.sin(t), 30) == "steady"
+    assert M.flow_regime(0.1 + 0.01 * t, 30) == "accelerating"
+    assert M.flow_regime(np.exp(-t / 20.0), 30) == "no_flow"
+    assert M.flow_regime(1.0 - 0.002 * t, 30) == "transient"
+    assert M.flow_regime(np.ones(40), 30) == "transient"  # one window: undecided
+
+
+def test_chute_config_errors():
+    for kw, match in ((dict(theta=95.0), "theta"), (dict(height=0.0), "height"), (dict(lx=2.0), "lx"),
+                      (dict(base="bumpy"), "base"), (dict(polydispersity=0.6), "polydispersity")):
+        with pytest.raises(ValueError, match=match):
+            CH.ChuteConfig(**kw)
+
+
+def test_built_chute(chute):
+    """Settled pile over a frozen base: N from h, nothing below the base, all at rest,
+    gravity tilted to (sin theta, 0, -cos theta)."""
+    s = chute.state
+    fr = np.asarray(s.frozen)
+    x = np.asarray(s.position)
+    n_expected = SMALL.height * SMALL.lx * SMALL.ly * CH.PHI_NOMINAL / (np.pi / 6)
+    assert abs((~fr).sum() - n_expected) <= 1
+    assert fr.sum() > 0.8 * SMALL.lx * SMALL.ly  # base covers the floor (~1.1 grains per d^2 expected)
+    assert x[~fr, 2].min() > x[fr, 2].min()
+    v = np.asarray(s.velocity)[~fr]
+    assert 0.5 * np.mean(np.sum(v * v, 1)) < 1e-3  # settled (before tilting)
+    th = np.deg2rad(SMALL.theta)
+    np.testing.assert_allclose(np.asarray(chute.params.gravity), [np.sin(th), 0, -np.cos(th)], rtol=1e-12)
+    # settled pile height ~ h (PHI_NOMINAL sets N; the true packing differs by a few %)
+    top = np.sort(x[~fr, 2])[-int(0.1 * SMALL.lx * SMALL.ly)]
+    assert 0.75 * SMALL.height < top < 1.25 * SMALL.height
+
+
+def test_ensemble_over_tilt_equals_sequential(chute):
+    """A vmap sweep over theta in one call follows each member's own trajectory."""
+    thetas = [20.0, 26.0]
+    res = CH.run_chute(chute, 2000, sample_every=500, thetas=thetas)
+    for b, th in enumerate(thetas):
+        single = CH.run_chute(CH.tilt(chute, th), 2000, sample_every=500)
+        np.testing.assert_allclose(np.asarray(res["state"].position[b]), np.asarray(single["state"].position),
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res["series"]["mean_vx"][:, b], single["series"]["mean_vx"], rtol=1e-9, atol=1e-12)
+    assert res["series"]["mean_vx"][-1, 1] > res["series"]["mean_vx"][-1, 0]  # steeper flows faster
+
+
+def test_static_tilted_pile_force_balance(chute):
+    """Below theta_r the pile only creeps; without acceleration the measured stress
+    must balance gravity: -sigma_xz / sigma_zz = tan(theta) in the bulk and sigma_zz(z)
+    = the weight per area of the grains above z (tolerances next to the asserts)."""
+    theta = 12.0
+    c = CH.tilt(chute, theta)
+    res = CH.run_chute(c, 30_000, sample_every=1000, average_last=1 / 3)
+    assert np.all(res["series"]["kinetic_energy"][-10:] < 1e-3)  # quasi-static: accelerations << g
+    np.testing.assert_allclose(res["stress_ratio"], np.tan(np.deg2rad(theta)), rtol=0.01)  # static: exact balance
+    prof = res["profiles"]
+    x = np.asarray(res["state"].position)
+    mobile = ~np.asarray(res["state"].frozen)
+    m = np.asarray(res["state"].mass)[mobile]
+    bulk = M.bulk_slice(prof, 0.0, res["h"], margin=2.0)
+    assert bulk.sum() >= 3
+    # slab average of the weight per area above a plane z: each grain counts for the
+    # part of the slab below its centre
+    zc, dz = prof["z"], res["dz"]
+    below = np.clip((x[mobile, 2][None, :] - (zc[:, None] - dz / 2)) / dz, 0.0, 1.0)
+    weight = below @ m * np.cos(np.deg2rad(theta)) / (SMALL.lx * SMALL.ly)
+    np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)  # static balance, creep aside
+
+
+def test_steady_flow_stress_ratio_and_uniform_density():
+    """A steady flow (regime detected 'steady'): bulk -sigma_xz/sigma_zz = tan(theta)
+    within 3% and phi uniform in the bulk within 0.03."""
+    pytest.skip("sized by experiments first")

@@ -1,0 +1,296 @@
+"""Run files (round trips, interruption, bit-exact restart) and LAMMPS / XYZ export."""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem import io
+
+
+def gas(method="cell", dtype=jnp.float64, seed=0):
+    """48 frictional, rotating grains on a jittered lattice in a periodic 6^3 box with
+    random velocities (~2 d/tau): many contacts and neighbour rebuilds in 1 tau."""
+    scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic", neighbor_method=method, skin=0.1)
+    params = jd.make_params(scene, k_n=2e3, gamma_n=5.0, mu=0.5, dt=1e-3, gravity=(0.0, 0.0, 0.0), dtype=dtype)
+    rng = np.random.default_rng(seed)
+    lattice = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(3), indexing="ij"), -1).reshape(-1, 3)
+    x = (lattice + 0.5) * np.array([1.5, 1.5, 2.0]) + rng.uniform(-0.2, 0.2, lattice.shape)
+    frozen = np.arange(len(x)) < 2
+    state = jd.init_state(scene, params, x, 0.5, velocity=rng.normal(0.0, 2.0, x.shape),
+                          angular_velocity=rng.normal(0.0, 1.0, x.shape), frozen=frozen, dtype=dtype)
+    return scene, params, state
+
+
+def tilted_scene():
+    th = np.radians(27.0)
+    return jd.Scene(box=(8.0, 4.0, 12.0), walls=(jd.PlaneWall((0.0, 0.0, 1.0)),
+                                                 jd.PlaneWall((np.sin(th), 0.3, np.cos(th)))))
+
+
+def test_scene_and_params_json_round_trip():
+    scene = tilted_scene()
+    assert io.scene_from_json(io.scene_to_json(scene)) == scene
+    assert hash(io.scene_from_json(io.scene_to_json(scene))) == hash(scene)
+    for dtype in (jnp.float64, jnp.float32):
+        params = jd.make_params(scene, k_n=1.234567891e5, mu=0.3, gravity=(0.4, 0.0, -0.9),
+                                wall_offset=(0.0, 1.1), dtype=dtype)
+        back = io.params_from_json(io.params_to_json(params))
+        assert jax.tree.structure(back) == jax.tree.structure(params)
+        for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params)):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    frictionless = jd.Scene(friction=False)
+    back = io.params_from_json(io.params_to_json(jd.make_params(frictionless)))
+    assert back.tangential is None and back.wall_offset.shape == (0,)
+
+
+def test_series_profiles_snapshots_round_trip(tmp_path):
+    scene, params, state = gas()
+    rng = np.random.default_rng(1)
+    chunks = [{"time": rng.random(5), "kinetic_energy": rng.random(5), "mean_v": rng.random((5, 3))}
+              for _ in range(3)]
+    z = np.linspace(0.5, 5.5, 6)
+    windows = [{"z": z, "phi": rng.random(6), "vx": rng.random(6)} for _ in range(2)]
+    path = tmp_path / "run.h5"
+    with io.RunFile(path, scene, params, meta={"theta": 24.5, "height": 20, "seed": 3}) as rf:
+        for c in chunks:
+            rf.append_series(c, units={"mean_v": "d/tau"})
+        for w in windows:
+            rf.append_profiles(w)
+        rf.write_snapshot(state, time=0.0)
+        later = state.replace(step=state.step + 7, position=state.position + 0.25)
+        rf.write_snapshot(later, time=0.007)
+    run = io.read_run(path)
+    assert run["scene"] == scene and io.params_to_json(run["params"]) == io.params_to_json(params)
+    assert run["meta"] == {"theta": 24.5, "height": 20, "seed": 3}
+    for k in chunks[0]:
+        np.testing.assert_array_equal(run["series"][k], np.concatenate([c[k] for c in chunks]))
+    np.testing.assert_array_equal(run["profiles"]["z"], z)
+    for k in ("phi", "vx"):
+        np.testing.assert_array_equal(run["profiles"][k], np.stack([w[k] for w in windows]))
+    assert run["units"] == {"series/time": "tau", "series/kinetic_energy": "mgd", "series/mean_v": "d/tau",
+                            "profiles/z": "d", "profiles/phi": "1", "profiles/vx": "d/tau"}
+    assert sorted(run["snapshots"]) == [0, 7]
+    snap = run["snapshots"][7]
+    assert snap["time"] == 0.007
+    for k in ("position", "velocity", "angular_velocity", "radius", "mass", "frozen"):
+        np.testing.assert_array_equal(snap[k], np.asarray(getattr(later, k)))
+    # appending to the run later continues every series
+    with io.RunFile(path, mode="a") as rf:
+        rf.append_series(chunks[0])
+        with pytest.raises(ValueError, match="keys"):
+            rf.append_series({"time": np.zeros(2)})
+        with pytest.raises(ValueError, match="z differs"):
+            rf.append_profiles({"z": z + 1, "phi": z, "vx": z})
+    assert len(io.read_run(path)["series"]["time"]) == 20
+    with pytest.raises(ValueError, match="scene differs"):
+        io.RunFile(path, jd.Scene(), mode="a")
+    with pytest.raises(ValueError, match="no units"):
+        with io.RunFile(tmp_path / "u.h5", scene, params) as rf:
+            rf.append_series({"mystery": np.zeros(3)})
+
+
+@pytest.mark.parametrize("method,dtype", [("cell", jnp.float64), ("all_pairs", jnp.float64),
+                                          ("cell", jnp.float32)])
+def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype):
+    scene, params, state = gas(method, dtype)
+    n = 500
+    full, refs, _ = jd.run(scene, params, state, 2 * n, chunk=n, observe=lambda s: s.neighbor.reference_position)
+    half, _, _ = jd.run(scene, params, state, n, chunk=n)
+    rebuilds = np.sum(np.any(np.diff(np.asarray(refs)[n:], axis=0) != 0, axis=(1, 2)))
+    assert rebuilds >= 5, rebuilds                        # the second chunk rebuilds the list
+    assert float(jnp.abs(half.history).max()) > 1e-3       # live tangential springs are saved
+    path = tmp_path / "ck.h5"
+    with io.RunFile(path, scene, params) as rf:
+        rf.write_checkpoint(half.replace(position=half.position + 1.0))  # replaced by the next write
+        rf.write_checkpoint(half)
+    scene2, params2, restored = io.load_checkpoint(path)
+    assert scene2 == scene
+    assert jax.tree.structure(restored) == jax.tree.structure(half)
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(half)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    end, _, _ = jd.run(scene2, params2, restored, n, chunk=n)
+    for k in ("position", "velocity", "angular_velocity", "history", "force", "torque", "force_prev", "step"):
+        assert np.array_equal(np.asarray(getattr(end, k)), np.asarray(getattr(full, k))), k  # bit-exact
+    np.testing.assert_array_equal(end.neighbor.idx, full.neighbor.idx)
+    # Control: the same restart with force_prev re-initialised from the current force
+    # (what rebuilding the state with init_state/initial_forces would give) drifts.
+    naive = restored.replace(force_prev=jnp.stack([restored.force, restored.force]))
+    other, _, _ = jd.run(scene, params, naive, n, chunk=n)
+    assert not np.array_equal(np.asarray(other.position), np.asarray(full.position))
+
+def test_keyboard_interrupt_keeps_completed_chunks(tmp_path, monkeypatch):
+    scene, params, state = gas("all_pairs")
+    path = tmp_path / "run.h5"
+    chunk = lambda i: {"time": np.arange(3.0) + 3 * i, "kinetic_energy": np.ones(3)}
+    with pytest.raises(KeyboardInterrupt):
+        with io.RunFile(path, scene, params) as rf:
+            rf.append_series(chunk(0))
+            rf.append_series(chunk(1))
+            rf.write_checkpoint(state)
+            original = h5py.Dataset.__setitem__
+            calls = []
+
+            def interrupted(self, key, value):  # Ctrl-C in the middle of the third chunk
+                calls.append(key)
+                if len(calls) == 2:
+                    raise KeyboardInterrupt
+                original(self, key, value)
+
+            monkeypatch.setattr(h5py.Dataset, "__setitem__", interrupted)
+            rf.append_series(chunk(2))
+    monkeypatch.undo()
+    assert len(calls) == 2  # the first key of chunk 3 was written, the second not
+    run = io.read_run(path)
+    np.testing.assert_array_equal(run["series"]["time"], np.arange(6.0))
+    assert len(run["series"]["kinetic_energy"]) == 6
+    with io.RunFile(path, mode="a") as rf:  # the torn rows are overwritten on resume
+        rf.append_series(chunk(2))
+    np.testing.assert_array_equal(io.read_run(path)["series"]["time"], np.arange(9.0))
+    assert np.array_equal(io.load_checkpoint(path)[2].position, state.position)
+
+    # Ctrl-C while a new checkpoint is written: the old one loads; after it was written
+    # but before the rename: the new one loads.
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    for method, step in (("create_dataset", int(state.step)), ("move", int(state.step) + 5)):
+        with io.RunFile(path, mode="a") as rf:
+            monkeypatch.setattr(h5py.Group, method, interrupt)
+            with pytest.raises(KeyboardInterrupt):
+                rf.write_checkpoint(state.replace(step=state.step + 5))
+        monkeypatch.undo()
+        assert int(io.load_checkpoint(path)[2].step) == step
+
+CHILD = """
+import sys, time
+import numpy as np
+import jaxdem as jd
+from jaxdem import io
+scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic")
+with io.RunFile(sys.argv[1], scene, jd.make_params(scene)) as rf:
+    for i in range(3):
+        rf.append_series({"time": np.arange(4.0) + 4 * i})
+        if i == 1:
+            print("flushed", flush=True)
+            time.sleep(60)
+"""
+
+
+def test_sigkill_after_flush_keeps_chunks(tmp_path):
+    path = tmp_path / "run.h5"
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(CHILD), str(path)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "flushed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    np.testing.assert_array_equal(io.read_run(path)["series"]["time"], np.arange(8.0))
+
+
+def _parse_lammps_dump(path):
+    lines = open(path).read().splitlines()
+    return (int(lines[1]), int(lines[3]), lines[4].split()[3:], np.loadtxt(lines[5:8]),
+            lines[8].split()[2:], np.loadtxt(lines[9:]))
+
+
+def test_lammps_dump_and_extxyz(tmp_path):
+    scene, params, state = gas()
+    state = state.replace(step=state.step + 12)
+    dump = tmp_path / "a.dump"
+    io.write_lammps_dump(dump, state, scene)
+    step, n, flags, bounds, names, rows = _parse_lammps_dump(dump)
+    assert (step, n, flags) == (12, state.n_particles, ["pp", "pp", "pp"])
+    np.testing.assert_array_equal(bounds, [[0, 6], [0, 6], [0, 6]])
+    assert names == "id type radius x y z vx vy vz omegax omegay omegaz".split()
+    np.testing.assert_array_equal(rows[:, 0], np.arange(1, n + 1))
+    np.testing.assert_array_equal(rows[:, 1], np.where(state.frozen, 2, 1))
+    np.testing.assert_array_equal(rows[:, 2], state.radius)  # repr() floats: exact
+    np.testing.assert_array_equal(rows[:, 3:6], state.position)
+    np.testing.assert_array_equal(rows[:, 6:9], state.velocity)
+    np.testing.assert_array_equal(rows[:, 9:12], state.angular_velocity)
+
+    xyz = tmp_path / "a.xyz"
+    io.write_extxyz(xyz, state, scene)
+    io.write_extxyz(xyz, state.replace(position=state.position * 0.5), scene, append=True)
+    lines = open(xyz).read().splitlines()
+    assert lines[0] == str(n) and len(lines) == 2 * (n + 2)
+    assert 'Lattice="6.0 0 0 0 6.0 0 0 0 6.0"' in lines[1] and 'pbc="T T T"' in lines[1]
+    assert "Properties=species:S:1:pos:R:3:velo:R:3:radius:R:1:omega:R:3" in lines[1]
+    table = np.array([l.split() for l in lines[2:n + 2]])
+    np.testing.assert_array_equal(table[:, 0], np.where(state.frozen, "He", "H"))
+    values = table[:, 1:].astype(float)
+    np.testing.assert_array_equal(values[:, 0:3], state.position)
+    np.testing.assert_array_equal(values[:, 3:6], state.velocity)
+    np.testing.assert_array_equal(values[:, 6], state.radius)
+    np.testing.assert_array_equal(values[:, 7:10], state.angular_velocity)
+    second = np.array([l.split()[1:4] for l in lines[n + 4:]], float)
+    np.testing.assert_array_equal(second, state.position * 0.5)
+
+
+def chute_state():
+    """Frictionless x,y-periodic slab with grains above and below the scene's z extent."""
+    scene = jd.Scene(box=(5.0, 5.0, 4.0), boundary="periodic_xy", friction=False)
+    params = jd.make_params(scene)
+    rng = np.random.default_rng(2)
+    g = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(5), indexing="ij"), -1).reshape(-1, 3)
+    x = (g + 0.5) * 1.25 + rng.uniform(-0.1, 0.1, g.shape) - np.array([0.0, 0.0, 1.0])
+    radius = rng.uniform(0.4, 0.5, len(x))
+    state = jd.init_state(scene, params, x, radius, mass=rng.uniform(0.5, 1.5, len(x)),
+                          velocity=rng.normal(size=x.shape), frozen=x[:, 2] < 0.5)
+    return scene, state
+
+
+def _read_lammps_data(path):
+    text = open(path).read()
+    atoms = np.loadtxt(text.split("Atoms # sphere")[1].split("Velocities")[0].strip().splitlines())
+    velocities = np.loadtxt(text.split("Velocities")[1].strip().splitlines())
+    bounds = np.array([[float(v) for v in l.split()[:2]] for l in text.splitlines() if l.endswith("hi")])
+    return atoms, velocities, bounds
+
+
+def test_lammps_data_file(tmp_path):
+    scene, state = chute_state()
+    x, r = np.asarray(state.position), np.asarray(state.radius)
+    assert x[:, 2].min() - r.min() < 0 and x[:, 2].max() > scene.box[2]  # outside the z extent
+    path = tmp_path / "in.data"
+    io.write_lammps_data(path, state, scene)
+    atoms, velocities, bounds = _read_lammps_data(path)
+    np.testing.assert_array_equal(bounds[:2], [[0, 5], [0, 5]])
+    assert np.all(x[:, 2] - r >= bounds[2, 0]) and np.all(x[:, 2] + r <= bounds[2, 1])
+    np.testing.assert_array_equal(atoms[:, 0], np.arange(1, len(x) + 1))
+    np.testing.assert_array_equal(atoms[:, 1], np.where(state.frozen, 2, 1))
+    np.testing.assert_array_equal(atoms[:, 2], 2 * r)
+    np.testing.assert_allclose(np.pi / 6 * atoms[:, 2] ** 3 * atoms[:, 3], state.mass, rtol=1e-15)  # f64 round-off
+    np.testing.assert_array_equal(atoms[:, 4:7], x)
+    np.testing.assert_array_equal(velocities[:, 1:4], state.velocity)
+    np.testing.assert_array_equal(velocities[:, 4:7], 0.0)  # frictionless: no spin
+
+    if not shutil.which("lmp"):
+        pytest.skip("LAMMPS (lmp) not installed")
+    (tmp_path / "in.lmp").write_text(textwrap.dedent("""\
+        units lj
+        atom_style sphere
+        boundary p p f
+        read_data in.data
+        write_dump all custom out.dump id x y z vx vy vz mass radius modify sort id format float %.17g
+        run 0
+        """))
+    subprocess.run(["lmp", "-in", "in.lmp", "-log", "none", "-screen", "none"], cwd=tmp_path, check=True,
+                   timeout=60)
+    rows = np.loadtxt(tmp_path / "out.dump", skiprows=9)
+    np.testing.assert_array_equal(rows[:, 0], np.arange(1, len(x) + 1))
+    np.testing.assert_array_equal(rows[:, 1:4], x)  # %.17g: exact
+    np.testing.assert_array_equal(rows[:, 4:7], state.velocity)
+    np.testing.assert_allclose(rows[:, 7], state.mass, rtol=1e-15)  # LAMMPS recomputes it from density
+    np.testing.assert_array_equal(rows[:, 8], r)
