@@ -238,7 +238,8 @@ def ensemble(chutes, thetas=None):
 
 def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float = 1.0,
               window: Optional[int] = None, average_last: float = 0.5, writer=None,
-              snapshot_every: Optional[int] = None, progress: bool = False, thetas=None, seeds=None):
+              snapshot_every: Optional[int] = None, progress: bool = False, thetas=None, seeds=None,
+              resume: Optional[dict] = None):
     """Runs a chute (or a tilt/seed ensemble) and measures it.
 
     Every `sample_every` steps (one jitted chunk) the bulk series (mean_vx,
@@ -252,7 +253,10 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
         several); `seeds`: more `Chute`s (other seeds) to include, each at every theta.
       writer: an `io.RunFile` receiving series and profile windows after every chunk,
         and (single systems) snapshots every `snapshot_every` steps and a restart
-        checkpoint after every chunk, so an interrupted run keeps everything done.
+        checkpoint after every chunk (with the measurement accumulators), so an
+        interrupted run keeps everything done and `resume_chute` continues it.
+      resume: internal, from `resume_chute`: {"series": earlier rows, "extra": the
+        checkpoint's accumulators}; `chute.state` is then the checkpointed state.
     Returns:
       dict (numpy) with series, profiles, and per run (lists for an ensemble):
       mean_vx, regime, phi_bulk, bagnold_A, bagnold_r2, stress_ratio, h, plus
@@ -278,17 +282,26 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     n_samples = n_steps // sample_every
     first_avg = int(np.floor(n_samples * (1.0 - average_last)))
     series, acc, window_acc = [], None, None
+    start = 0
+    if resume is not None:
+        start = int(chute.state.step)
+        if start % sample_every or start > n_steps:
+            raise ValueError(f"checkpoint step {start} is not a sample boundary of {sample_every} within {n_steps}")
+        old = resume["series"]
+        series = [{key: old[key][r] for key in old} for r in range(start // sample_every)]
+        acc, window_acc = (_unflatten(resume["extra"], name) for name in ("acc", "window"))
     window = window or max(n_samples // 5, 1)
     n_mobile = int(np.sum(~np.asarray(chute.state.frozen)))
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=n_steps, unit="step", dynamic_ncols=True)
+        bar = tqdm(total=n_steps, initial=start, unit="step", dynamic_ncols=True)
     timing = dict(t0=None, steps=0)
     dt = float(np.asarray(params.dt).reshape(-1)[0])
 
     def on_chunk(done, s):
         nonlocal acc, window_acc
+        done += start
         if timing["t0"] is None:  # the first chunk includes compilation
             timing["t0"] = time.perf_counter()
         else:
@@ -308,7 +321,7 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
             if not batched:  # snapshots and restart checkpoints are per system
                 if snapshot_every and done % snapshot_every == 0:
                     writer.write_snapshot(s, done * dt)
-                writer.write_checkpoint(s)
+                writer.write_checkpoint(s, extra={**_flatten(acc, "acc"), **_flatten(window_acc, "window")})
         if k % window == 0:
             window_acc = None
         if bar is not None:
@@ -326,7 +339,7 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
         return {key: per[0][key] if key == "z" else np.stack([p[key] for p in per]) for key in per[0]}
 
     try:
-        final, _, regrowths = run(scene, params, state, n_samples * sample_every, chunk=sample_every,
+        final, _, regrowths = run(scene, params, state, n_samples * sample_every - start, chunk=sample_every,
                                   ensemble=batched, progress=on_chunk)
     finally:
         if bar is not None:
@@ -367,6 +380,37 @@ def summarize(prof, mean_vx, window, config: ChuteConfig, theta):
                 phi_bulk=float(np.mean(prof["phi"][bulk])) if bulk.any() else float("nan"),
                 stress_ratio=float(-np.sum(prof["sigma_xz"][bulk]) / np.sum(szz)) if bulk.any() else float("nan"),
                 bagnold_A=a, bagnold_r2=r2, theta=float(theta))
+
+
+def _flatten(sums, name):
+    return {} if sums is None else {f"{name}/{k}": np.asarray(v) for k, v in sums.items()}
+
+
+def _unflatten(extra, name):
+    got = {k.split("/", 1)[1]: jnp.asarray(v) for k, v in extra.items() if k.startswith(name + "/")}
+    return got or None
+
+
+def resume_chute(path, progress: bool = False):
+    """Continues an interrupted `jaxdem chute` run from its HDF5 checkpoint, appending
+    to the same file; bit-identical to the uninterrupted run. Returns the `run_chute`
+    result."""
+    import json as _json
+    from . import io
+    scene, params, state = io.load_checkpoint(path)
+    run_file = io.read_run(path)
+    meta = run_file["meta"]
+    if meta.get("job") != "chute":
+        raise ValueError(f"{path}: only single chute runs can be resumed (job = {meta.get('job')!r})")
+    config = ChuteConfig(**_json.loads(meta["config"]))
+    chute = Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
+    extra = io.load_checkpoint_extra(path)
+    with io.RunFile(path, mode="a") as writer:
+        res = run_chute(chute, int(meta["steps"]), sample_every=int(meta["sample_every"]), dz=float(meta["dz"]),
+                        writer=writer, snapshot_every=int(meta["snapshot_every"]) or None, progress=progress,
+                        resume=dict(series=run_file["series"], extra=extra))
+        writer.write_final(res["profiles"], summary_of(res))
+    return res
 
 
 SUMMARY_KEYS = ("mean_vx", "regime", "phi_bulk", "bagnold_A", "bagnold_r2", "stress_ratio", "h", "theta")

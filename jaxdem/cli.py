@@ -67,7 +67,7 @@ def _run_chute_job(args, thetas=None):
     config, chute = _chute_setup(args)
     meta = dict(job="sweep" if thetas is not None else "chute", config=json.dumps(dataclasses.asdict(config)),
                 steps=args.steps, sample_every=args.sample_every, dz=args.dz, z_base=chute.z_base,
-                settle_steps=chute.settle_steps)
+                settle_steps=chute.settle_steps, snapshot_every=args.snapshot_every or 0, float64=bool(args.float64))
     if thetas is not None:
         meta["thetas"] = np.asarray(thetas, float)
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
@@ -83,7 +83,20 @@ def _run_chute_job(args, thetas=None):
 
 
 def _chute(args):
-    out = _run_chute_job(args)
+    if args.resume:
+        import h5py
+        with h5py.File(args.resume, "r") as f:
+            args.float64 = bool(f.attrs.get("float64", False))  # the run's precision
+        _x64(args)
+        from . import chute as CH
+        res = CH.resume_chute(args.resume, progress=not args.quiet)
+        out = CH.summary_of(res)
+        if args.plot:
+            from .plot import plot_file
+            out["figures"] = plot_file(args.resume)
+        args.out = out["out"] = args.resume
+    else:
+        out = _run_chute_job(args)
     if args.json:
         print(json.dumps(out))
     else:
@@ -181,6 +194,8 @@ def build_parser():
 
     c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
     c.add_argument("--theta", type=float, default=None, help="tilt angle (degrees), 0 <= theta < 90 (default 24)")
+    c.add_argument("--resume", default=None, metavar="FILE",
+                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
     _chute_arguments(c)
     c.set_defaults(func=_chute)
 

@@ -314,12 +314,15 @@ def load_checkpoint(path, scene: Optional[Scene] = None):
 
 
 def load_checkpoint_extra(path) -> dict:
-    """The `extra` arrays of the checkpoint (name -> numpy array; empty if none)."""
+    """The `extra` arrays of the checkpoint (path below /checkpoint/extra -> numpy
+    array; empty if none)."""
     with h5py.File(path, "r") as f:
         g = f["checkpoint"] if "checkpoint" in f else f.get("checkpoint.partial")
         if g is None or "extra" not in g:
             return {}
-        return {k: ds[()] for k, ds in g["extra"].items()}
+        out = {}
+        g["extra"].visititems(lambda k, obj: out.update({k: obj[()]}) if isinstance(obj, h5py.Dataset) else None)
+        return out
 
 
 def read_run(path) -> dict:

@@ -200,3 +200,91 @@ def test_steady_flow_stress_ratio_and_uniform_density():
     """A steady flow (regime detected 'steady'): bulk -sigma_xz/sigma_zz = tan(theta)
     within 3% and phi uniform in the bulk within 0.03."""
     pytest.skip("sized by experiments first")
+
+
+TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000", "--steps", "3000",
+        "--sample-every", "500", "--quiet", "--json"]
+
+
+def _cli_json(capsys, argv):
+    from jaxdem.cli import main
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_cli_chute_json_file_and_plot(tmp_path, capsys):
+    """`jaxdem chute --json` keys, the HDF5 file's content, and `jaxdem plot`."""
+    from jaxdem import io
+    out = _cli_json(capsys, ["chute", *TINY, "--float64", "--plot", "--snapshot-every", "1500",
+                             "--out", str(tmp_path / "run.h5")])
+    for key in ("mean_vx", "regime", "phi_bulk", "bagnold_A", "stress_ratio", "particle_steps_per_s", "z", "vx", "phi"):
+        assert key in out
+    assert len(out["z"]) == len(out["vx"]) == len(out["phi"])
+    run = io.read_run(tmp_path / "run.h5")
+    assert len(run["series"]["mean_vx"]) == 6  # one sample per chunk
+    window = max(6 // 5, 1)  # default: a fifth of the samples
+    np.testing.assert_allclose(run["series"]["mean_vx"][-window:].mean(), out["mean_vx"], rtol=1e-12)
+    assert sorted(run["snapshots"]) == [1500, 3000]
+    assert run["summary"]["regime"] == out["regime"] and run["units"]["series/mean_vx"] == "d/tau"
+    for png in out["figures"]:
+        assert os.path.getsize(png) > 1000
+    assert _cli_json(capsys, ["plot", str(tmp_path / "run.h5"), "--json"])["figures"] == out["figures"]
+
+
+def test_cli_chute_resume_is_bit_exact(tmp_path, capsys, monkeypatch):
+    """A run interrupted after 3 of 6 chunks and resumed from its file ends with the
+    same state, series and summary as the uninterrupted run."""
+    import h5py
+    from jaxdem import io
+    full = _cli_json(capsys, ["chute", *TINY, "--float64", "--out", str(tmp_path / "full.h5")])
+    calls = {"n": 0}
+    original = io.RunFile.append_series
+
+    def interrupt(self, data, units=None):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return original(self, data, units)
+
+    monkeypatch.setattr(io.RunFile, "append_series", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        _cli_json(capsys, ["chute", *TINY, "--float64", "--out", str(tmp_path / "cut.h5")])
+    monkeypatch.setattr(io.RunFile, "append_series", original)
+    assert len(io.read_run(tmp_path / "cut.h5")["series"]["mean_vx"]) == 3
+    resumed = _cli_json(capsys, ["chute", "--resume", str(tmp_path / "cut.h5"), "--quiet", "--json"])
+    for key in ("mean_vx", "regime", "phi_bulk", "stress_ratio", "bagnold_A", "vx", "phi"):
+        assert resumed[key] == full[key], key
+    a, b = io.read_run(tmp_path / "full.h5"), io.read_run(tmp_path / "cut.h5")
+    for key in a["series"]:
+        assert np.array_equal(a["series"][key], b["series"][key]), key
+    with h5py.File(tmp_path / "full.h5") as fa, h5py.File(tmp_path / "cut.h5") as fb:
+        for key in ("position", "velocity", "angular_velocity", "history", "step"):
+            assert np.array_equal(fa["checkpoint"][key][()], fb["checkpoint"][key][()]), key
+
+
+def test_cli_sweep_and_bad_input(tmp_path, capsys):
+    out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", *TINY, "--out", str(tmp_path / "sweep.h5")])
+    assert out["theta"] == [20.0, 26.0] and len(out["regime"]) == 2 and len(out["vx"]) == 2
+    from jaxdem.cli import main
+    assert main(["chute", *TINY, "--theta", "95", "--out", str(tmp_path / "x.h5")]) == 2
+    assert "theta must be in [0, 90)" in capsys.readouterr().err
+
+
+def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
+    """With two (forced host) devices the batch is split across them; the result is the
+    same as on one device."""
+    code = ("import json, sys, jax, numpy as np; jax.config.update('jax_enable_x64', True);"
+            "from jaxdem import chute as CH;"
+            "c = CH.build(CH.ChuteConfig(lx=4, ly=4, height=3), settle_steps=4000);"
+            "r = CH.run_chute(c, 1000, sample_every=500, thetas=[20.0, 24.0, 28.0]);"
+            "print(json.dumps(dict(n=jax.device_count(), x=np.asarray(r['state'].position).tolist())))")
+    outs = []
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+        p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    assert [o["n"] for o in outs] == [1, 2]
+    x1, x2 = np.asarray(outs[0]["x"]), np.asarray(outs[1]["x"])
+    assert x2.shape[0] == 4  # padded to a multiple of the device count
+    np.testing.assert_allclose(x2[:3], x1, rtol=0, atol=1e-10)
