@@ -196,12 +196,6 @@ def test_static_tilted_pile_force_balance(chute):
     np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)  # static balance, creep aside
 
 
-def test_steady_flow_stress_ratio_and_uniform_density():
-    """A steady flow (regime detected 'steady'): bulk -sigma_xz/sigma_zz = tan(theta)
-    within 3% and phi uniform in the bulk within 0.03."""
-    pytest.skip("sized by experiments first")
-
-
 TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000", "--steps", "3000",
         "--sample-every", "500", "--quiet", "--json"]
 
@@ -288,3 +282,23 @@ def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
     x1, x2 = np.asarray(outs[0]["x"]), np.asarray(outs[1]["x"])
     assert x2.shape[0] == 4  # padded to a multiple of the device count
     np.testing.assert_allclose(x2[:3], x1, rtol=0, atol=1e-10)
+
+
+@pytest.mark.slow
+def test_chute_above_theta_max_accelerates_and_stays_finite(chute):
+    """Hard case (#4): at 35 deg (above theta_max) the flow accelerates; nothing breaks:
+    finite state, no grain lost through the base, no contact dropped (list error clean)."""
+    res = CH.run_chute(CH.tilt(chute, 35.0), 40_000, sample_every=2000)
+    s = res["state"]
+    assert res["regime"] == "accelerating"
+    v, t = res["series"]["mean_vx"], res["series"]["time"]
+    half = len(v) // 2
+    assert np.polyfit(t[half:], v[half:], 1)[0] > 0.01  # still accelerating at > 1% of g at the end
+    for leaf in jax.tree.leaves(s):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    fr = np.asarray(s.frozen)
+    x = np.asarray(s.position)
+    assert x.shape == chute.state.position.shape and np.array_equal(fr, np.asarray(chute.state.frozen))
+    assert x[~fr, 2].min() > x[fr, 2].min()  # none fell through the base
+    assert int(s.neighbor.error.code) == 0
