@@ -120,9 +120,11 @@ def rough_base(lx, ly, seed=0, thickness=ROUGH_BASE_THICKNESS):
     """Frozen base grain centres (M, 3): a slab of a random packing poured on a floor.
 
     A frictionless, strongly damped packing of ~4 layers is settled on a flat wall; the
-    grains with centres in a slab of `thickness` d taken 1.5 d above the floor (away
-    from the wall's layering) are kept and shifted so their mean centre is at z = -0.5
-    (mean top surface at z = 0).
+    M = 0.6 Lx Ly thickness / (pi/6) grains (a slab of `thickness` d at packing 0.6)
+    whose centres are nearest the plane 1.5 d + thickness/2 above the floor (away from
+    the wall's layering) are kept and shifted so their mean centre is at z = -0.5 (mean
+    top surface at z = 0). M depends on the box alone, so bases of every seed stack
+    into one ensemble.
     """
     rng = np.random.default_rng([seed, 1])
     n = int(4.0 * lx * ly * 0.6 / (np.pi / 6))
@@ -134,8 +136,8 @@ def rough_base(lx, ly, seed=0, thickness=ROUGH_BASE_THICKNESS):
     state = init_state(scene, params, x, 0.5)
     state, _ = _settle(scene, params, state, max_steps=40_000, ke=1e-3)  # structure only
     z = np.asarray(state.position)
-    keep = (z[:, 2] >= 1.5) & (z[:, 2] < 1.5 + thickness)
-    base = z[keep]
+    m = int(0.6 * lx * ly * thickness / (np.pi / 6))
+    base = z[np.argsort(np.abs(z[:, 2] - (1.5 + 0.5 * thickness)), kind="stable")[:m]]
     base[:, 2] -= base[:, 2].mean() + 0.5
     return base
 
@@ -187,7 +189,9 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     position = np.concatenate([base, fill])
     radius = np.concatenate([np.full(len(base), 0.5), 0.5 * diam])
     frozen = np.concatenate([np.ones(len(base), bool), np.zeros(n_flow, bool)])
-    box_z = float(max(fill[:, 2].max() + 2.0, 4.0 * (config.max_diameter + 0.2)))
+    # z extent laying out the cell list (from the config alone, so every seed has the same scene)
+    per_layer = int(config.lx // spacing) * int(config.ly // spacing)
+    box_z = float(np.ceil(max(2.0 + spacing * (1 + -(-n_flow // per_layer)), 4.0 * (config.max_diameter + 0.2))))
     friction = mu > 0
     scene = _scene(config, friction, normal, integrator, limit_damping, box_z)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
@@ -418,9 +422,12 @@ SUMMARY_KEYS = ("mean_vx", "regime", "phi_bulk", "bagnold_A", "bagnold_r2", "str
 
 def summary_of(result) -> dict:
     """The JSON-ready summary of a `run_chute` result (the CLI's `--json` keys):
-    SUMMARY_KEYS (lists for an ensemble), particle_steps_per_s, n_grains (mobile),
+    SUMMARY_KEYS (lists for an ensemble, with members: [seed, theta] each),
+    particle_steps_per_s, n_grains (mobile per member),
     regrowths, and the averaged profiles z, vx, phi (per member for an ensemble)."""
     out = {k: result[k] for k in SUMMARY_KEYS}
+    if "members" in result:
+        out["members"] = [list(m) for m in result["members"]]
     prof = result["profiles"]
     out.update(particle_steps_per_s=result["particle_steps_per_s"], n_grains=result["n_mobile"],
                regrowths=result["regrowths"], z=prof["z"],

@@ -70,9 +70,19 @@ def _run_chute_job(args, thetas=None):
                 settle_steps=chute.settle_steps, snapshot_every=args.snapshot_every or 0, float64=bool(args.float64))
     if thetas is not None:
         meta["thetas"] = np.asarray(thetas, float)
+    others = []
+    for seed in getattr(args, "seeds", None) or []:
+        if seed != config.seed:
+            others.append(CH.build(dataclasses.replace(config, seed=seed), k_n=args.k_n, gamma_n=args.gamma_n,
+                                   k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu, dt=args.dt, normal=args.model,
+                                   integrator=args.integrator, limit_damping=args.limit_damping,
+                                   settle_steps=args.settle_steps))
+    if others:
+        meta["seeds"] = np.asarray([config.seed] + [o.config.seed for o in others])
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
         res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
-                           snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas)
+                           snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas,
+                           seeds=others or None)
         writer.write_final(res["profiles"], CH.summary_of(res))
     out = CH.summary_of(res)
     if args.plot:
@@ -119,12 +129,15 @@ def _parse_range(text):
 def _sweep(args):
     thetas = _parse_range(args.theta_range)
     args.theta = thetas[0]
+    if args.seeds:
+        args.seeds = [int(v) for v in args.seeds.split(",")]
+        args.seed = args.seeds[0]
     out = _run_chute_job(args, thetas=thetas)
     if args.json:
         print(json.dumps(out))
     else:
-        for th, reg, v in zip(out["theta"], out["regime"], out["mean_vx"]):
-            print(f"theta = {th:6.2f} deg: {reg:12s} <v_x> = {v:.4g} d/tau")
+        for (seed, th), reg, v in zip(out["members"], out["regime"], out["mean_vx"]):
+            print(f"seed {seed}, theta = {th:6.2f} deg: {reg:12s} <v_x> = {v:.4g} d/tau")
         print(f"{out['particle_steps_per_s']:.3g} particle-steps/s; wrote {args.out}")
 
 
@@ -202,6 +215,7 @@ def build_parser():
     c = sub.add_parser("sweep", help="ensemble of chutes over tilt angles in one compiled call")
     c.add_argument("--theta", dest="theta_range", default="18:28:11",
                    help="tilt angles: start:stop:count or a comma list (degrees)")
+    c.add_argument("--seeds", default=None, help="comma list of pile seeds; every seed runs at every theta")
     _chute_arguments(c)
     c.set_defaults(func=_sweep, theta=None)
 

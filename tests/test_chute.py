@@ -257,8 +257,10 @@ def test_cli_chute_resume_is_bit_exact(tmp_path, capsys, monkeypatch):
 
 
 def test_cli_sweep_and_bad_input(tmp_path, capsys):
-    out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", *TINY, "--out", str(tmp_path / "sweep.h5")])
-    assert out["theta"] == [20.0, 26.0] and len(out["regime"]) == 2 and len(out["vx"]) == 2
+    out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", "--seeds", "0,1", *TINY, "--out", str(tmp_path / "sweep.h5")])
+    assert out["members"] == [[0, 20.0], [0, 26.0], [1, 20.0], [1, 26.0]]
+    assert out["theta"] == [20.0, 26.0, 20.0, 26.0] and len(out["regime"]) == 4 and len(out["vx"]) == 4
+    assert out["vx"][0] != out["vx"][2]  # different piles
     from jaxdem.cli import main
     assert main(["chute", *TINY, "--theta", "95", "--out", str(tmp_path / "x.h5")]) == 2
     assert "theta must be in [0, 90)" in capsys.readouterr().err
