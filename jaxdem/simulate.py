@@ -74,7 +74,7 @@ def init_state(scene: Scene, params: Params, position, radius, mass=None, veloci
     if dtype is None:
         dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     V.check_params(scene, params)
-    position = np.asarray(position, dtype=float)
+    position = np.array(position, dtype=float)  # a copy: wrapped in place below (input may be a jax view)
     if position.ndim != 2 or position.shape[1] != 3 or position.shape[0] < 1:
         raise ValueError(f"position must have shape (N, 3) with N >= 1, got {position.shape}")
     n = position.shape[0]

@@ -13,6 +13,17 @@ import numpy as np
 WARN_DT_FRACTION = 1.0 / 20.0   # warn when dt > t_c / 20
 MAX_DT_FRACTION = 1.0 / 5.0     # refuse when dt > t_c / 5 (unless forced)
 HERTZ_IMPACT_SPEED = 1.0        # d/tau, speed used to estimate a Hertzian contact time
+# Largest gamma_n dt at which one step of a single contact's dashpot is stable (linear
+# analysis of dv/dt = -gamma_n v, v the relative normal velocity): integrator "lammps"
+# (dashpot on the half-step velocity) 2; "extrapolated" (on v + dt/2 (2 F_k - F_k-1)/m) 1/2;
+# "extrapolated" with contact_edges="window" (quadratic extrapolation) 1/4. The rates of a
+# grain's contacts add up: a settled 100-grain packing at rest (k_n = 2e5, gamma_n = 1000)
+# self-excites from gamma_n dt = 0.7, 0.18, 0.1 respectively (~0.36 of the limit). The
+# t_c rule alone does not bound gamma_n dt: t_c -> infinity at critical damping and the
+# undamped t_c is used above it (tests/test_hard_cases.py).
+DASHPOT_LIMIT = {"lammps": 2.0, "extrapolated": 0.5, "window": 0.25}
+WARN_DASHPOT_FRACTION = 1.0 / 4.0  # warn when gamma_n dt > limit / 4
+MAX_DASHPOT_FRACTION = 1.0 / 3.0   # refuse when gamma_n dt > limit / 3 (unless forced)
 
 
 def _concrete(x):
@@ -65,10 +76,28 @@ def contact_time(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPA
     return 3.218 * (m_eff / k) ** 0.4 * impact_speed ** -0.2
 
 
-def check_time_step(scene, params, mass, radius, frozen, force: bool = False, impact_speed=None):
-    """Warns when dt > t_c/20 and refuses dt > t_c/5 unless `force`.
+def damping_rate(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):
+    """Decay rate (1/tau) of a binary contact's relative normal velocity under its dashpot
+    alone: gamma_n (Hooke); gamma_n f(delta_max) for Hertz, f at the undamped peak overlap
+    (5 m_eff v^2 / (4 k))^(2/5) of an impact at `impact_speed` (k as in `contact_time`)."""
+    if scene.normal == "hooke":
+        return gamma_n
+    k = k_n if scene.normal == "hertz" else k_n * np.sqrt(r_eff)
+    delta = (1.25 * m_eff * impact_speed ** 2 / k) ** 0.4
+    return gamma_n * np.sqrt(delta if scene.normal == "hertz" else delta * r_eff)
 
-    t_c is the shortest binary contact time of the system (lightest pair)."""
+
+def dashpot_limit(scene):
+    """Largest stable gamma_n dt of a single contact for the scene's integrator."""
+    return DASHPOT_LIMIT["window" if scene.contact_edges == "window" else scene.integrator]
+
+
+def check_time_step(scene, params, mass, radius, frozen, force: bool = False, impact_speed=None):
+    """Warns when dt > t_c/20 and refuses dt > t_c/5 unless `force`; the same for the
+    dashpot: warns when gamma_n dt > limit/4, refuses above limit/3 (`DASHPOT_LIMIT`).
+
+    t_c is the shortest binary contact time of the system (lightest pair); the dashpot
+    rate is that of the heaviest contact (the largest Hertzian overlap)."""
     dt = _concrete(params.dt)
     k_n = _concrete(params.normal.k_n)
     gamma_n = _concrete(params.normal.gamma_n)
@@ -93,4 +122,20 @@ def check_time_step(scene, params, mass, radius, frozen, force: bool = False, im
     if ratio > WARN_DT_FRACTION:
         warnings.warn(f"dt = {float(np.max(dt)):.3g} tau is more than t_c/20 (t_c = {t_c:.3g} tau): "
                       "contact dynamics are resolved coarsely", stacklevel=3)
+    m_max = m[mobile].max()
+    r_max = float(np.max(_concrete(radius)))
+    g_dt = float(np.max(damping_rate(scene, k_n, gamma_n, m_max, r_eff=r_max,
+                                     impact_speed=impact_speed or HERTZ_IMPACT_SPEED) * dt))
+    limit = dashpot_limit(scene)
+    if g_dt > MAX_DASHPOT_FRACTION * limit and not force:
+        raise ValueError(
+            f"dt = {float(np.max(dt)):.3g} tau with gamma_n = {float(np.max(gamma_n)):.4g}: gamma_n dt = {g_dt:.3g} "
+            f"(dashpot rate x dt) must be <= {MAX_DASHPOT_FRACTION * limit:.3g}, a third of the largest stable "
+            f"value {limit:g} for this integrator (and <= {WARN_DASHPOT_FRACTION * limit:.3g} for accurate "
+            "damping): an explicit dashpot step this long reverses and amplifies the relative velocity, "
+            "and packings at rest gain energy. Reduce dt. Pass force=True (CLI: --force) to run anyway.")
+    if g_dt > WARN_DASHPOT_FRACTION * limit:
+        warnings.warn(f"gamma_n dt = {g_dt:.3g} is more than {WARN_DASHPOT_FRACTION * limit:.3g} (a quarter of "
+                      f"the dashpot's stability limit {limit:g} for this integrator): damping is resolved "
+                      "coarsely", stacklevel=3)
     return t_c
