@@ -53,7 +53,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="Silbert's box and run lengths (hours on 2 cores)")
     ap.add_argument("--sample-every", type=int, default=1000)
+    ap.add_argument("--replot", metavar="JSON", help="only redraw the figures of a results .json")
     args = ap.parse_args()
+    if args.replot:
+        with open(args.replot) as f:
+            out = json.load(f)
+        out["runs"] = {float(h): r for h, r in out["runs"].items()}
+        plot(out, os.path.splitext(args.replot)[0])
+        return
     cfg = FULL if args.full else QUICK
     os.makedirs(RESULTS, exist_ok=True)
     t_start = time.perf_counter()
@@ -110,7 +117,8 @@ def plot(out, stem):
     for b, th in enumerate(r["theta"]):
         if r["regime"][b] == "no_flow":
             continue
-        (line,) = ax.plot(r["vx"][b], z, ".", label=f"{th:g} deg ({r['regime'][b]})")
+        inside = np.asarray(r["phi"][b]) > 0.05  # slabs with grains
+        (line,) = ax.plot(np.asarray(r["vx"][b])[inside], z[inside], ".", label=f"{th:g} deg ({r['regime'][b]})")
         a, hh = r["bagnold_A"][b], r["h"][b]
         if a is not None and np.isfinite(a):
             zz = np.linspace(0, hh, 100)
