@@ -47,7 +47,7 @@ group flow type 1
 group base type 2
 fix freeze base freeze
 fix integrate flow nve/sphere
-fix g flow gravity 1.0 vector {np.sin(th)!r} 0.0 {-np.cos(th)!r}
+fix g flow gravity 1.0 vector {float(np.sin(th))!r} 0.0 {float(-np.cos(th))!r}
 timestep {dt!r}
 compute vx flow reduce ave vx
 thermo_style custom step c_vx
@@ -56,6 +56,39 @@ dump d flow custom {dump_every} traj.dump id x y z vx vy vz radius
 dump_modify d sort id
 run {steps}
 """
+
+
+def short_trajectory(lmp, steps=2000, every=500):
+    """Same start, same steps: max |v_jaxdem - v_LAMMPS| over the flowing grains at each
+    dump (float64 jaxdem, history and velocities zeroed at the start since a data file
+    carries no contact history). Before chaos amplifies round-off, the two codes must
+    agree to round-off if their physics is the same."""
+    import jax
+    import jax.numpy as jnp
+    from jaxdem import chute as CH, io, simulate
+    jax.config.update("jax_enable_x64", True)
+    c = CH.build(CH.ChuteConfig(lx=5.25, ly=5.25, height=4, theta=24), settle_steps=20_000, integrator="lammps")
+    st = c.state.replace(history=jnp.zeros_like(c.state.history), velocity=jnp.zeros_like(c.state.velocity),
+                         angular_velocity=jnp.zeros_like(c.state.angular_velocity))
+    st = simulate.initial_forces(c.scene, c.params, st)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        io.write_lammps_data(os.path.join(tmp, "chute.data"), st, c.scene)
+        text = lammps_input(24.0, steps, every, 2e5, 50.0, 0.5, 1e-4).replace(
+            "dump_modify d sort id", "dump_modify d sort id format float %.17g")
+        with open(os.path.join(tmp, "in.chute"), "w") as f:
+            f.write(text)
+        subprocess.run([lmp, "-in", "in.chute", "-screen", "none"], cwd=tmp, check=True)
+        frames = read_dump(os.path.join(tmp, "traj.dump"))
+    n_base, done, s = int(np.asarray(st.frozen).sum()), 0, st
+    for step, fr in frames:
+        if step > done:
+            s, _, _ = simulate.run(c.scene, c.params, s, step - done, chunk=step - done)
+            done = step
+        v = np.asarray(s.velocity)[fr[:, 0].astype(int) - 1]
+        rows.append((step, float(np.abs(v - fr[:, 4:7]).max()), float(v[:, 0].mean()), float(fr[:, 4].mean())))
+    jax.config.update("jax_enable_x64", False)
+    return n_base, len(frames[0][1]), rows
 
 
 def read_dump(path):
@@ -95,6 +128,7 @@ def main():
     if lmp is None:
         print("vs_lammps: `lmp` not found (apt-get install -y lammps); skipped")
         return
+    n_base_short, n_short, traj = short_trajectory(lmp)
     from jaxdem import chute as CH
     from jaxdem import io
     k_n, gamma_n, mu, dt = 2e5, 50.0, 0.5, 1e-4
@@ -117,7 +151,8 @@ def main():
                               capture_output=True, text=True)
         lmp_wall = time.perf_counter() - t0
         if proc.returncode != 0:
-            raise RuntimeError(f"LAMMPS failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+            log = open(os.path.join(tmp, "log.lammps")).read() if os.path.exists(os.path.join(tmp, "log.lammps")) else ""
+            raise RuntimeError(f"LAMMPS failed:\n{log[-2000:]}\n{proc.stderr[-2000:]}")
         log = open(os.path.join(tmp, "log.lammps")).read()
         frames = read_dump(os.path.join(tmp, "traj.dump"))
         loop = [line for line in log.splitlines() if line.startswith("Loop time")]
@@ -132,7 +167,7 @@ def main():
     lmp_mean = float(np.mean(lmp_series[-window:]))
     top, surface = CH.M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
     bulk = CH.M.bulk_slice(prof, 0.0, surface)
-    out = dict(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
+    out = dict(short_trajectory=traj, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
                jaxdem=dict(mean_vx=res["mean_vx"], regime=res["regime"], phi_bulk=res["phi_bulk"],
                            particle_steps_per_s=n_flow * args.steps / jax_wall, wall_s=jax_wall,
                            series=res["series"]["mean_vx"].tolist(), vx=prof["vx"].tolist(), phi=prof["phi"].tolist()),
@@ -161,6 +196,10 @@ def main():
              "| z (d) | v_x jaxdem | v_x LAMMPS | phi jaxdem | phi LAMMPS |", "|---|---|---|---|---|"]
     for k in range(top + 1):
         lines.append(f"| {prof['z'][k]:.1f} | {prof['vx'][k]:.4f} | {lmp_vx[k]:.4f} | {prof['phi'][k]:.3f} | {lmp_phi[k]:.3f} |")
+    lines += ["", f"Short-time check (same start, {n_short} flowing grains on {n_base_short} base grains, "
+              "h = 4, 5.25 x 5.25 d, theta = 24, jaxdem float64, LAMMPS dump at %.17g):", "",
+              "| step | max abs v difference (d/tau) | <v_x> jaxdem | <v_x> LAMMPS |", "|---|---|---|---|"]
+    lines += [f"| {st} | {dv:.2e} | {a:.8f} | {b:.8f} |" for st, dv, a, b in traj]
     text = "\n".join(lines) + "\n"
     with open(os.path.join(RESULTS, "vs_lammps.md"), "w") as f:
         f.write(text)
