@@ -174,26 +174,38 @@ def test_ensemble_over_tilt_equals_sequential(chute):
 
 
 def test_static_tilted_pile_force_balance(chute):
-    """Below theta_r the pile only creeps; without acceleration the measured stress
-    must balance gravity: -sigma_xz / sigma_zz = tan(theta) in the bulk and sigma_zz(z)
-    = the weight per area of the grains above z (tolerances next to the asserts)."""
-    theta = 12.0
+    """Below theta_r the pile only creeps. Momentum balance at every sample: the force
+    per area across a plane z equals the weight of the grains above plus their net
+    force (m a_z; zero at rest). Checked: sigma_zz = its slab average (time-averaged
+    over the same samples), and -sigma_xz / sigma_zz = tan(theta) in the bulk
+    (tolerances next to the asserts)."""
+    from jaxdem import run
+    theta, dz = 12.0, 1.0
     c = CH.tilt(chute, theta)
-    res = CH.run_chute(c, 30_000, sample_every=1000, average_last=1 / 3)
-    assert np.all(res["series"]["kinetic_energy"][-10:] < 1e-3)  # quasi-static: accelerations << g
-    np.testing.assert_allclose(res["stress_ratio"], np.tan(np.deg2rad(theta)), rtol=0.01)  # static: exact balance
-    prof = res["profiles"]
-    x = np.asarray(res["state"].position)
-    mobile = ~np.asarray(res["state"].frozen)
-    m = np.asarray(res["state"].mass)[mobile]
-    bulk = M.bulk_slice(prof, 0.0, res["h"], margin=2.0)
+    state, _, _ = run(c.scene, c.params, c.state, 20_000, chunk=5000)  # let the creep after tilting die down
+    n_bins = int(np.ceil(c.scene.box[2] / dz)) + 2
+    sums, weight, area = None, 0.0, SMALL.lx * SMALL.ly
+    zc = dz * (np.arange(n_bins) + 0.5)
+    mobile = ~np.asarray(state.frozen)
+    m = np.asarray(state.mass)[mobile]
+    for _ in range(10):
+        state, _, _ = run(c.scene, c.params, state, 1000, chunk=1000)
+        v = np.asarray(state.velocity)[mobile]
+        assert 0.5 * np.mean(np.sum(v * v, 1)) < 1e-3  # quasi-static: accelerations << g
+        sums = M.add_sums(sums, M.slab_sums(c.scene, c.params, state, 0.0, dz, n_bins))
+        z = np.asarray(state.position)[mobile, 2]
+        # each grain pushes on the part of the slab below its centre with its weight
+        # m g cos(theta) plus its net force (contacts + gravity) along z
+        push = m * np.cos(np.deg2rad(theta)) + np.asarray(state.force)[mobile, 2]
+        weight = weight + np.clip((z[None, :] - (zc[:, None] - dz / 2)) / dz, 0.0, 1.0) @ push
+    prof = M.profiles(sums, 10, 0.0, dz, area)
+    weight = weight / 10 / area
+    _, surface = M.pile_extent(prof)
+    bulk = M.bulk_slice(prof, 0.0, surface, margin=2.0)
     assert bulk.sum() >= 3
-    # slab average of the weight per area above a plane z: each grain counts for the
-    # part of the slab below its centre
-    zc, dz = prof["z"], res["dz"]
-    below = np.clip((x[mobile, 2][None, :] - (zc[:, None] - dz / 2)) / dz, 0.0, 1.0)
-    weight = below @ m * np.cos(np.deg2rad(theta)) / (SMALL.lx * SMALL.ly)
-    np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)  # static balance, creep aside
+    ratio = -np.sum(prof["sigma_xz"][bulk]) / np.sum(prof["sigma_zz"][bulk])
+    np.testing.assert_allclose(ratio, np.tan(np.deg2rad(theta)), rtol=0.01)  # static: exact balance
+    np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)
 
 
 TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000", "--steps", "3000",
