@@ -51,9 +51,7 @@ def _chute_setup(args):
                             polydispersity=args.polydispersity, seed=args.seed)
     if not args.quiet:
         print(f"building chute: {config}", file=sys.stderr)
-    chute = CH.build(config, k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu,
-                     dt=args.dt, normal=args.model, integrator=args.integrator, limit_damping=args.limit_damping,
-                     settle_steps=args.settle_steps)
+    chute = CH.build(config, **_material(args))
     return config, chute
 
 
@@ -73,10 +71,7 @@ def _run_chute_job(args, thetas=None):
     others = []
     for seed in getattr(args, "seeds", None) or []:
         if seed != config.seed:
-            others.append(CH.build(dataclasses.replace(config, seed=seed), k_n=args.k_n, gamma_n=args.gamma_n,
-                                   k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu, dt=args.dt, normal=args.model,
-                                   integrator=args.integrator, limit_damping=args.limit_damping,
-                                   settle_steps=args.settle_steps))
+            others.append(CH.build(dataclasses.replace(config, seed=seed), **_material(args)))
     if others:
         meta["seeds"] = np.asarray([config.seed] + [o.config.seed for o in others])
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
@@ -150,6 +145,23 @@ def _plot(args):
         print("\n".join(paths))
 
 
+def _material_arguments(c):
+    """The contact-law options every job shares."""
+    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke")
+    c.add_argument("--k-n", type=float, default=2e5, help="normal stiffness (mg/d), > 0")
+    c.add_argument("--gamma-n", type=float, default=50.0, help="normal damping (1/tau), >= 0")
+    c.add_argument("--k-t", type=float, default=None, help="tangential stiffness (default 2/7 k_n)")
+    c.add_argument("--gamma-t", type=float, default=0.0, help="tangential damping (1/tau), >= 0")
+    c.add_argument("--mu", type=float, default=0.5, help="friction coefficient, >= 0 (0: frictionless)")
+
+
+def _material(args):
+    """Keyword arguments of `chute.build` from the material options."""
+    return dict(k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu, dt=args.dt,
+                normal=args.model, integrator=args.integrator, limit_damping=args.limit_damping,
+                settle_steps=args.settle_steps)
+
+
 def _chute_arguments(c):
     c.add_argument("--height", type=float, default=None, help="pile height h (d), > 0 (default 20)")
     c.add_argument("--lx", type=float, default=None, help="box length along the flow (d), >= 3.5 (default 20)")
@@ -160,12 +172,7 @@ def _chute_arguments(c):
                    help="small: theta 24, h 10, 10 x 5, 50000 steps (minutes on 2 cores)")
     c.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough")
     c.add_argument("--polydispersity", type=float, default=0.0, help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
-    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke")
-    c.add_argument("--k-n", type=float, default=2e5, help="normal stiffness (mg/d), > 0")
-    c.add_argument("--gamma-n", type=float, default=50.0, help="normal damping (1/tau), >= 0")
-    c.add_argument("--k-t", type=float, default=None, help="tangential stiffness (default 2/7 k_n)")
-    c.add_argument("--gamma-t", type=float, default=0.0, help="tangential damping (1/tau), >= 0")
-    c.add_argument("--mu", type=float, default=0.5, help="friction coefficient, >= 0 (0: frictionless)")
+    _material_arguments(c)
     c.add_argument("--dt", type=float, default=1e-4, help="time step (tau)")
     c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
     c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0")
@@ -184,12 +191,7 @@ def build_parser():
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable DEM for granular matter (JAX).")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("collide", help="one binary collision: e_n, t_c, e_t, rebound angle")
-    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke")
-    c.add_argument("--k-n", type=float, default=2e5, help="normal stiffness (mg/d), > 0")
-    c.add_argument("--gamma-n", type=float, default=50.0, help="normal damping (1/tau), >= 0")
-    c.add_argument("--k-t", type=float, default=None, help="tangential stiffness (default 2/7 k_n)")
-    c.add_argument("--gamma-t", type=float, default=0.0, help="tangential damping (1/tau), >= 0")
-    c.add_argument("--mu", type=float, default=0.5, help="friction coefficient, >= 0 (0: frictionless)")
+    _material_arguments(c)
     c.add_argument("--v-normal", type=float, default=1.0, help="approach speed (d/tau), > 0")
     c.add_argument("--v-tangential", type=float, default=0.0, help="tangential speed (d/tau)")
     c.add_argument("--omega", type=float, default=0.0, help="spin of the moving sphere (rad/tau)")
