@@ -1,4 +1,4 @@
-"""Cost per member of a tilt sweep: one vmapped ensemble vs the same runs one by one.
+"""Cost per member of a tilt sweep: one compiled ensemble vs the same runs one by one.
 
 Builds one settled chute, then times `run_chute(..., thetas=[...])` against a loop of
 single `run_chute` calls at the same angles (each timed after a warm-up call of the
@@ -45,7 +45,7 @@ def main():
         t, single = timed(lambda th=th: CH.run_chute(CH.tilt(chute, th), args.steps, sample_every=1000))
         t_seq += t
     load1 = os.getloadavg()
-    rows = [("ensemble (one vmapped call)", t_ens), ("sequential (one call per theta)", t_seq)]
+    rows = [("ensemble (one compiled call)", t_ens), ("sequential (one call per theta)", t_seq)]
     lines = [f"# Tilt sweep: {args.members} members x {n} flowing grains, {args.steps} steps, "
              f"box {args.lx:g} x {args.ly:g}, h = {args.height:g}", "",
              f"Machine: {platform.machine()}, {os.cpu_count()} cores; load average before {load0[0]:.2f}, "

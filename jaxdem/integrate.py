@@ -4,8 +4,8 @@
     rebuild the neighbour list if some grain moved > skin/2; remap history (rebuild)
     F, T = contacts(x, v, w) + m g;  v += dt/2 F/m;  w += dt/2 T/I   (kick)
 
-The phases are separate functions so that an ensemble can take one rebuild decision
-for the whole batch (`ensemble_step`), which keeps `lax.cond` a real branch under vmap.
+The phases are separate functions (drift, rebuild decision, rebuild, kick) so that each
+can be profiled and reused.
 With `Scene.integrator == "extrapolated"` the dashpots see v + dt/2 F_next/m, F_next
 extrapolated from the last forces, instead of the half-step v (second order in dt for
 damped contacts instead of first); with `contact_edges="window"` contact forces are also
@@ -106,20 +106,3 @@ def step(scene: Scene, params: Params, state):
     state = drift(scene, params, state)
     state = maybe_rebuild(scene, state, needs_rebuild(scene, state))
     return kick(scene, params, state)
-
-
-def ensemble_step(scene: Scene, params: Params, state):
-    """One step of a batch (leading axis on every leaf of params and state).
-
-    One `lax.cond` for the whole batch: nothing is rebuilt on steps where no member
-    needs it; when some do, each member rebuilds only if it needs to, so every member
-    follows exactly the trajectory it would follow alone.
-    """
-    state = jax.vmap(lambda p, s: drift(scene, p, s))(params, state)
-    if state.neighbor is not None:
-        need = jax.vmap(lambda s: needs_rebuild(scene, s))(state)
-        state = lax.cond(
-            jnp.any(need),
-            lambda s: jax.vmap(lambda si, ni: maybe_rebuild(scene, si, ni))(s, need),
-            lambda s: s, state)
-    return jax.vmap(lambda p, s: kick(scene, p, s))(params, state)
