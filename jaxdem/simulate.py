@@ -142,8 +142,8 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
       ensemble: params and state carry a leading batch axis; members run one after
         another inside the compiled call (`lax.map` over the batch), each rebuilding
         its list exactly when it would alone. Where several JAX devices hold the batch
-        axis, each device maps over its share (`jax.shard_map`). Measured 2.5x faster
-        than `vmap` of the step on CPU (batched gathers are slow).
+        axis, each device maps over its share (`jax.shard_map`). Faster than `vmap` of
+        the step on CPU, where batched gathers are slow (experiments/sweep_cost.py).
     Returns:
       (final state, stacked observations or None; (n_steps, batch, ...) for an ensemble).
     """
