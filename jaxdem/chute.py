@@ -18,6 +18,7 @@ base surface (`Chute.z_base`: mean top of the base grains, 0 for the smooth wall
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from typing import Literal, Optional
 
@@ -356,16 +357,16 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     out = dict(series=ser, profiles=prof, state=final, regrowths=regrowths, particle_steps_per_s=rate,
                n_mobile=n_mobile, dz=dz, window=window, sample_every=sample_every)
     if batched:
-        per = [summarize({k: v if k == "z" else v[b] for k, v in prof.items()}, ser["mean_vx"][:, b], window, cfg, t)
+        per = [summarize({k: v if k == "z" else v[b] for k, v in prof.items()}, ser["mean_vx"][:, b], window, t)
                for b, (_, t) in enumerate(members)]
         out.update({key: [p[key] for p in per] for key in per[0]})
         out["members"] = members
     else:
-        out.update(summarize(prof, ser["mean_vx"], window, cfg, cfg.theta))
+        out.update(summarize(prof, ser["mean_vx"], window, cfg.theta))
     return out
 
 
-def summarize(prof, mean_vx, window, config: ChuteConfig, theta):
+def summarize(prof, mean_vx, window, theta):
     """Run scalars from averaged profiles and the mean-velocity series: mean_vx (last
     window), regime, h (free surface above the base, phi at half maximum), phi_bulk and
     stress_ratio (bulk slabs: 3 d from base and surface; NaN if the pile is thinner),
@@ -399,14 +400,13 @@ def resume_chute(path, progress: bool = False):
     """Continues an interrupted `jaxdem chute` run from its HDF5 checkpoint, appending
     to the same file; bit-identical to the uninterrupted run. Returns the `run_chute`
     result."""
-    import json as _json
     from . import io
     scene, params, state = io.load_checkpoint(path)
     run_file = io.read_run(path)
     meta = run_file["meta"]
     if meta.get("job") != "chute":
         raise ValueError(f"{path}: only single chute runs can be resumed (job = {meta.get('job')!r})")
-    config = ChuteConfig(**_json.loads(meta["config"]))
+    config = ChuteConfig(**json.loads(meta["config"]))
     chute = Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
     extra = io.load_checkpoint_extra(path)
     with io.RunFile(path, mode="a") as writer:

@@ -33,9 +33,6 @@ from .forces import kinematics, pair_contacts
 from .params import Params
 from .scene import Scene
 
-SUM_KEYS = ("count", "volume", "mass", "momentum", "momentum2", "sigma_contact")
-
-
 def grain_volume(radius):
     return 4.0 / 3.0 * jnp.pi * radius ** 3
 
