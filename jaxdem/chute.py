@@ -261,7 +261,8 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
         checkpoint after every chunk (with the measurement accumulators), so an
         interrupted run keeps everything done and `resume_chute` continues it.
       resume: internal, from `resume_chute`: {"series": earlier rows, "extra": the
-        checkpoint's accumulators}; `chute.state` is then the checkpointed state.
+        checkpoint's accumulators, and for an ensemble "batch": (params, state, members)};
+        `chute.state` is then the checkpointed state (the first member's).
     Returns:
       dict (numpy) with series, profiles, and per run (lists for an ensemble):
       mean_vx, regime, phi_bulk, bagnold_A, bagnold_r2, stress_ratio, h, plus
@@ -272,9 +273,12 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     cfg = chute.config
     area = cfg.lx * cfg.ly
     n_bins = int(np.ceil((chute.scene.box[2] + 2.0) / dz))
-    batched = thetas is not None or seeds is not None
+    batched = thetas is not None or seeds is not None or (resume or {}).get("batch") is not None
     if batched:
-        scene, params, state, members = ensemble([chute] + list(seeds or []), thetas)
+        if resume is not None:  # a sweep's checkpoint
+            scene, (params, state, members) = chute.scene, resume["batch"]
+        else:
+            scene, params, state, members = ensemble([chute] + list(seeds or []), thetas)
         n_members = len(members)
         params, _ = _shard_batch(params, n_members)
         state, _ = _shard_batch(state, n_members)
@@ -323,10 +327,10 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
             writer.append_series({key: np.asarray(v)[None] for key, v in ser.items()})
             if k % window == 0:
                 writer.append_profiles(_profiles(window_acc, window, batched))
-            if not batched:  # snapshots and restart checkpoints are per system
-                if snapshot_every and done % snapshot_every == 0:
-                    writer.write_snapshot(s, done * dt)
-                writer.write_checkpoint(s, extra={**_flatten(acc, "acc"), **_flatten(window_acc, "window")})
+            if not batched and snapshot_every and done % snapshot_every == 0:  # snapshots are per system
+                writer.write_snapshot(s, done * dt)
+            real = jax.tree.map(lambda a: a[:n_members], s) if batched else s  # without the shard padding
+            writer.write_checkpoint(real, extra={**_flatten(acc, "acc"), **_flatten(window_acc, "window")})
         if k % window == 0:
             window_acc = None
         if bar is not None:
@@ -397,22 +401,33 @@ def _unflatten(extra, name):
 
 
 def resume_chute(path, progress: bool = False):
-    """Continues an interrupted `jaxdem chute` run from its HDF5 checkpoint, appending
-    to the same file; bit-identical to the uninterrupted run. Returns the `run_chute`
-    result."""
+    """Continues an interrupted `jaxdem chute` or `jaxdem sweep` run from its HDF5
+    checkpoint, appending to the same file; bit-identical to the uninterrupted run.
+    Returns the `run_chute` result."""
     from . import io
     scene, params, state = io.load_checkpoint(path)
     run_file = io.read_run(path)
     meta = run_file["meta"]
-    if meta.get("job") != "chute":
-        raise ValueError(f"{path}: only single chute runs can be resumed (job = {meta.get('job')!r})")
+    if meta.get("job") not in ("chute", "sweep"):
+        raise ValueError(f"{path}: not a chute or sweep run file (job = {meta.get('job')!r})")
     config = ChuteConfig(**json.loads(meta["config"]))
+    batch = None
+    if meta["job"] == "sweep":
+        thetas = [float(t) for t in np.atleast_1d(meta["thetas"])]
+        seeds = [int(v) for v in np.atleast_1d(meta.get("seeds", config.seed))]
+        members = [(seed, t) for seed in seeds for t in thetas]
+        if state.position.ndim != 3 or state.position.shape[0] != len(members):
+            raise ValueError(f"{path}: the checkpoint does not hold the {len(members)} sweep members")
+        first = Chute(config, scene, params, None, 0.0, 0)
+        batch = (jax.tree.map(lambda *a: jnp.stack(a), *[tilt(first, t).params for _, t in members]), state, members)
+        batch = (*(_shard_batch(tree, len(members))[0] for tree in batch[:2]), members)
+        state = jax.tree.map(lambda a: a[0], state)
     chute = Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
     extra = io.load_checkpoint_extra(path)
     with io.RunFile(path, mode="a") as writer:
         res = run_chute(chute, int(meta["steps"]), sample_every=int(meta["sample_every"]), dz=float(meta["dz"]),
                         writer=writer, snapshot_every=int(meta["snapshot_every"]) or None, progress=progress,
-                        resume=dict(series=run_file["series"], extra=extra))
+                        resume=dict(series=run_file["series"], extra=extra, batch=batch))
         writer.write_final(res["profiles"], summary_of(res))
     return res
 

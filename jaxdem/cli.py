@@ -87,21 +87,24 @@ def _run_chute_job(args, thetas=None):
     return out
 
 
+def _resume(args):
+    """Continues the interrupted run in args.resume (chute or sweep) with its own settings."""
+    import h5py
+    with h5py.File(args.resume, "r") as f:
+        args.float64 = bool(f.attrs.get("float64", False))  # the run's precision
+    _x64(args)
+    from . import chute as CH
+    res = CH.resume_chute(args.resume, progress=not args.quiet)
+    out = CH.summary_of(res)
+    if args.plot:
+        from .plot import plot_file
+        out["figures"] = plot_file(args.resume)
+    args.out = out["out"] = args.resume
+    return out
+
+
 def _chute(args):
-    if args.resume:
-        import h5py
-        with h5py.File(args.resume, "r") as f:
-            args.float64 = bool(f.attrs.get("float64", False))  # the run's precision
-        _x64(args)
-        from . import chute as CH
-        res = CH.resume_chute(args.resume, progress=not args.quiet)
-        out = CH.summary_of(res)
-        if args.plot:
-            from .plot import plot_file
-            out["figures"] = plot_file(args.resume)
-        args.out = out["out"] = args.resume
-    else:
-        out = _run_chute_job(args)
+    out = _resume(args) if args.resume else _run_chute_job(args)
     if args.json:
         print(json.dumps(out))
     else:
@@ -122,12 +125,15 @@ def _parse_range(text):
 
 
 def _sweep(args):
-    thetas = _parse_range(args.theta_range)
-    args.theta = thetas[0]
-    if args.seeds:
-        args.seeds = [int(v) for v in args.seeds.split(",")]
-        args.seed = args.seeds[0]
-    out = _run_chute_job(args, thetas=thetas)
+    if args.resume:
+        out = _resume(args)
+    else:
+        thetas = _parse_range(args.theta_range)
+        args.theta = thetas[0]
+        if args.seeds:
+            args.seeds = [int(v) for v in args.seeds.split(",")]
+            args.seed = args.seeds[0]
+        out = _run_chute_job(args, thetas=thetas)
     if args.json:
         print(json.dumps(out))
     else:
@@ -185,6 +191,8 @@ def _chute_arguments(c):
     c.add_argument("--float64", action="store_true", help="double precision")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    c.add_argument("--resume", default=None, metavar="FILE",
+                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
 
 
 def build_parser():
@@ -209,8 +217,6 @@ def build_parser():
 
     c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
     c.add_argument("--theta", type=float, default=None, help="tilt angle (degrees), 0 <= theta < 90 (default 24)")
-    c.add_argument("--resume", default=None, metavar="FILE",
-                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
     _chute_arguments(c)
     c.set_defaults(func=_chute)
 

@@ -22,7 +22,9 @@ attribute, "1" for dimensionless and index data):
                            force_prev, torque_prev, history, wall_history, step) and
                            neighbor/{idx (N, K), reference_position (N, 3), error_code}
                            with neighbor attrs max_occupancy and cell_list_capacity (absent
-                           for all-pairs lists). attrs: step. Replaced at each write.
+                           for all-pairs lists). attrs: step, and batch (members) for a
+                           sweep, whose arrays then carry a leading member axis.
+                           Replaced at each write.
 
 Interruption: every write ends with a flush. Appends commit their new `length` only
 after all datasets of the group are written, and snapshots and checkpoints are written
@@ -40,6 +42,7 @@ import json
 from typing import Optional
 
 import h5py
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
@@ -262,12 +265,17 @@ class RunFile:
         self._write_group("final", arrays, {"": {"summary": json.dumps(summary)}})
 
     def write_checkpoint(self, state: State, extra: Optional[dict] = None):
-        """Replaces /checkpoint with everything `load_checkpoint` needs (single system),
+        """Replaces /checkpoint with everything `load_checkpoint` needs, for one system
+        or an ensemble (leading member axis on every array, attrs batch = members),
         plus the caller's `extra` arrays (name -> array, e.g. measurement accumulators)
         under /checkpoint/extra, read back by `load_checkpoint_extra`."""
-        if state.position.ndim != 2:
-            raise ValueError("write_checkpoint takes one system, not an ensemble")
-        attrs = {"": {"step": int(state.step)}}
+        batched = state.position.ndim == 3
+        step = np.asarray(state.step)
+        if batched and np.any(step != step.reshape(-1)[0]):
+            raise ValueError(f"ensemble members are at different steps {step.tolist()}")
+        attrs = {"": {"step": int(step.reshape(-1)[0])}}
+        if batched:
+            attrs[""]["batch"] = int(state.position.shape[0])
         if state.neighbor is not None:
             attrs["neighbor"] = {"max_occupancy": state.neighbor.max_occupancy}
             if state.neighbor.cell_list_capacity is not None:
@@ -278,7 +286,8 @@ class RunFile:
 
 
 def load_checkpoint(path, scene: Optional[Scene] = None):
-    """Reads /checkpoint into a `State` that continues the run bit-identically.
+    """Reads /checkpoint into a `State` that continues the run bit-identically (an
+    ensemble's batched state if it was written from one).
 
     The neighbour list is reallocated with the saved capacities at the saved reference
     positions, then its idx, reference positions and error code are set to the saved
@@ -287,7 +296,7 @@ def load_checkpoint(path, scene: Optional[Scene] = None):
     Args:
       scene: the scene to continue with (default: the stored one).
     Returns:
-      (scene, params, state).
+      (scene, params, state); params are the file's root (first member's) params.
     """
     with h5py.File(path, "r") as f:
         scene = scene_from_json(f.attrs["scene"]) if scene is None else scene
@@ -296,21 +305,36 @@ def load_checkpoint(path, scene: Optional[Scene] = None):
         g = f["checkpoint"] if "checkpoint" in f else f.get("checkpoint.partial")
         if g is None or "step" not in g.attrs:
             raise ValueError(f"{path} has no complete checkpoint")
-        a = {k: jnp.asarray(g[k][()]) for k in g if k not in ("neighbor", "extra")}
-        neighbor = None
-        if "neighbor" in g:
-            h = g["neighbor"]
-            idx, ref = jnp.asarray(h["idx"][()]), jnp.asarray(h["reference_position"][()])
-            cap, cell_cap = int(h.attrs["max_occupancy"]), h.attrs.get("cell_list_capacity")
-            cell_cap = None if cell_cap is None else int(cell_cap)
-            neighbor = nb.allocate(scene, a["position"], extra_capacity=0, min_capacity=cap,
-                                   min_cell_capacity=cell_cap or 0, reference=ref)
-            if (neighbor.max_occupancy, neighbor.cell_list_capacity) != (cap, cell_cap):
-                raise ValueError(f"{path}: the checkpoint's neighbour capacities do not fit its scene")
-            neighbor = dataclasses.replace(neighbor, idx=idx, reference_position=ref,
-                                           error=partition.PartitionError(jnp.asarray(h["error_code"][()])))
-    fields = {f.name: a.get(f.name) for f in dataclasses.fields(State) if f.name != "neighbor"}
-    return scene, params, State(neighbor=neighbor, **fields)
+        a = {k: g[k][()] for k in g if k not in ("neighbor", "extra")}
+        batch = g.attrs.get("batch")
+        h = g["neighbor"] if "neighbor" in g else None
+        nbr = None if h is None else dict(
+            idx=h["idx"][()], ref=h["reference_position"][()], error=h["error_code"][()],
+            cap=int(h.attrs["max_occupancy"]),
+            cell_cap=None if h.attrs.get("cell_list_capacity") is None else int(h.attrs["cell_list_capacity"]))
+    if batch is None:
+        return scene, params, _checkpoint_state(path, scene, a, nbr)
+    members = []
+    for b in range(int(batch)):
+        member = lambda d: {k: v[b] for k, v in d.items() if k not in ("cap", "cell_cap")}
+        members.append(_checkpoint_state(path, scene, member(a), None if nbr is None else {**nbr, **member(nbr)}))
+    return scene, params, jax.tree.map(lambda *x: jnp.stack(x), *members)
+
+
+def _checkpoint_state(path, scene: Scene, a: dict, nbr: Optional[dict]) -> State:
+    """One system's `State` from its checkpoint arrays (numpy) and neighbour data."""
+    neighbor = None
+    if nbr is not None:
+        cap, cell_cap = nbr["cap"], nbr["cell_cap"]
+        neighbor = nb.allocate(scene, jnp.asarray(a["position"]), extra_capacity=0, min_capacity=cap,
+                               min_cell_capacity=cell_cap or 0, reference=jnp.asarray(nbr["ref"]))
+        if (neighbor.max_occupancy, neighbor.cell_list_capacity) != (cap, cell_cap):
+            raise ValueError(f"{path}: the checkpoint's neighbour capacities do not fit its scene")
+        neighbor = dataclasses.replace(neighbor, idx=jnp.asarray(nbr["idx"]), reference_position=jnp.asarray(nbr["ref"]),
+                                       error=partition.PartitionError(jnp.asarray(nbr["error"])))
+    fields = {f.name: None if a.get(f.name) is None else jnp.asarray(a[f.name])
+              for f in dataclasses.fields(State) if f.name != "neighbor"}
+    return State(neighbor=neighbor, **fields)
 
 
 def load_checkpoint_extra(path) -> dict:

@@ -237,12 +237,14 @@ def test_cli_chute_json_file_and_plot(tmp_path, capsys):
     assert _cli_json(capsys, ["plot", str(tmp_path / "run.h5"), "--json"])["figures"] == out["figures"]
 
 
-def test_cli_chute_resume_is_bit_exact(tmp_path, capsys, monkeypatch):
-    """A run interrupted after 3 of 6 chunks and resumed from its file ends with the
-    same state, series and summary as the uninterrupted run."""
+@pytest.mark.parametrize("job", [["chute"], ["sweep", "--theta", "20,26", "--seeds", "0,1"]], ids=["chute", "sweep"])
+def test_cli_resume_is_bit_exact(tmp_path, capsys, monkeypatch, job):
+    """A run (single chute, or a 2-seed x 2-theta sweep) interrupted after 3 of 6 chunks
+    and resumed from its file ends with the same state, series and summary as the
+    uninterrupted run."""
     import h5py
     from jaxdem import io
-    full = _cli_json(capsys, ["chute", *TINY, "--float64", "--out", str(tmp_path / "full.h5")])
+    full = _cli_json(capsys, [*job, *TINY, "--float64", "--out", str(tmp_path / "full.h5")])
     calls = {"n": 0}
     original = io.RunFile.append_series
 
@@ -254,16 +256,19 @@ def test_cli_chute_resume_is_bit_exact(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(io.RunFile, "append_series", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        _cli_json(capsys, ["chute", *TINY, "--float64", "--out", str(tmp_path / "cut.h5")])
+        _cli_json(capsys, [*job, *TINY, "--float64", "--out", str(tmp_path / "cut.h5")])
     monkeypatch.setattr(io.RunFile, "append_series", original)
     assert len(io.read_run(tmp_path / "cut.h5")["series"]["mean_vx"]) == 3
-    resumed = _cli_json(capsys, ["chute", "--resume", str(tmp_path / "cut.h5"), "--quiet", "--json"])
+    resumed = _cli_json(capsys, [job[0], "--resume", str(tmp_path / "cut.h5"), "--quiet", "--json"])
     for key in ("mean_vx", "regime", "phi_bulk", "stress_ratio", "bagnold_A", "vx", "phi"):
         assert resumed[key] == full[key], key
+    if job[0] == "sweep":
+        assert resumed["members"] == full["members"] == [[0, 20.0], [0, 26.0], [1, 20.0], [1, 26.0]]
     a, b = io.read_run(tmp_path / "full.h5"), io.read_run(tmp_path / "cut.h5")
     for key in a["series"]:
         assert np.array_equal(a["series"][key], b["series"][key]), key
     with h5py.File(tmp_path / "full.h5") as fa, h5py.File(tmp_path / "cut.h5") as fb:
+        assert fa["checkpoint"].attrs.get("batch") == (4 if job[0] == "sweep" else None)
         for key in ("position", "velocity", "angular_velocity", "history", "step"):
             assert np.array_equal(fa["checkpoint"][key][()], fb["checkpoint"][key][()]), key
 
