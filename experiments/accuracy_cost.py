@@ -142,7 +142,7 @@ def time_run(ctx, scene, params, state, chunk, n_chunks, observe=None, on_chunk=
     t_prev = [time.perf_counter()]
     t_first = [None]
 
-    def cb(done, s):
+    def cb(done, s, _obs):
         t = time.perf_counter()
         if t_first[0] is None:
             t_first[0] = t - t_prev[0]

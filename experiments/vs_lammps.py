@@ -123,7 +123,12 @@ def main():
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--sample-every", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--report", metavar="JSON", help="only rewrite the .md from a saved results .json")
     args = ap.parse_args()
+    if args.report:
+        with open(args.report) as f:
+            print(report(json.load(f)))
+        return
     lmp = shutil.which("lmp") or shutil.which("lmp_serial")
     if lmp is None:
         print("vs_lammps: `lmp` not found (apt-get install -y lammps); skipped")
@@ -167,7 +172,8 @@ def main():
     lmp_mean = float(np.mean(lmp_series[-window:]))
     top, surface = CH.M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
     bulk = CH.M.bulk_slice(prof, 0.0, surface)
-    out = dict(short_trajectory=traj, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
+    out = dict(short_trajectory=traj, short_base=n_base_short, short_grains=n_short, window=window,
+               sample_every=args.sample_every, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
                jaxdem=dict(mean_vx=res["mean_vx"], regime=res["regime"], phi_bulk=res["phi_bulk"],
                            particle_steps_per_s=n_flow * args.steps / jax_wall, wall_s=jax_wall,
                            series=res["series"]["mean_vx"].tolist(), vx=prof["vx"].tolist(), phi=prof["phi"].tolist()),
@@ -176,34 +182,56 @@ def main():
                            wall_s=lmp_wall, loop=loop, series=lmp_series.tolist(), vx=lmp_vx.tolist(),
                            phi=lmp_phi.tolist()),
                z=prof["z"].tolist(), machine=f"{platform.machine()}, {os.cpu_count()} cores; {proc.args[0]}")
-    rel = abs(out["jaxdem"]["mean_vx"] - lmp_mean) / abs(lmp_mean)
-    dphi = abs(out["jaxdem"]["phi_bulk"] - out["lammps"]["phi_bulk"])
-    out.update(mean_vx_rel_diff=rel, phi_bulk_diff=dphi)
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, "vs_lammps.json"), "w") as f:
         json.dump(CH._jsonable(out), f, indent=1)
+    print(report(out))
+
+
+def report(out):
+    """Writes experiments/results/vs_lammps.md from a run's results (also from a saved
+    .json with --report) and returns its text. The steady mean velocity is the mean of
+    the <v_x> series over the second half of the run (the span the profiles average)."""
+    from jaxdem import measure as M
     j, l = out["jaxdem"], out["lammps"]
-    lines = [f"# jaxdem vs LAMMPS: chute theta = {args.theta:g}, h = {args.height:g}, {args.lx:g} x {args.ly:g} d, "
-             f"{n_flow} flowing grains, {args.steps} steps", "",
-             f"Machine: {out['machine']}. `python experiments/vs_lammps.py` (defaults). Means over the last "
-             f"{window} samples (of {args.sample_every} steps); profiles over the second half.", "",
+    half = {}
+    for name, r in (("jaxdem", j), ("lammps", l)):
+        ser = np.asarray(r["series"], float)
+        half[name] = float(np.mean(ser[len(ser) // 2:]))
+        r["window_means"] = M.window_means(ser, out["window"]).tolist()
+    rel_half = abs(half["jaxdem"] - half["lammps"]) / abs(half["lammps"])
+    rel_last = abs(j["mean_vx"] - l["mean_vx"]) / abs(l["mean_vx"])
+    dphi = abs(j["phi_bulk"] - l["phi_bulk"])
+    steps, every = out["steps"], out["sample_every"]
+    window = out["window"]
+    lines = [f"# jaxdem vs LAMMPS: chute theta = {out['theta']:g}, h = {out['height']:g}, {out['lx']:g} x {out['ly']:g} d, "
+             f"{out['n_grains']} flowing grains, {steps} steps", "",
+             f"Machine: {out['machine']}. `python experiments/vs_lammps.py --steps {steps}`. Steady mean: <v_x> "
+             f"averaged over the second half of the run ({steps // 2} steps); last window: the last {window} samples "
+             f"(of {every} steps); profiles over the second half.", "",
              "| | jaxdem (integrator=lammps) | LAMMPS | difference |", "|---|---|---|---|",
-             f"| <v_x> (d/tau) | {j['mean_vx']:.4f} | {l['mean_vx']:.4f} | {100 * rel:.1f}% |",
-             f"| regime | {j['regime']} | {l['regime']} | |",
+             f"| steady <v_x>, second half (d/tau) | {half['jaxdem']:.4f} | {half['lammps']:.4f} | {100 * rel_half:.1f}% |",
+             f"| <v_x>, last window (d/tau) | {j['mean_vx']:.4f} | {l['mean_vx']:.4f} | {100 * rel_last:.1f}% |",
+             f"| <v_x> window means | {', '.join(f'{v:.3f}' for v in j['window_means'])} | "
+             f"{', '.join(f'{v:.3f}' for v in l['window_means'])} | |",
+             f"| regime (5% criterion) | {j['regime']} | {l['regime']} | |",
              f"| phi bulk | {j['phi_bulk']:.4f} | {l['phi_bulk']:.4f} | {dphi:.4f} |",
              f"| particle-steps/s | {j['particle_steps_per_s']:.3g} | {l['particle_steps_per_s']:.3g} | |",
              f"| wall time (s) | {j['wall_s']:.1f} | {l['wall_s']:.1f} | |", "",
              "| z (d) | v_x jaxdem | v_x LAMMPS | phi jaxdem | phi LAMMPS |", "|---|---|---|---|---|"]
+    z = out["z"]
+    top = max(k for k in range(len(z)) if l["phi"][k] > 0.5 * max(l["phi"]))
     for k in range(top + 1):
-        lines.append(f"| {prof['z'][k]:.1f} | {prof['vx'][k]:.4f} | {lmp_vx[k]:.4f} | {prof['phi'][k]:.3f} | {lmp_phi[k]:.3f} |")
-    lines += ["", f"Short-time check (same start, {n_short} flowing grains on {n_base_short} base grains, "
+        lines.append(f"| {z[k]:.1f} | {j['vx'][k]:.4f} | {l['vx'][k]:.4f} | {j['phi'][k]:.3f} | {l['phi'][k]:.3f} |")
+    n_base, n_short = out["short_base"], out["short_grains"]
+    lines += ["", f"Short-time check (same start, {n_short} flowing grains on {n_base} base grains, "
               "h = 4, 5.25 x 5.25 d, theta = 24, jaxdem float64, LAMMPS dump at %.17g):", "",
               "| step | max abs v difference (d/tau) | <v_x> jaxdem | <v_x> LAMMPS |", "|---|---|---|---|"]
-    lines += [f"| {st} | {dv:.2e} | {a:.8f} | {b:.8f} |" for st, dv, a, b in traj]
+    lines += [f"| {st} | {dv:.2e} | {a:.8f} | {b:.8f} |" for st, dv, a, b in out["short_trajectory"]]
     text = "\n".join(lines) + "\n"
     with open(os.path.join(RESULTS, "vs_lammps.md"), "w") as f:
         f.write(text)
-    print(text)
+    return text
 
 
 if __name__ == "__main__":

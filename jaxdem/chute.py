@@ -244,22 +244,26 @@ def ensemble(chutes, thetas=None):
 def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float = 1.0,
               window: Optional[int] = None, average_last: float = 0.5, writer=None,
               snapshot_every: Optional[int] = None, progress: bool = False, thetas=None, seeds=None,
-              resume: Optional[dict] = None):
+              resume: Optional[dict] = None, profile_every: int = 50):
     """Runs a chute (or a tilt/seed ensemble) and measures it.
 
     Every `sample_every` steps (one jitted chunk) the bulk series (mean_vx,
-    kinetic_energy, flow_rate) and the slab sums are taken; profiles are averaged over
-    the last `average_last` fraction of the samples; steady state and regime use windows
-    of `window` samples (default: a fifth of the samples, at least 1).
+    kinetic_energy, flow_rate) are taken; the slab sums behind the profiles (density,
+    velocity, temperature, stress) are taken inside the compiled chunk every
+    `profile_every` steps (the contact stress fluctuates on the collision time,
+    ~50 steps at the reference dt: sparse snapshots of it are a noisy time average).
+    Profiles are averaged over the last `average_last` fraction of the samples; steady
+    state and regime use windows of `window` samples (default: a fifth of the samples,
+    at least 1).
 
     Args:
       thetas: tilt angles (degrees) for an ensemble over the same settled pile in one
         compiled call (leading batch axis; sharded over JAX devices when there are
         several); `seeds`: more `Chute`s (other seeds) to include, each at every theta.
       writer: an `io.RunFile` receiving series and profile windows after every chunk,
-        and (single systems) snapshots every `snapshot_every` steps and a restart
-        checkpoint after every chunk (with the measurement accumulators), so an
-        interrupted run keeps everything done and `resume_chute` continues it.
+        a restart checkpoint after every chunk (with the measurement accumulators), so an
+        interrupted run keeps everything done and `resume_chute` continues it, and
+        (single systems) snapshots every `snapshot_every` steps.
       resume: internal, from `resume_chute`: {"series": earlier rows, "extra": the
         checkpoint's accumulators, and for an ensemble "batch": (params, state, members)};
         `chute.state` is then the checkpointed state (the first member's).
@@ -270,6 +274,8 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     """
     if n_steps < sample_every or sample_every < 1:
         raise ValueError(f"n_steps ({n_steps}) must be >= sample_every ({sample_every}) >= 1")
+    if profile_every < 1 or sample_every % profile_every:
+        raise ValueError(f"sample_every ({sample_every}) must be a multiple of profile_every ({profile_every}) >= 1")
     cfg = chute.config
     area = cfg.lx * cfg.ly
     n_bins = int(np.ceil((chute.scene.box[2] + 2.0) / dz))
@@ -284,10 +290,15 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
         state, _ = _shard_batch(state, n_members)
     else:
         scene, params, state = chute.scene, chute.params, chute.state
-    sums_fn = lambda p, s: M.slab_sums(scene, p, s, chute.z_base, dz, n_bins)
+    # host copies: inside the sharded map a device array's sharding would not match
+    material = jax.tree.map(lambda a: np.asarray(a)[0], params) if batched else params
+    if batched:
+        _check_shared_material(params)
+    observe = lambda s: M.slab_sums(scene, material, s, chute.z_base, dz, n_bins)
     series_fn = lambda s: M.bulk_series(s, area)
     if batched:
-        sums_fn, series_fn = jax.vmap(sums_fn), jax.vmap(series_fn)
+        series_fn = jax.vmap(series_fn)
+    per_sample = sample_every // profile_every
     n_samples = n_steps // sample_every
     first_avg = int(np.floor(n_samples * (1.0 - average_last)))
     series, acc, window_acc = [], None, None
@@ -308,7 +319,7 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     timing = dict(t0=None, steps=0)
     dt = float(np.asarray(params.dt).reshape(-1)[0])
 
-    def on_chunk(done, s):
+    def on_chunk(done, s, obs):
         nonlocal acc, window_acc
         done += start
         if timing["t0"] is None:  # the first chunk includes compilation
@@ -319,14 +330,14 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
         ser = {key: np.asarray(v) for key, v in series_fn(s).items()}
         ser["time"] = np.asarray(done * dt)
         series.append(ser)
-        sums = sums_fn(params, s)
+        sums = jax.tree.map(lambda a: jnp.sum(a, axis=0), obs)  # over the chunk's profile samples
         if k > first_avg:
             acc = M.add_sums(acc, sums)
         window_acc = M.add_sums(window_acc, sums)
         if writer is not None:
             writer.append_series({key: np.asarray(v)[None] for key, v in ser.items()})
             if k % window == 0:
-                writer.append_profiles(_profiles(window_acc, window, batched))
+                writer.append_profiles(_profiles(window_acc, window * per_sample, batched))
             if not batched and snapshot_every and done % snapshot_every == 0:  # snapshots are per system
                 writer.write_snapshot(s, done * dt)
             real = jax.tree.map(lambda a: a[:n_members], s) if batched else s  # without the shard padding
@@ -349,14 +360,15 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
 
     try:
         final, _, regrowths = run(scene, params, state, n_samples * sample_every - start, chunk=sample_every,
-                                  ensemble=batched, progress=on_chunk)
+                                  ensemble=batched, progress=on_chunk, observe=observe,
+                                  observe_every=profile_every, keep_observations=False)
     finally:
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - timing["t0"] if timing["t0"] is not None else float("nan")
     ser = {key: np.stack([s[key] for s in series]) for key in series[0]}
     n_avg = n_samples - first_avg
-    prof = _profiles(acc, n_avg, batched)
+    prof = _profiles(acc, n_avg * per_sample, batched)
     rate = n_mobile * timing["steps"] * (n_members if batched else 1) / elapsed if timing["steps"] else float("nan")
     out = dict(series=ser, profiles=prof, state=final, regrowths=regrowths, particle_steps_per_s=rate,
                n_mobile=n_mobile, dz=dz, window=window, sample_every=sample_every)
@@ -368,6 +380,13 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     else:
         out.update(summarize(prof, ser["mean_vx"], window, cfg.theta))
     return out
+
+
+def _check_shared_material(params):
+    """The profile sums of an ensemble use one material: members may differ in gravity only."""
+    rest = params.replace(gravity=jnp.zeros_like(params.gravity))
+    if not all(bool(np.all(np.asarray(a) == np.asarray(a)[:1])) for a in jax.tree.leaves(rest)):
+        raise ValueError("run_chute ensembles must share the material parameters (members may differ in theta only)")
 
 
 def summarize(prof, mean_vx, window, theta):
@@ -427,6 +446,7 @@ def resume_chute(path, progress: bool = False):
     with io.RunFile(path, mode="a") as writer:
         res = run_chute(chute, int(meta["steps"]), sample_every=int(meta["sample_every"]), dz=float(meta["dz"]),
                         writer=writer, snapshot_every=int(meta["snapshot_every"]) or None, progress=progress,
+                        profile_every=int(meta["profile_every"]),
                         resume=dict(series=run_file["series"], extra=extra, batch=batch))
         writer.write_final(res["profiles"], summary_of(res))
     return res

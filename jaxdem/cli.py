@@ -65,7 +65,8 @@ def _run_chute_job(args, thetas=None):
     config, chute = _chute_setup(args)
     meta = dict(job="sweep" if thetas is not None else "chute", config=json.dumps(dataclasses.asdict(config)),
                 steps=args.steps, sample_every=args.sample_every, dz=args.dz, z_base=chute.z_base,
-                settle_steps=chute.settle_steps, snapshot_every=args.snapshot_every or 0, float64=bool(args.float64))
+                settle_steps=chute.settle_steps, snapshot_every=args.snapshot_every or 0, float64=bool(args.float64),
+                profile_every=args.profile_every)
     if thetas is not None:
         meta["thetas"] = np.asarray(thetas, float)
     others = []
@@ -77,7 +78,7 @@ def _run_chute_job(args, thetas=None):
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
         res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
                            snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas,
-                           seeds=others or None)
+                           seeds=others or None, profile_every=args.profile_every)
         writer.write_final(res["profiles"], CH.summary_of(res))
     out = CH.summary_of(res)
     if args.plot:
@@ -185,6 +186,8 @@ def _chute_arguments(c):
     c.add_argument("--settle-steps", type=int, default=100_000, help="bound on the settling run before tilting")
     c.add_argument("--sample-every", type=int, default=1000, help="steps per chunk and per sample")
     c.add_argument("--dz", type=float, default=1.0, help="profile slab width (d)")
+    c.add_argument("--profile-every", type=int, default=50,
+                   help="steps between profile (density, velocity, stress) samples; divides --sample-every")
     c.add_argument("--snapshot-every", type=int, default=None, help="steps between HDF5 snapshots")
     c.add_argument("--out", default="chute.h5", help="HDF5 run file")
     c.add_argument("--plot", action="store_true", help="also write the PNG figures (jaxdem plot)")

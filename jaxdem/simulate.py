@@ -133,11 +133,13 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
 
 
 def rollout(scene: Scene, params: Params, state: State, n_steps: int,
-            observe: Optional[Callable] = None, checkpoint: bool = False, ensemble: bool = False):
+            observe: Optional[Callable] = None, checkpoint: bool = False, ensemble: bool = False,
+            observe_every: int = 1):
     """Scans `n_steps` steps (jittable and differentiable; capacity fixed).
 
     Args:
-      observe: `observe(state) -> pytree`, recorded after every step (None: nothing).
+      observe: `observe(state) -> pytree`, recorded after every `observe_every`-th step
+        (None: nothing); `n_steps` must be a multiple of `observe_every`.
       checkpoint: wrap the step in `jax.checkpoint` (reverse-mode memory O(state) per step).
       ensemble: params and state carry a leading batch axis; members run one after
         another inside the compiled call (`lax.map` over the batch), each rebuilding
@@ -145,23 +147,34 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
         axis, each device maps over its share (`jax.shard_map`). Faster than `vmap` of
         the step on CPU, where batched gathers are slow (experiments/sweep_cost.py).
     Returns:
-      (final state, stacked observations or None; (n_steps, batch, ...) for an ensemble).
+      (final state, stacked observations or None: (n_steps // observe_every, ...), with
+       the batch axis second for an ensemble).
     """
+    if observe_every < 1 or n_steps % observe_every:
+        raise ValueError(f"n_steps ({n_steps}) must be a multiple of observe_every ({observe_every}) >= 1")
     if ensemble:
-        return _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint)
+        return _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every)
 
     def body(s, _):
         s = integrate.step(scene, params, s)
-        return s, (None if observe is None else observe(s))
+        return s, (None if observe is None or observe_every > 1 else observe(s))
 
     if checkpoint:
         body = jax.checkpoint(body)
-    return lax.scan(body, state, None, length=n_steps)
+    if observe is None or observe_every == 1:
+        return lax.scan(body, state, None, length=n_steps)
+
+    def every(s, _):
+        s, _ = lax.scan(body, s, None, length=observe_every)
+        return s, observe(s)
+
+    return lax.scan(every, state, None, length=n_steps // observe_every)
 
 
-def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint):
+def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every):
     def members(p, s):
-        return lax.map(lambda ps: rollout(scene, ps[0], ps[1], n_steps, observe, checkpoint), (p, s))
+        return lax.map(lambda ps: rollout(scene, ps[0], ps[1], n_steps, observe, checkpoint,
+                                          observe_every=observe_every), (p, s))
 
     n_dev = jax.device_count()
     if n_dev > 1 and state.position.shape[0] % n_dev == 0:
@@ -172,9 +185,9 @@ def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint):
     return final, (None if obs is None else jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), obs))
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble"))
-def _rollout_jit(scene, params, state, n_steps, observe, ensemble):
-    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble)
+@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble", "observe_every"))
+def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
+    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every)
 
 
 def _error_code(state):
@@ -211,7 +224,8 @@ def stack_states(scene: Scene, states):
 
 
 def run(scene: Scene, params: Params, state: State, n_steps: int, observe: Optional[Callable] = None,
-        chunk: int = 1000, ensemble: bool = False, progress: Optional[Callable] = None):
+        chunk: int = 1000, ensemble: bool = False, progress: Optional[Callable] = None,
+        observe_every: int = 1, keep_observations: bool = True):
     """Runs `n_steps` in jitted chunks; never loses contacts to a full buffer.
 
     After each chunk the host checks the overflow bits: on overflow the list grows and
@@ -219,19 +233,26 @@ def run(scene: Scene, params: Params, state: State, n_steps: int, observe: Optio
     FloatingPointError naming the chunk.
 
     Args:
-      progress: optional `progress(steps_done, state)` called after each chunk.
+      observe, observe_every: as `rollout` (chunks must be multiples of observe_every).
+      progress: optional `progress(steps_done, state, observations of the chunk)` called
+        after each chunk.
+      keep_observations: False drops each chunk's observations after `progress` (for
+        long runs that reduce them there).
     Returns:
-      (final state, observations concatenated over chunks (None if `observe` is None),
-       number of capacity regrowths).
+      (final state, observations concatenated over chunks (None if `observe` is None or
+       not kept), number of capacity regrowths).
     """
     if n_steps < 0:
         raise ValueError(f"n_steps must be >= 0, got {n_steps}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if observe is not None and (observe_every < 1 or chunk % observe_every or n_steps % observe_every):
+        raise ValueError(f"chunk ({chunk}) and n_steps ({n_steps}) must be multiples of observe_every "
+                         f"({observe_every}) >= 1")
     done, obs, regrowths = 0, [], 0
     while done < n_steps:
         n = min(chunk, n_steps - done)
-        new, o = _rollout_jit(scene, params, state, n, observe, ensemble)
+        new, o = _rollout_jit(scene, params, state, n, observe, ensemble, observe_every)
         if _error_code(new) & nb.OVERFLOW_BITS:
             state = _grow(scene, state, ensemble)
             regrowths += 1
@@ -241,10 +262,10 @@ def run(scene: Scene, params: Params, state: State, n_steps: int, observe: Optio
                 f"non-finite positions or velocities in steps {done}..{done + n}: the time step is "
                 "too large for the contact stiffness or the input is invalid")
         state = new
-        if o is not None:
+        if o is not None and keep_observations:
             obs.append(o)
         done += n
         if progress is not None:
-            progress(done, state)
+            progress(done, state, o)
     observations = None if not obs else jax.tree.map(lambda *a: jnp.concatenate(a, axis=0), *obs)
     return state, observations, regrowths
