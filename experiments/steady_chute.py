@@ -30,13 +30,15 @@ def main():
     ap.add_argument("--lx", type=float, default=10.0)
     ap.add_argument("--ly", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--polydispersity", type=float, default=0.0, help="diameters uniform in [1-p, 1+p]")
     ap.add_argument("--steps", type=int, default=1_000_000, help="spin-up steps from rest")
     ap.add_argument("--sample-every", type=int, default=10_000)
     ap.add_argument("--out", default=FIXTURE)
     args = ap.parse_args()
     from jaxdem import chute as CH
     from jaxdem import io
-    config = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed)
+    config = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed,
+                            polydispersity=args.polydispersity)
     t0 = time.perf_counter()
     chute = CH.build(config)
     meta = dict(job="steady_chute", config=json.dumps(dataclasses.asdict(config)), steps=args.steps,

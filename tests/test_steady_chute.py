@@ -6,7 +6,9 @@ rest (the flow takes ~50 tau to develop, beyond a CI test). The test runs 20 tau
 itself and checks, over that run: the flow is steady (stated criterion below); the bulk
 stress ratio -sigma_xz / sigma_zz equals tan(theta) within 3% (momentum balance in
 steady flow); the bulk packing fraction is uniform with depth; sigma_zz equals the
-weight per area of the grains above.
+weight per area of the grains above. The flow is chaotic: another machine's round-off
+gives another realisation, and at this size the 3% check held for 3 of 3 perturbed
+realisations from this state, with margins down to 0.25% (README, known limitations).
 """
 import json
 import os
