@@ -7,8 +7,9 @@ itself and checks, over that run: the flow is steady (stated criterion below); t
 stress ratio -sigma_xz / sigma_zz equals tan(theta) within 3% (momentum balance in
 steady flow); the bulk packing fraction is uniform with depth; sigma_zz equals the
 weight per area of the grains above. The flow is chaotic: another machine's round-off
-gives another realisation, and at this size the 3% check held for 3 of 3 perturbed
-realisations from this state, with margins down to 0.25% (README, known limitations).
+gives another realisation, for which the 3% check is not guaranteed at this size
+(README, known limitations; in throwaway runs with perturbed starting velocities it
+held for 3 of 3 realisations from this state, with margins down to 0.25%).
 """
 import json
 import os
@@ -35,9 +36,10 @@ def steady_run():
 
 def test_steady_flow_regime(steady_run):
     """Steady by `measure.flow_regime` with rtol = 10% over 4 tau windows: in steady
-    flow this pile's window means fluctuate by up to ~7% (LAMMPS, the same pile size
-    over 200 tau: every set of three consecutive 4-10 tau windows was within 10%; 5%
-    held for 80-90% of them), so the default 5% would flag noise as unsteadiness."""
+    flow this pile's window means fluctuate by up to ~7% (a throwaway LAMMPS run of the
+    same pile size over 200 tau: every set of three consecutive 4-10 tau windows was
+    within 10%; 5% held for 80-90% of them), so the default 5% would flag noise as
+    unsteadiness."""
     chute, res = steady_run
     series, window = res["series"]["mean_vx"], res["window"]
     assert M.flow_regime(series, window, rtol=0.10) == "steady", M.window_means(series, window)
