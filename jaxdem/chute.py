@@ -438,8 +438,8 @@ def resume_chute(path, progress: bool = False):
         if state.position.ndim != 3 or state.position.shape[0] != len(members):
             raise ValueError(f"{path}: the checkpoint does not hold the {len(members)} sweep members")
         first = Chute(config, scene, params, None, 0.0, 0)
-        batch = (jax.tree.map(lambda *a: jnp.stack(a), *[tilt(first, t).params for _, t in members]), state, members)
-        batch = (*(_shard_batch(tree, len(members))[0] for tree in batch[:2]), members)
+        member_params = jax.tree.map(lambda *a: jnp.stack(a), *[tilt(first, t).params for _, t in members])
+        batch = (member_params, state, members)  # run_chute shards them over the devices
         state = jax.tree.map(lambda a: a[0], state)
     chute = Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
     extra = io.load_checkpoint_extra(path)
