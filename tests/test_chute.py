@@ -283,24 +283,53 @@ def test_cli_sweep_and_bad_input(tmp_path, capsys):
     assert "theta must be in [0, 90)" in capsys.readouterr().err
 
 
+SHARDED_SWEEP = """
+import json, sys, h5py, jax, numpy as np
+from jaxdem import io
+from jaxdem.cli import main
+out = sys.argv[1]
+job = ["sweep", "--theta", "20,24,28", "--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000",
+       "--steps", "1500", "--sample-every", "500", "--float64", "--quiet"]
+assert main([*job, "--out", out + "/full.h5"]) == 0
+original, calls = io.RunFile.append_series, []
+def interrupt(self, data, units=None):
+    calls.append(1)
+    if len(calls) == 2:
+        raise KeyboardInterrupt
+    return original(self, data, units)
+io.RunFile.append_series = interrupt
+try:
+    main([*job, "--out", out + "/cut.h5"])
+except KeyboardInterrupt:
+    pass
+io.RunFile.append_series = original
+assert main(["sweep", "--resume", out + "/cut.h5", "--quiet"]) == 0
+x = {}
+for name in ("full", "cut"):
+    with h5py.File(out + "/" + name + ".h5") as f:
+        x[name] = f["checkpoint/position"][()].tolist()
+print(json.dumps(dict(n=jax.device_count(), **x)))
+"""
+
+
 def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
-    """With two (forced host) devices the batch is split across them; the result is the
-    same as on one device."""
-    code = ("import json, sys, jax, numpy as np; jax.config.update('jax_enable_x64', True);"
-            "from jaxdem import chute as CH;"
-            "c = CH.build(CH.ChuteConfig(lx=4, ly=4, height=3), settle_steps=4000);"
-            "r = CH.run_chute(c, 1000, sample_every=500, thetas=[20.0, 24.0, 28.0]);"
-            "print(json.dumps(dict(n=jax.device_count(), x=np.asarray(r['state'].position).tolist())))")
+    """With two (forced host) devices the 3-member sweep is padded to 4 and split across
+    them; the result equals the one-device run, and a run interrupted after one of three
+    chunks and resumed (`jaxdem sweep --resume`) equals the uninterrupted one bit for bit
+    on either device count, with the padding member dropped from the checkpoint."""
     outs = []
     for n in (1, 2):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
-        p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+        (tmp_path / str(n)).mkdir()
+        p = subprocess.run([sys.executable, "-c", SHARDED_SWEEP, str(tmp_path / str(n))], env=env,
+                           capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-2000:]
         outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
     assert [o["n"] for o in outs] == [1, 2]
-    x1, x2 = np.asarray(outs[0]["x"]), np.asarray(outs[1]["x"])
-    assert x2.shape[0] == 4  # padded to a multiple of the device count
-    np.testing.assert_allclose(x2[:3], x1, rtol=0, atol=1e-10)
+    for o in outs:
+        full, cut = np.asarray(o["full"]), np.asarray(o["cut"])
+        assert full.shape[0] == 3 and np.array_equal(full, cut)
+    np.testing.assert_allclose(np.asarray(outs[1]["full"]), np.asarray(outs[0]["full"]), rtol=0, atol=1e-10)
 
 
 @pytest.mark.slow
