@@ -17,8 +17,9 @@ Per case: the first call of the jitted chunk (`jaxdem.simulate._rollout_jit`: tr
 compile + one chunk) is timed on its own, then the planned chunks (FULL_PLAN /
 QUICK_PLAN) with block_until_ready; throughput = (steps x N) / seconds over the quiet
 timed chunks; compile = trace + lowering + XLA compile from jax.monitoring. Neighbour
-rebuilds are counted through a cheap observable (sum of the reference positions of
-<= 64 sampled grains, which changes exactly when the list is rebuilt), over the first
+rebuilds are counted through a cheap observable taken every OBSERVE_EVERY steps (sum
+of the reference positions of <= 64 sampled grains, which changes when the list was
+rebuilt; two rebuilds within OBSERVE_EVERY steps would count as one), over the first
 and the timed chunks.
 
 The machine may be shared: before each case the script waits (bounded) for other
@@ -61,6 +62,7 @@ HEIGHT = 20.0
 HEADROOM = 2.0      # scene box z = H + headroom (cell-list extent only; z is not periodic)
 SETTLE_STEPS = 15000
 MODELS = ("frictionless", "history")
+OBSERVE_EVERY = 10  # steps between rebuild observations (chunks are multiples)
 QUIET = 0.2         # a timed chunk is "quiet" when other processes used < 0.2 cores meanwhile
 
 # (steps per chunk, timed chunks) per N
@@ -183,7 +185,7 @@ def child_main(args):
                     keep = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
                     jax.block_until_ready(keep)
                     t = time.perf_counter()
-                    new, obs = simulate._rollout_jit(scene, params, state, chunk, observe, False)
+                    new, obs = simulate._rollout_jit(scene, params, state, chunk, observe, False, OBSERVE_EVERY)
                     jax.block_until_ready((new, obs))
                     dt = time.perf_counter() - t
                     if simulate._error_code(new) & nb.OVERFLOW_BITS:
@@ -420,7 +422,7 @@ def main():
     if git_end != machine["git"]:
         notes.append(f"WARNING: the library changed during the run (git {machine['git']} -> {git_end}); "
                      "cases may have run different code")
-    notes.append(f"rebuild counting adds one (64-row) observable per step to the timed chunks; total benchmark "
+    notes.append(f"rebuild counting adds one (64-row) observable per {OBSERVE_EVERY} steps to the timed chunks; total benchmark "
                  f"wall time {time.perf_counter() - t_start:.0f} s")
     report = make_report(machine, configs, jres, lres, args, notes)
     print()

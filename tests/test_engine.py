@@ -47,6 +47,24 @@ def test_history_survives_rebuilds():
     np.testing.assert_allclose(np.asarray(fa.velocity), np.asarray(fb.velocity), rtol=0, atol=1e-8)
 
 
+@pytest.mark.parametrize("observe_every", [None, 1, 50])
+def test_while_loop_steps_equal_the_scan(observe_every):
+    """`run`'s while-loop steps (rollout scan=False) are the scan's steps bit for bit:
+    same rebuilds, history and state, with and without observations."""
+    sc, p, s = bumpy_chute(0.1)
+    kw = dict(observe=None if observe_every is None else observe, observe_every=observe_every or 1)
+    fa, oa = jax.jit(lambda s: jd.rollout(sc, p, s, 5000, **kw))(s)
+    fb, ob = jax.jit(lambda s: jd.rollout(sc, p, s, 5000, scan=False, **kw))(s)
+    assert int(fb.step) == 5000
+    if ob is not None:  # the run rebuilt several times with loaded springs
+        assert np.sum(np.any(np.diff(np.asarray(ob["ref"]), axis=0) != 0, axis=(1, 2))) >= 5
+        assert float(np.max(ob["h"])) > 1e-4
+    for a, b in zip(jax.tree.leaves((fa, oa)), jax.tree.leaves((fb, ob))):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="checkpoint=True needs scan=True"):
+        jd.rollout(sc, p, s, 10, checkpoint=True, scan=False)
+
+
 def history_by_partner(state):
     idx = np.asarray(state.neighbor.idx)
     h = np.asarray(state.history)
