@@ -4,12 +4,12 @@ The pile (10 x 5 d, h = 10, 554 grains on a rough base, reference grain, theta =
 starts from the state `experiments/steady_chute.py` stored after a 100 tau spin-up from
 rest (the flow takes ~50 tau to develop, beyond a CI test). The test runs 20 tau of flow
 itself and checks, over that run: the flow is steady (stated criterion below); the bulk
-stress ratio -sigma_xz / sigma_zz equals tan(theta) within 3% (momentum balance in
-steady flow); the bulk packing fraction is uniform with depth; sigma_zz equals the
-weight per area of the grains above. The flow is chaotic: another machine's round-off
-gives another realisation, for which the 3% check is not guaranteed at this size
-(README, known limitations; in throwaway runs with perturbed starting velocities it
-held for 3 of 3 realisations from this state, with margins down to 0.25%).
+stress ratio -sigma_xz / sigma_zz equals tan(theta) less the measured inertia of the
+grains above, within 3% (momentum balance); the bulk packing fraction is uniform with
+depth; sigma_zz equals the weight per area of the grains above. The flow is chaotic:
+another machine's round-off is another realisation. Measured here with perturbed
+starting velocities (1e-5, 2e-5): the plain ratio was 3.9% and 1.9% below tan(theta),
+the inertia 3.6% and 1.6% of it, and the balance with the inertia held to 0.3% in both.
 """
 import json
 import os
@@ -46,13 +46,41 @@ def test_steady_flow_regime(steady_run):
     assert res["mean_vx"] > 0.5  # it flows
 
 
+def _mass_above(prof, dz):
+    """Mass per area above each slab centre (density of grain matter 6/pi: m = 1 for d = 1)."""
+    mass = prof["phi"] * dz * (6.0 / np.pi)
+    return np.cumsum(mass[::-1])[::-1] - 0.5 * mass
+
+
+def _x_momentum_above(state, planes):
+    mobile = ~np.asarray(state.frozen)
+    z = np.asarray(state.position)[mobile, 2]
+    p = np.asarray(state.mass)[mobile] * np.asarray(state.velocity)[mobile, 0]
+    return np.array([p[z > zk].sum() for zk in planes])
+
+
 def test_steady_flow_stress_ratio_is_tan_theta(steady_run):
-    """Momentum balance along x and z for the grains above a plane, time-averaged over
-    a steady run: -sigma_xz / sigma_zz = tan(theta) (3%, issue #3)."""
+    """Momentum balance along x and z for the grains above each bulk plane, averaged over
+    the run: -sigma_xz / sigma_zz = tan(theta) - I, I = sum dP_x / (T A g cos(theta) sum m),
+    the inertia of the grains above (dP_x: their x-momentum change over the run, from
+    the start and end states; m: their mass per area A). In exactly steady flow I = 0;
+    a 20 tau window of this pile is steady to ~10% (its mean velocity wanders), which
+    moves the ratio by a few % (measured I up to 0.04 tan(theta) in other realisations),
+    so the check is the balance with the measured inertia: 3% of tan(theta) (issue #3),
+    and I itself below 10% of tan(theta)."""
     chute, res = steady_run
-    tan = np.tan(np.deg2rad(chute.config.theta))
-    assert np.isfinite(res["stress_ratio"])
-    np.testing.assert_allclose(res["stress_ratio"], tan, rtol=0.03)
+    theta = np.deg2rad(chute.config.theta)
+    prof = res["profiles"]
+    _, surface = M.pile_extent(prof)
+    bulk = M.bulk_slice(prof, 0.0, surface)
+    planes = prof["z"][bulk]
+    d_p = _x_momentum_above(res["state"], planes) - _x_momentum_above(chute.state, planes)
+    duration = float(res["state"].step - chute.state.step) * float(chute.params.dt)
+    area = chute.config.lx * chute.config.ly
+    inertia = d_p.sum() / (duration * area * np.cos(theta) * _mass_above(prof, res["dz"])[bulk].sum())
+    assert np.isfinite(res["stress_ratio"]) and abs(inertia) < 0.1 * np.tan(theta), inertia
+    assert abs(res["stress_ratio"] - (np.tan(theta) - inertia)) < 0.03 * np.tan(theta), (
+        res["stress_ratio"], np.tan(theta), inertia)
 
 
 def test_steady_flow_bulk_density_is_uniform(steady_run):
@@ -72,10 +100,7 @@ def test_steady_flow_normal_stress_is_the_weight_above(steady_run):
     chute, res = steady_run
     prof = res["profiles"]
     dz = res["dz"]
-    # mass per slab from phi (unit density of grain matter, m = rho pi d^3/6 with rho = 6/pi)
-    mass = prof["phi"] * dz * (6.0 / np.pi)
-    above = np.cumsum(mass[::-1])[::-1] - 0.5 * mass  # mass above each slab centre, per area
-    weight = np.cos(np.deg2rad(chute.config.theta)) * above
+    weight = np.cos(np.deg2rad(chute.config.theta)) * _mass_above(prof, dz)
     _, surface = M.pile_extent(prof)
     bulk = M.bulk_slice(prof, 0.0, surface, margin=2.0)
     np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.05)
