@@ -83,6 +83,10 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
     """
     n_part = idx.shape[0]
     valid = idx < n_part
+    # Per-grain inputs written once: XLA CPU otherwise fuses their producers (e.g. the
+    # extrapolated damping velocity) into every gather and computes them K times per
+    # grain (measured 0.25 against 0.09 ms per gathered component at N = 10k).
+    kin = Kinematics(*C.materialize(tuple(kin), params.dt == params.dt))
     g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])

@@ -225,7 +225,14 @@ def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observ
     return final, (None if obs is None else jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), obs))
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble", "observe_every"))
+# XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized;
+# without them the reductions fuse with the pair kernel: measured 6.10 -> 5.20 ms/step
+# at N = 10k with history, float32 (2 cores). Ignored by other backends.
+COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble", "observe_every"),
+                   compiler_options=COMPILER_OPTIONS)
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
     return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every,
                    scan=False)
