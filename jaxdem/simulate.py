@@ -225,17 +225,24 @@ def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observ
     return final, (None if obs is None else jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), obs))
 
 
-# XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized;
-# without them the reductions fuse with the pair kernel: measured 6.10 -> 5.20 ms/step
-# at N = 10k with history, float32 (2 cores). Ignored by other backends.
-COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-
-
-@functools.partial(jax.jit, static_argnames=("scene", "n_steps", "observe", "ensemble", "observe_every"),
-                   compiler_options=COMPILER_OPTIONS)
-def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
+def _rollout_chunk(scene, params, state, n_steps, observe, ensemble, observe_every=1):
     return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every,
                    scan=False)
+
+
+# XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized.
+# Measured (N = 10k, float32, 2 cores): with friction, compiling without them is faster
+# (6.10 -> 5.20 ms/step: the reductions fuse with the pair kernel); frictionless, slower
+# (1.58 -> 1.94 ms/step). Options ignored by other backends.
+_STATIC = ("scene", "n_steps", "observe", "ensemble", "observe_every")
+_CHUNK_JIT = {False: jax.jit(_rollout_chunk, static_argnames=_STATIC),
+              True: jax.jit(_rollout_chunk, static_argnames=_STATIC,
+                            compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""})}
+
+
+def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
+    """One jitted chunk of `run` (the while-loop steps), compiled per scene."""
+    return _CHUNK_JIT[scene.friction](scene, params, state, n_steps, observe, ensemble, observe_every)
 
 
 def _error_code(state):
