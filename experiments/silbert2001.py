@@ -1,11 +1,21 @@
-"""Silbert et al. (2001) chute flow: velocity profiles and Bagnold fits at several tilt
-angles, <v> against h^(3/2) at fixed theta, and the regime map theta_r(h).
+"""Silbert et al. (2001) chute flow: velocity profiles at h = 20 and their Bagnold fits, <v>
+against h^(3/2) at fixed theta, and the regime map theta_r(h) (the angle below which flow
+stops).
 
-Each height is one settled pile; all its tilt angles run as one vmapped ensemble (one
-compiled call). Writes experiments/results/silbert2001.{md,json} and PNG figures.
+Two parts, each its own results file (run them one after the other or side by side):
+  profiles: one settled pile of height h = 20, all its tilt angles as one ensemble (one
+            compiled call), long enough to reach steady flow; profiles averaged at the end.
+  map:      for each height a settled pile tilted to a few angles around theta_r (one
+            ensemble per height); then single angles (up to `extend` of them) until a
+            stopped angle and the next flowing one are 1 degree apart (`next_angle`).
+Writes experiments/results/silbert2001_{profiles,map}.json, then silbert2001.md and PNG
+figures from whichever parts exist.
 
-    python experiments/silbert2001.py            # quick sizes (time stated in the .md)
-    python experiments/silbert2001.py --full     # Silbert's 20 x 10 box, longer runs
+    python experiments/silbert2001.py                   # quick sizes (time stated in the .md)
+    python experiments/silbert2001.py --part map        # one part only
+    python experiments/silbert2001.py --refine          # continue a finished map's brackets
+    python experiments/silbert2001.py --report          # only rebuild the table and figures
+    python experiments/silbert2001.py --full            # Silbert's 20 x 10 box, longer runs
 """
 from __future__ import annotations
 
@@ -21,135 +31,270 @@ from jaxdem import chute as CH
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
+TAU_STEPS = 10_000  # steps per tau at dt = 1e-4
 
-QUICK = dict(lx=10.0, ly=5.0, heights=(8.0, 12.0, 16.0), thetas=(20.0, 22.0, 24.0, 26.0),
-             theta_fixed=24.0, steps=100_000, settle=100_000)
-FULL = dict(lx=20.0, ly=10.0, heights=(10.0, 15.0, 20.0, 30.0, 40.0),
-            thetas=(18.0, 19.0, 20.0, 21.0, 22.0, 23.0, 24.0, 25.0, 26.0), theta_fixed=24.0, steps=1_000_000,
-            settle=200_000)
+QUICK = dict(
+    profiles=dict(lx=10.0, ly=5.0, height=20.0, thetas=(22.0, 24.0), steps=1_200_000, average_last=1 / 3),
+    map=dict(lx=5.25, ly=5.25, heights=(8.0, 12.0, 16.0),
+             thetas=((22.0, 23.0, 24.0), (21.0, 22.0, 24.0), (20.0, 21.0, 24.0)), steps=1_000_000, extend=2),
+    theta_fixed=24.0, settle=100_000)
+FULL = dict(
+    profiles=dict(lx=20.0, ly=10.0, height=20.0, thetas=(20.0, 21.0, 22.0, 23.0, 24.0, 25.0, 26.0),
+                  steps=3_000_000, average_last=1 / 3),
+    map=dict(lx=20.0, ly=10.0, heights=(10.0, 15.0, 20.0, 30.0),
+             thetas=((21.0, 22.0, 23.0, 24.0), (20.0, 21.0, 22.0, 24.0), (19.0, 20.0, 21.0, 24.0),
+                     (18.0, 19.0, 20.0, 24.0)), steps=2_000_000, extend=3),
+    theta_fixed=24.0, settle=200_000)
 
 
-def run_height(h, cfg, sample_every):
-    chute = CH.build(CH.ChuteConfig(theta=cfg["thetas"][0], height=h, lx=cfg["lx"], ly=cfg["ly"]),
-                     settle_steps=cfg["settle"])
+def machine():
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
+
+
+def members(res, thetas, sample_every):
+    """Per-member records of an ensemble result (numpy -> lists), with the <v_x> series
+    coarsened to one value per tau."""
+    per_tau = max(1, TAU_STEPS // sample_every)
+    vx = np.asarray(res["series"]["mean_vx"])  # (samples, members)
+    n = (len(vx) // per_tau) * per_tau
+    coarse = vx[:n].reshape(-1, per_tau, vx.shape[1]).mean(axis=1)
+    out = []
+    for b, th in enumerate(thetas):
+        out.append(dict(theta=th, regime=res["regime"][b], mean_vx=res["mean_vx"][b], h=res["h"][b],
+                        phi_bulk=res["phi_bulk"][b], stress_ratio=res["stress_ratio"][b],
+                        bagnold_A=res["bagnold_A"][b], bagnold_r2=res["bagnold_r2"][b],
+                        vx=res["profiles"]["vx"][b].tolist(), phi=res["profiles"]["phi"][b].tolist(),
+                        vx_per_tau=coarse[:, b].tolist()))
+    return out
+
+
+def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
     t0 = time.perf_counter()
-    res = CH.run_chute(chute, cfg["steps"], sample_every=sample_every, thetas=list(cfg["thetas"]), progress=True)
-    wall = time.perf_counter() - t0
-    return chute, res, wall
+    res = CH.run_chute(chute, steps, sample_every=sample_every, thetas=list(thetas), average_last=average_last,
+                       progress=True)
+    return res, time.perf_counter() - t0
 
 
-def theta_r(thetas, regimes):
-    """Angle below which flow stops: midpoint between the steepest 'no_flow' angle and the
-    next steeper angle (None if no member stopped or all stopped)."""
-    stopped = [t for t, r in zip(thetas, regimes) if r == "no_flow"]
-    flowing = [t for t, r in zip(thetas, regimes) if r != "no_flow"]
-    if not stopped or not flowing:
+def run_profiles(cfg, settle, sample_every):
+    c = cfg["profiles"]
+    chute = CH.build(CH.ChuteConfig(theta=c["thetas"][0], height=c["height"], lx=c["lx"], ly=c["ly"]),
+                     settle_steps=settle)
+    res, wall = run_ensemble(chute, c["thetas"], c["steps"], sample_every, c["average_last"])
+    return dict(config=c, n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(),
+                members=members(res, c["thetas"], sample_every), particle_steps_per_s=res["particle_steps_per_s"],
+                wall_s=wall, machine=machine())
+
+
+def bracketed(ms):
+    stopped = [m["theta"] for m in ms if m["regime"] == "no_flow"]
+    flowing = [m["theta"] for m in ms if m["regime"] != "no_flow"]
+    return bool(stopped) and any(t > max(stopped) for t in flowing)
+
+
+def theta_r(ms):
+    """Angle below which flow stops: midpoint between the steepest stopped angle and the
+    next steeper (flowing) one; None without such a pair."""
+    if not bracketed(ms):
         return None
-    above = [t for t in flowing if t > max(stopped)]
-    return None if not above else 0.5 * (max(stopped) + min(above))
+    top = max(m["theta"] for m in ms if m["regime"] == "no_flow")
+    return 0.5 * (top + min(m["theta"] for m in ms if m["theta"] > top))
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--full", action="store_true", help="Silbert's box and run lengths (hours on 2 cores)")
-    ap.add_argument("--sample-every", type=int, default=1000)
-    ap.add_argument("--replot", metavar="JSON", help="only redraw the figures of a results .json")
-    args = ap.parse_args()
-    if args.replot:
-        with open(args.replot) as f:
-            out = json.load(f)
-        out["runs"] = {float(h): r for h, r in out["runs"].items()}
-        plot(out, os.path.splitext(args.replot)[0])
-        return
-    cfg = FULL if args.full else QUICK
-    os.makedirs(RESULTS, exist_ok=True)
-    t_start = time.perf_counter()
-    runs = {}
-    for h in cfg["heights"]:
-        chute, res, wall = run_height(h, cfg, args.sample_every)
-        runs[h] = dict(theta=list(cfg["thetas"]), regime=res["regime"], mean_vx=res["mean_vx"], h=res["h"],
-                       phi_bulk=res["phi_bulk"], stress_ratio=res["stress_ratio"], bagnold_A=res["bagnold_A"],
-                       bagnold_r2=res["bagnold_r2"], z=res["profiles"]["z"].tolist(),
-                       vx=res["profiles"]["vx"].tolist(), phi=res["profiles"]["phi"].tolist(),
-                       n_grains=res["n_mobile"], particle_steps_per_s=res["particle_steps_per_s"], wall_s=wall)
-        print(f"h = {h}: {res['regime']}  <v> = {np.round(res['mean_vx'], 3)}", flush=True)
-    total = time.perf_counter() - t_start
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
-    out = dict(config={k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}, runs=runs,
-               theta_r={h: theta_r(r["theta"], r["regime"]) for h, r in runs.items()}, total_s=total, machine=machine)
-    name = "silbert2001_full" if args.full else "silbert2001"
-    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
-        json.dump(CH._jsonable(out), f, indent=1)
-    write_table(out, os.path.join(RESULTS, name + ".md"))
-    plot(out, os.path.join(RESULTS, name))
-    print(open(os.path.join(RESULTS, name + ".md")).read())
+def next_angle(ms):
+    """The next angle to run for a height, or None: below the lowest angle when nothing
+    stopped, above the steepest stopped one when nothing above it flows, else the
+    midpoint (1 degree grid) of a bracket wider than 1 degree."""
+    stopped = [m["theta"] for m in ms if m["regime"] == "no_flow"]
+    if not stopped:
+        return min(m["theta"] for m in ms) - 1.0
+    top = max(stopped)
+    above = [m["theta"] for m in ms if m["theta"] > top]
+    if not above:
+        return top + 1.0
+    gap = min(above) - top
+    return float(np.floor(top + gap / 2)) if gap > 1.0 else None
 
 
-def write_table(out, path):
-    cfg = out["config"]
-    lines = [f"# Silbert (2001) chute: {cfg['lx']:g} x {cfg['ly']:g} d, rough base, reference grain, "
-             f"{cfg['steps']} steps (dt = 1e-4, profiles averaged over the second half)",
-             "", f"Machine: {out['machine']}; total {out['total_s'] / 60:.1f} min "
-             "(`python experiments/silbert2001.py`).", "",
-             "| h | theta | regime | <v_x> (d/tau) | h measured | phi bulk | -sigma_xz/sigma_zz | tan theta | Bagnold A | R^2 |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for h, r in out["runs"].items():
-        for b, th in enumerate(r["theta"]):
-            f = lambda v, p=3: "-" if v is None or not np.isfinite(v) else f"{v:.{p}f}"
-            lines.append(f"| {h:g} | {th:g} | {r['regime'][b]} | {f(r['mean_vx'][b])} | {f(r['h'][b], 1)} | "
-                         f"{f(r['phi_bulk'][b])} | {f(r['stress_ratio'][b])} | {np.tan(np.deg2rad(th)):.3f} | "
-                         f"{f(r['bagnold_A'][b], 4)} | {f(r['bagnold_r2'][b])} |")
-    lines += ["", "theta_r(h) (midpoint between the steepest stopped and the next flowing angle): " +
-              ", ".join(f"h = {h:g}: {'-' if t is None else f'{t:.1f} deg'}" for h, t in out["theta_r"].items()), ""]
+def refine(chute, ms, c, sample_every):
+    """Runs single angles chosen by `next_angle` (at most c["extend"] of them)."""
+    for _ in range(c["extend"]):
+        nxt = next_angle(ms)
+        if nxt is None:
+            break
+        res, _ = run_ensemble(chute, [nxt], c["steps"], sample_every)
+        ms = sorted(ms + members(res, [nxt], sample_every), key=lambda m: m["theta"])
+    return ms
+
+
+def map_pile(c, h, theta, settle):
+    return CH.build(CH.ChuteConfig(theta=theta, height=h, lx=c["lx"], ly=c["ly"]), settle_steps=settle)
+
+
+def report_height(h, entry):
+    print(f"h = {h:g}: " + ", ".join(f"{m['theta']:g}: {m['regime']} {m['mean_vx']:.3f}" for m in entry["members"])
+          + f"; theta_r = {entry['theta_r']}", flush=True)
+
+
+def run_map(cfg, settle, sample_every):
+    c = cfg["map"]
+    heights, t_start = {}, time.perf_counter()
+    for h, thetas in zip(c["heights"], c["thetas"]):
+        chute = map_pile(c, h, thetas[0], settle)
+        res, _ = run_ensemble(chute, thetas, c["steps"], sample_every)
+        ms = refine(chute, members(res, thetas, sample_every), c, sample_every)
+        heights[h] = dict(n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(), members=ms, theta_r=theta_r(ms))
+        report_height(h, heights[h])
+    return dict(config=c, heights=heights, wall_s=time.perf_counter() - t_start, machine=machine())
+
+
+def refine_map(path, cfg, settle, sample_every):
+    """Continues a finished map (its .json): `refine` for every height, same piles."""
+    with open(path) as f:
+        out = json.load(f)
+    c, t_start = out["config"], time.perf_counter()
+    for h, entry in out["heights"].items():
+        ms = entry["members"]
+        if next_angle(ms) is not None:
+            ms = refine(map_pile(c, float(h), ms[0]["theta"], settle), ms, c, sample_every)
+        entry.update(members=ms, theta_r=theta_r(ms))
+        report_height(float(h), entry)
+    out["wall_s"] += time.perf_counter() - t_start
+    return out
+
+
+def per_10_tau(v):
+    v = np.asarray(v)
+    return v[:len(v) // 10 * 10].reshape(-1, 10).mean(1)
+
+
+def fmt(v, p=3):
+    return "-" if v is None or not np.isfinite(v) else f"{v:.{p}f}"
+
+
+def row(h, m):
+    return (f"| {h:g} | {m['theta']:g} | {m['regime']} | {fmt(m['mean_vx'])} | {fmt(m['h'], 1)} | "
+            f"{fmt(m['phi_bulk'])} | {fmt(m['stress_ratio'])} | {np.tan(np.deg2rad(m['theta'])):.3f} | "
+            f"{fmt(m['bagnold_A'], 4)} | {fmt(m['bagnold_r2'])} |")
+
+
+HEAD = ["| h | theta | regime | <v_x> (d/tau, last window) | h measured | phi bulk | -sigma_xz/sigma_zz | "
+        "tan theta | Bagnold A | R^2 |", "|---|---|---|---|---|---|---|---|---|---|"]
+
+
+def write_table(parts, path, flag):
+    lines = ["# Silbert (2001) chute: rough base, reference grain (PHYSICS.md), dt = 1e-4 tau", "",
+             f"Made by `python experiments/silbert2001.py{flag}`. Regimes from the <v_x> series in windows of a "
+             "fifth of the run: no_flow = last window below 1e-3 d/tau; steady = window means within 5%; "
+             "accelerating = rising more than 5% over each of the last two windows; transient = neither.", ""]
+    if "profiles" in parts:
+        p = parts["profiles"]
+        c = p["config"]
+        lines += [f"## Profiles at h = {c['height']:g}", "",
+                  f"{c['lx']:g} x {c['ly']:g} d, {p['n_grains']} grains, {c['steps'] // TAU_STEPS} tau per angle, "
+                  f"profiles averaged over the last {c['average_last'] * c['steps'] / TAU_STEPS:.0f} tau. "
+                  f"{p['machine']}: {p['wall_s'] / 60:.1f} min, {p['particle_steps_per_s'] / 1e6:.2f} M "
+                  "particle-steps/s.", ""] + HEAD
+        lines += [row(c["height"], m) for m in p["members"]]
+        lines += ["", "<v_x> per 10 tau: " + "; ".join(
+            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in per_10_tau(m["vx_per_tau"]))
+            for m in p["members"]), ""]
+    if "map" in parts:
+        mp = parts["map"]
+        c = mp["config"]
+        lines += ["## Regime map", "",
+                  f"{c['lx']:g} x {c['ly']:g} d, {c['steps'] // TAU_STEPS} tau per angle from rest (settled, then "
+                  f"tilted). {mp['machine']}: {mp['wall_s'] / 60:.1f} min.", ""] + HEAD
+        for h, r in mp["heights"].items():
+            lines += [row(float(h), m) for m in r["members"]]
+        lines += ["", "theta_r(h) (midpoint between the steepest stopped angle and the next flowing one, deg): " +
+                  ", ".join(f"h = {float(h):g}: {fmt(r['theta_r'], 1)}" for h, r in mp["heights"].items()), ""]
     with open(path, "w") as f:
         f.write("\n".join(lines))
 
 
-def plot(out, stem):
+def plot(parts, stem, theta_fixed):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    runs, cfg = out["runs"], out["config"]
-    h_ref = max(runs)
-    r = runs[h_ref]
-    fig, ax = plt.subplots(figsize=(5, 4))
-    z = np.asarray(r["z"])
-    for b, th in enumerate(r["theta"]):
-        if r["regime"][b] == "no_flow":
+    if "profiles" in parts:
+        p = parts["profiles"]
+        z = np.asarray(p["z"])
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for m in p["members"]:
+            if m["regime"] == "no_flow":
+                continue
+            inside = np.asarray(m["phi"]) > 0.05  # slabs with grains
+            (line,) = ax.plot(np.asarray(m["vx"])[inside], z[inside], ".", label=f"{m['theta']:g} deg ({m['regime']})")
+            a, hh = m["bagnold_A"], m["h"]
+            if a is not None and np.isfinite(a):
+                zz = np.linspace(0, hh, 100)
+                ax.plot(a * (hh ** 1.5 - (hh - zz) ** 1.5), zz, "-", color=line.get_color())
+        h = p["config"]["height"]
+        ax.set(xlabel="v_x (d/tau)", ylabel="z (d)", title=f"h = {h:g}: profiles and Bagnold fits", ylim=(0, h + 3))
+        ax.legend(fontsize=7)
+        fig.tight_layout(); fig.savefig(stem + "_profiles.png", dpi=120); plt.close(fig)
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for m in p["members"]:
+            ax.plot(np.arange(len(m["vx_per_tau"])) + 0.5, m["vx_per_tau"], label=f"{m['theta']:g} deg")
+        ax.set(xlabel="t (tau)", ylabel="<v_x> (d/tau)", title=f"h = {h:g}: approach to steady flow")
+        ax.legend(fontsize=7)
+        fig.tight_layout(); fig.savefig(stem + "_vx_series.png", dpi=120); plt.close(fig)
+    if "map" in parts:
+        hs = parts["map"]["heights"]
+        fig, ax = plt.subplots(figsize=(5, 4))
+        style = {"no_flow": ("s", "gray"), "steady": ("o", "tab:blue"), "accelerating": ("^", "tab:red"),
+                 "transient": ("d", "tab:orange")}
+        for h, r in hs.items():
+            for m in r["members"]:
+                mk, col = style[m["regime"]]
+                ax.plot(m["theta"], float(h), mk, color=col, label=m["regime"])
+            if r["theta_r"] is not None:
+                ax.plot(r["theta_r"], float(h), "k|", ms=14, label="theta_r")
+        handles, labels = ax.get_legend_handles_labels()
+        uniq = dict(zip(labels, handles))
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7)
+        ax.set(xlabel="theta (deg)", ylabel="h (d)", title="regime map")
+        fig.tight_layout(); fig.savefig(stem + "_regimes.png", dpi=120); plt.close(fig)
+        pts = [(r["members"], float(h)) for h, r in hs.items()]
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for ms, h in pts:
+            for m in ms:
+                if m["theta"] == theta_fixed and m["regime"] != "no_flow":
+                    ax.plot(m["h"] ** 1.5, m["mean_vx"], "o", color="tab:blue")
+                    ax.annotate(m["regime"], (m["h"] ** 1.5, m["mean_vx"]), fontsize=7)
+        ax.set(xlabel="h^(3/2) (d^(3/2), h measured)", ylabel="<v_x> (d/tau)", title=f"theta = {theta_fixed:g} deg")
+        fig.tight_layout(); fig.savefig(stem + "_v_vs_h.png", dpi=120); plt.close(fig)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="Silbert's box and run lengths (many hours on 2 cores)")
+    ap.add_argument("--part", choices=("profiles", "map", "all"), default="all")
+    ap.add_argument("--sample-every", type=int, default=1000)
+    ap.add_argument("--report", action="store_true", help="only rebuild the table and figures from the .json files")
+    ap.add_argument("--refine", action="store_true",
+                    help="continue the finished map: bisect brackets wider than 1 degree (same piles)")
+    args = ap.parse_args()
+    cfg, name = (FULL, "silbert2001_full") if args.full else (QUICK, "silbert2001")
+    os.makedirs(RESULTS, exist_ok=True)
+    for part, fn in (("profiles", run_profiles), ("map", run_map)):
+        path = os.path.join(RESULTS, f"{name}_{part}.json")
+        if args.refine and part == "map":
+            fn = lambda cfg, settle, every: refine_map(path, cfg, settle, every)
+        elif args.report or args.refine or args.part not in (part, "all"):
             continue
-        inside = np.asarray(r["phi"][b]) > 0.05  # slabs with grains
-        (line,) = ax.plot(np.asarray(r["vx"][b])[inside], z[inside], ".", label=f"{th:g} deg ({r['regime'][b]})")
-        a, hh = r["bagnold_A"][b], r["h"][b]
-        if a is not None and np.isfinite(a):
-            zz = np.linspace(0, hh, 100)
-            ax.plot(a * (hh ** 1.5 - (hh - zz) ** 1.5), zz, "-", color=line.get_color())
-    ax.set(xlabel="v_x (d/tau)", ylabel="z (d)", title=f"h = {h_ref:g}: profiles and Bagnold fits", ylim=(0, h_ref + 3))
-    ax.legend(fontsize=7)
-    fig.tight_layout(); fig.savefig(stem + "_profiles.png", dpi=120); plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(5, 4))
-    th0 = cfg["theta_fixed"]
-    hs, vs = [], []
-    for h, rr in runs.items():
-        b = rr["theta"].index(th0)
-        if rr["regime"][b] != "no_flow":
-            hs.append(rr["h"][b]); vs.append(rr["mean_vx"][b])
-    ax.plot(np.asarray(hs) ** 1.5, vs, "o")
-    ax.set(xlabel="h^(3/2) (d^(3/2), h measured)", ylabel="<v_x> (d/tau)", title=f"theta = {th0:g} deg")
-    fig.tight_layout(); fig.savefig(stem + "_v_vs_h.png", dpi=120); plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(5, 4))
-    style = {"no_flow": ("s", "gray"), "steady": ("o", "tab:blue"), "accelerating": ("^", "tab:red"),
-             "transient": ("d", "tab:orange")}
-    for h, rr in runs.items():
-        for th, reg in zip(rr["theta"], rr["regime"]):
-            m, c = style[reg]
-            ax.plot(th, h, m, color=c, label=reg)
-    handles, labels = ax.get_legend_handles_labels()
-    uniq = dict(zip(labels, handles))
-    ax.legend(uniq.values(), uniq.keys(), fontsize=7)
-    ax.set(xlabel="theta (deg)", ylabel="h (d)", title="regime map")
-    fig.tight_layout(); fig.savefig(stem + "_regimes.png", dpi=120); plt.close(fig)
+        out = fn(cfg, cfg["settle"], args.sample_every)
+        with open(path, "w") as f:
+            json.dump(CH._jsonable(out), f, indent=1)
+    parts = {}
+    for part in ("profiles", "map"):
+        path = os.path.join(RESULTS, f"{name}_{part}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                parts[part] = json.load(f)
+    write_table(parts, os.path.join(RESULTS, name + ".md"), " --full" if args.full else "")
+    plot(parts, os.path.join(RESULTS, name), cfg["theta_fixed"])
+    print(open(os.path.join(RESULTS, name + ".md")).read())
 
 
 if __name__ == "__main__":
