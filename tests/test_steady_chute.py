@@ -7,9 +7,10 @@ itself and checks, over that run: the flow is steady (stated criterion below); t
 stress ratio -sigma_xz / sigma_zz equals tan(theta) less the measured inertia of the
 grains above, within 3% (momentum balance); the bulk packing fraction is uniform with
 depth; sigma_zz equals the weight per area of the grains above. The flow is chaotic:
-another machine's round-off is another realisation. Measured here with perturbed
-starting velocities (1e-5, 2e-5): the plain ratio was 3.9% and 1.9% below tan(theta),
-the inertia 3.6% and 1.6% of it, and the balance with the inertia held to 0.3% in both.
+another machine's round-off is another realisation. Measured here from the stored state
+and with its velocities perturbed by 1e-5, 2e-5, 3e-5: the plain ratio was 3.9, 1.9, 1.6
+and 3.6% below tan(theta), the inertia 3.6, 1.6, 1.9 and 3.0% of it, and the balance with
+the inertia held to 0.27, 0.28, 0.33 and 0.58%.
 """
 import json
 import os
