@@ -68,6 +68,11 @@ def members(res, thetas, sample_every):
     return out
 
 
+def pile(c, h, theta, settle):
+    """A settled pile of height h in the part's box (c: the part's config)."""
+    return CH.build(CH.ChuteConfig(theta=theta, height=h, lx=c["lx"], ly=c["ly"]), settle_steps=settle)
+
+
 def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
     t0 = time.perf_counter()
     res = CH.run_chute(chute, steps, sample_every=sample_every, thetas=list(thetas), average_last=average_last,
@@ -77,42 +82,39 @@ def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
 
 def run_profiles(cfg, settle, sample_every):
     c = cfg["profiles"]
-    chute = CH.build(CH.ChuteConfig(theta=c["thetas"][0], height=c["height"], lx=c["lx"], ly=c["ly"]),
-                     settle_steps=settle)
+    chute = pile(c, c["height"], c["thetas"][0], settle)
     res, wall = run_ensemble(chute, c["thetas"], c["steps"], sample_every, c["average_last"])
     return dict(config=c, n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(),
                 members=members(res, c["thetas"], sample_every), particle_steps_per_s=res["particle_steps_per_s"],
                 wall_s=wall, machine=machine())
 
 
-def bracketed(ms):
+def bracket(ms):
+    """(steepest stopped angle, next steeper angle run), each None when absent."""
     stopped = [m["theta"] for m in ms if m["regime"] == "no_flow"]
-    flowing = [m["theta"] for m in ms if m["regime"] != "no_flow"]
-    return bool(stopped) and any(t > max(stopped) for t in flowing)
+    if not stopped:
+        return None, None
+    above = [m["theta"] for m in ms if m["theta"] > max(stopped)]
+    return max(stopped), (min(above) if above else None)
 
 
 def theta_r(ms):
     """Angle below which flow stops: midpoint between the steepest stopped angle and the
     next steeper (flowing) one; None without such a pair."""
-    if not bracketed(ms):
-        return None
-    top = max(m["theta"] for m in ms if m["regime"] == "no_flow")
-    return 0.5 * (top + min(m["theta"] for m in ms if m["theta"] > top))
+    top, above = bracket(ms)
+    return None if top is None or above is None else 0.5 * (top + above)
 
 
 def next_angle(ms):
     """The next angle to run for a height, or None: below the lowest angle when nothing
     stopped, above the steepest stopped one when nothing above it flows, else the
     midpoint (1 degree grid) of a bracket wider than 1 degree."""
-    stopped = [m["theta"] for m in ms if m["regime"] == "no_flow"]
-    if not stopped:
+    top, above = bracket(ms)
+    if top is None:
         return min(m["theta"] for m in ms) - 1.0
-    top = max(stopped)
-    above = [m["theta"] for m in ms if m["theta"] > top]
-    if not above:
+    if above is None:
         return top + 1.0
-    gap = min(above) - top
-    return float(np.floor(top + gap / 2)) if gap > 1.0 else None
+    return float(np.floor(top + (above - top) / 2)) if above - top > 1.0 else None
 
 
 def refine(chute, ms, c, sample_every):
@@ -126,10 +128,6 @@ def refine(chute, ms, c, sample_every):
     return ms
 
 
-def map_pile(c, h, theta, settle):
-    return CH.build(CH.ChuteConfig(theta=theta, height=h, lx=c["lx"], ly=c["ly"]), settle_steps=settle)
-
-
 def report_height(h, entry):
     print(f"h = {h:g}: " + ", ".join(f"{m['theta']:g}: {m['regime']} {m['mean_vx']:.3f}" for m in entry["members"])
           + f"; theta_r = {entry['theta_r']}", flush=True)
@@ -139,7 +137,7 @@ def run_map(cfg, settle, sample_every):
     c = cfg["map"]
     heights, t_start = {}, time.perf_counter()
     for h, thetas in zip(c["heights"], c["thetas"]):
-        chute = map_pile(c, h, thetas[0], settle)
+        chute = pile(c, h, thetas[0], settle)
         res, _ = run_ensemble(chute, thetas, c["steps"], sample_every)
         ms = refine(chute, members(res, thetas, sample_every), c, sample_every)
         heights[h] = dict(n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(), members=ms, theta_r=theta_r(ms))
@@ -155,7 +153,7 @@ def refine_map(path, cfg, settle, sample_every):
     for h, entry in out["heights"].items():
         ms = entry["members"]
         if next_angle(ms) is not None:
-            ms = refine(map_pile(c, float(h), ms[0]["theta"], settle), ms, c, sample_every)
+            ms = refine(pile(c, float(h), ms[0]["theta"], settle), ms, c, sample_every)
         entry.update(members=ms, theta_r=theta_r(ms))
         report_height(float(h), entry)
     out["wall_s"] += time.perf_counter() - t_start
@@ -255,10 +253,9 @@ def plot(parts, stem, theta_fixed):
         ax.legend(uniq.values(), uniq.keys(), fontsize=7)
         ax.set(xlabel="theta (deg)", ylabel="h (d)", title="regime map")
         fig.tight_layout(); fig.savefig(stem + "_regimes.png", dpi=120); plt.close(fig)
-        pts = [(r["members"], float(h)) for h, r in hs.items()]
         fig, ax = plt.subplots(figsize=(5, 4))
-        for ms, h in pts:
-            for m in ms:
+        for r in hs.values():
+            for m in r["members"]:
                 if m["theta"] == theta_fixed and m["regime"] != "no_flow":
                     ax.plot(m["h"] ** 1.5, m["mean_vx"], "o", color="tab:blue")
                     ax.annotate(m["regime"], (m["h"] ** 1.5, m["mean_vx"]), fontsize=7)
