@@ -11,9 +11,13 @@ Stress is compressive-positive, as PHYSICS.md writes it:
 dv = v - <v>(z) (the slab's time-averaged mean), r_ij = x_i - x_j, F_ij the force on
 i from j. The contact term is split among slabs by the branch vector: each slab gets
 the fraction of the segment from x_j to x_i whose z lies in it (a horizontal branch
-goes to the slab of its ends), so sigma_zz is the slab average of the force per area
-crossing horizontal planes (grain-grain contacts; wall contacts are boundary
-tractions and not included). With
+goes to the slab of its ends), so sigma_zz and sigma_xz = sum r_z F_x / V are the slab
+averages of the z and x force per area crossing horizontal planes (grain-grain
+contacts; wall contacts are boundary tractions and not included). The tensor is not
+symmetrised: the contact stress of frictional grains is not symmetric while their spins
+change, and the momentum balance across horizontal planes holds for sum r_z F_x, not
+for the mean with sum r_x F_z (in a creeping tilted pile the two differed by 3%,
+tests/test_chute.py::test_static_tilted_pile_force_balance). With
 gravity (g sin theta, 0, -g cos theta) a steady flow then has sigma_zz = rho g cos
 theta (h - z) and sigma_xz = -rho g sin theta (h - z): `stress_ratio` reports
 -sigma_xz / sigma_zz, which is tan(theta) in steady flow.
@@ -116,7 +120,8 @@ def profiles(sums, n_samples, z0, dz, area):
       area: Lx Ly (d^2), so a slab's volume is area dz.
     Returns dict (numpy, (n_bins,)): z (slab centres, d), phi (packing fraction), vx, vy,
       vz (mass-weighted mean, d/tau), temperature (<|dv|^2>/3, g d), sigma_xx, sigma_yy,
-      sigma_zz, sigma_xz (symmetrised, mg/d^2), stress_ratio (-sigma_xz/sigma_zz),
+      sigma_zz (mg/d^2), sigma_xz (x force per area across horizontal planes, index order
+      (plane normal z, force x) of the module docstring, mg/d^2), stress_ratio (-sigma_xz/sigma_zz),
       count (mean grains per slab).
     """
     s = jax.tree.map(np.asarray, sums)
@@ -127,14 +132,13 @@ def profiles(sums, n_samples, z0, dz, area):
     safe_m = np.where(has, mass, 1.0)
     v = np.where(has[:, None], s["momentum"] / safe_m[:, None], 0.0)
     kin = s["momentum2"] - s["momentum"][:, :, None] * v[:, None, :]  # sum m dv_a dv_b
-    sigma = (kin + s["sigma_contact"]) / vol
-    sigma = 0.5 * (sigma + np.swapaxes(sigma, 1, 2))
+    sigma = (kin + s["sigma_contact"]) / vol  # [slab, r component, F component]
     szz = sigma[:, 2, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.where(szz > 0, -sigma[:, 0, 2] / np.where(szz > 0, szz, 1.0), np.nan)
+        ratio = np.where(szz > 0, -sigma[:, 2, 0] / np.where(szz > 0, szz, 1.0), np.nan)
     return dict(z=z0 + dz * (np.arange(n_bins) + 0.5), phi=s["volume"] / vol, vx=v[:, 0], vy=v[:, 1], vz=v[:, 2],
                 temperature=np.where(has, np.trace(kin, axis1=1, axis2=2) / (3.0 * safe_m), 0.0),
-                sigma_xx=sigma[:, 0, 0], sigma_yy=sigma[:, 1, 1], sigma_zz=szz, sigma_xz=sigma[:, 0, 2],
+                sigma_xx=sigma[:, 0, 0], sigma_yy=sigma[:, 1, 1], sigma_zz=szz, sigma_xz=sigma[:, 2, 0],
                 stress_ratio=ratio, count=s["count"] / n_samples)
 
 

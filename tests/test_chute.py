@@ -85,13 +85,13 @@ def test_slab_sums_match_direct_computation():
         vbar = (m[sel, None] * v[sel]).sum(0) / mass
         dv = v[sel] - vbar
         kin_s = (m[sel, None, None] * dv[:, :, None] * dv[:, None, :]).sum(0)
-        sig = (kin_s + sigma_c[g]) / vol
-        sig = 0.5 * (sig + sig.T)
+        sig = (kin_s + sigma_c[g]) / vol  # [r component, F component]
         np.testing.assert_allclose(prof["vx"][g], vbar[0], rtol=1e-12)
         np.testing.assert_allclose(prof["phi"][g], (np.pi / 6 * (2 * r[sel]) ** 3).sum() / vol, rtol=1e-12)
         np.testing.assert_allclose(prof["temperature"][g], np.sum(m[sel] * (dv ** 2).sum(1)) / (3 * mass), rtol=1e-10)
         np.testing.assert_allclose(prof["sigma_zz"][g], sig[2, 2], rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(prof["sigma_xz"][g], sig[0, 2], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(prof["sigma_xz"][g], sig[2, 0], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(prof["sigma_xx"][g], sig[0, 0], rtol=1e-10, atol=1e-12)
 
 
 def test_contact_stress_gradient_matches_finite_differences():
@@ -176,15 +176,17 @@ def test_ensemble_over_tilt_equals_sequential(chute):
 def test_static_tilted_pile_force_balance(chute):
     """Below theta_r the pile only creeps. Momentum balance at every sample: the force
     per area across a plane z equals the weight of the grains above plus their net
-    force (m a_z; zero at rest). Checked: sigma_zz = its slab average (time-averaged
-    over the same samples), and -sigma_xz / sigma_zz = tan(theta) in the bulk
-    (tolerances next to the asserts)."""
+    force (m a; zero at rest). Checked: sigma_zz and -sigma_xz = their slab averages
+    (time-averaged over the same samples), and -sigma_xz / sigma_zz = tan(theta) in the
+    bulk (tolerances next to the asserts). The x balance holds for the unsymmetrised
+    sigma_xz only: with the symmetrised one it was 1.5-1.7% off in a pile that crept
+    (measured, throwaway script)."""
     from jaxdem import run
     theta, dz = 12.0, 1.0
     c = CH.tilt(chute, theta)
     state, _, _ = run(c.scene, c.params, c.state, 20_000, chunk=5000)  # let the creep after tilting die down
     n_bins = int(np.ceil(c.scene.box[2] / dz)) + 2
-    sums, weight, area = None, 0.0, SMALL.lx * SMALL.ly
+    sums, weight, weight_x, area = None, 0.0, 0.0, SMALL.lx * SMALL.ly
     zc = dz * (np.arange(n_bins) + 0.5)
     mobile = ~np.asarray(state.frozen)
     m = np.asarray(state.mass)[mobile]
@@ -197,15 +199,18 @@ def test_static_tilted_pile_force_balance(chute):
         # each grain pushes on the part of the slab below its centre with its weight
         # m g cos(theta) plus its net force (contacts + gravity) along z
         push = m * np.cos(np.deg2rad(theta)) + np.asarray(state.force)[mobile, 2]
-        weight = weight + np.clip((z[None, :] - (zc[:, None] - dz / 2)) / dz, 0.0, 1.0) @ push
+        push_x = m * np.sin(np.deg2rad(theta)) - np.asarray(state.force)[mobile, 0]
+        below = np.clip((z[None, :] - (zc[:, None] - dz / 2)) / dz, 0.0, 1.0)
+        weight, weight_x = weight + below @ push, weight_x + below @ push_x
     prof = M.profiles(sums, 10, 0.0, dz, area)
-    weight = weight / 10 / area
+    weight, weight_x = weight / 10 / area, weight_x / 10 / area
     _, surface = M.pile_extent(prof)
     bulk = M.bulk_slice(prof, 0.0, surface, margin=2.0)
     assert bulk.sum() >= 3
     ratio = -np.sum(prof["sigma_xz"][bulk]) / np.sum(prof["sigma_zz"][bulk])
     np.testing.assert_allclose(ratio, np.tan(np.deg2rad(theta)), rtol=0.01)  # static: exact balance
     np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)
+    np.testing.assert_allclose(-prof["sigma_xz"][bulk], weight_x[bulk], rtol=0.01)
 
 
 TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000", "--steps", "3000",
