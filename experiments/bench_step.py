@@ -9,8 +9,10 @@ a random FIRE-relaxed pack at phi = 0.58, then settled under gravity for 15,000 
 with LAMMPS gran/hooke/history when `lmp` exists (a loaded pile, as in a real run;
 tangential history is not carried over); without LAMMPS the unsettled pack is used.
 
-Cases: N in --sizes; "frictionless" (Scene(friction=False)) and "history"
-(friction=True, rotation=True); float32 and float64, each dtype in its own subprocess
+Cases: N in --sizes; "frictionless" (Scene(friction=False)), "history" (friction=True,
+rotation=True, tangential_damping=False: gamma_t = 0 compiled out, as in a chute built
+with the reference grain) and "history+dashpot" (the same with the tangential dashpot
+code, evaluated with gamma_t = 0: the same physics); float32 and float64, each dtype in its own subprocess
 of this script (x64 enabled at process start only for float64).
 
 Per case: the first call of the jitted chunk (`jaxdem.simulate._rollout_jit`: trace +
@@ -61,7 +63,9 @@ PHI = 0.58
 HEIGHT = 20.0
 HEADROOM = 2.0      # scene box z = H + headroom (cell-list extent only; z is not periodic)
 SETTLE_STEPS = 15000
-MODELS = ("frictionless", "history")
+MODELS = ("frictionless", "history", "history+dashpot")
+# the LAMMPS run each model is compared with (LAMMPS always evaluates the tangential dashpot)
+LAMMPS_MODEL = {"frictionless": "frictionless", "history": "history", "history+dashpot": "history"}
 OBSERVE_EVERY = 10  # steps between rebuild observations (chunks are multiples)
 QUIET = 0.2         # a timed chunk is "quiet" when other processes used < 0.2 cores meanwhile
 
@@ -167,9 +171,10 @@ def child_main(args):
             return jnp.sum(s.neighbor.reference_position[::stride])
 
         for model in args.models:
-            hist = model == "history"
+            hist = model != "frictionless"
             scene = jaxdem.Scene(box=(lx, ly, h + HEADROOM), boundary="periodic_xy", friction=hist,
-                                 rotation=hist, walls=(jaxdem.PlaneWall((0.0, 0.0, 1.0)),))
+                                 rotation=hist, tangential_damping=model == "history+dashpot",
+                                 walls=(jaxdem.PlaneWall((0.0, 0.0, 1.0)),))
             params = jaxdem.make_params(scene, dtype=dtype)
             t0 = time.perf_counter()
             state = jaxdem.init_state(scene, params, pos, 0.5, velocity=vel,
@@ -287,7 +292,7 @@ def make_report(machine, configs, jres, lres, args, notes):
              "rebuilds /1000 | other load (quiet/timed) | LAMMPS M atom-steps/s (builds /1000; other) | ratio |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in sorted(jres, key=lambda r: (r["n"], MODELS.index(r["model"]), r["dtype"])):
-        lm = lres.get((r["n"], r["model"]))
+        lm = lres.get((r["n"], LAMMPS_MODEL[r["model"]]))
         if lm is None:
             lcell, ratio = "-", "-"
         elif "error" in lm:
@@ -397,7 +402,7 @@ def main():
             steps = chunk * (1 + n_chunks)
             data = os.path.join(tmp, f"data_N{n}.lmp")
             bench_lammps.write_data(data, pos, (box[0], box[1], box[2] + HEADROOM), vel, omega)
-            for model in args.models:
+            for model in sorted({LAMMPS_MODEL[m] for m in args.models}):
                 script = os.path.join(tmp, f"in_N{n}_{model}.lmp")
                 with open(script, "w") as f:
                     f.write(bench_lammps.input_script(data, steps, model))
@@ -416,7 +421,8 @@ def main():
                           f"other load {r['other_load']:.2f} cores)", flush=True)
         notes.append("LAMMPS 'frictionless' = gran/hooke with xmu = 0 (no frictionless history-free style "
                      "exists; it still evaluates the tangential terms and integrates rotation); 'history' = "
-                     "gran/hooke/history 2e5 NULL 50 0 0.5 1, fix wall/gran with the same law.")
+                     "gran/hooke/history 2e5 NULL 50 0 0.5 1, fix wall/gran with the same law; 'history+dashpot' is "
+                     "compared with the same LAMMPS run as 'history'.")
         notes.append("LAMMPS runs on 1 core, jaxdem on 2: the ratio is per machine, not per core.")
     git_end = machine_info()["git"]
     if git_end != machine["git"]:

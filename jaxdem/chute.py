@@ -155,11 +155,12 @@ def ordered_base(lx, ly):
     return np.stack([x.ravel(), y.ravel(), np.full(x.size, -0.5)], axis=1)
 
 
-def _scene(config: ChuteConfig, friction, normal, integrator, limit_damping, box_z):
+def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator, limit_damping, box_z):
     walls = (PlaneWall(),) if config.base == "smooth" else ()
     return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
-                 friction=friction, rotation=friction, limit_damping=limit_damping, walls=walls,
-                 max_diameter=config.max_diameter, integrator=integrator)
+                 friction=friction, tangential_damping=tangential_damping, rotation=friction,
+                 limit_damping=limit_damping, walls=walls, max_diameter=config.max_diameter,
+                 integrator=integrator)
 
 
 def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
@@ -168,7 +169,8 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     """Builds a chute: base, random fill, settling under normal gravity, tilt.
 
     Material defaults are the Silbert reference grain (PHYSICS.md); mu = 0 gives a
-    frictionless scene. `settle_steps` bounds the settling run (it stops earlier once
+    frictionless scene, gamma_t = 0 (the default) one without the tangential dashpot
+    (`Scene.tangential_damping`). `settle_steps` bounds the settling run (it stops earlier once
     the translational kinetic energy per grain is below SETTLE_KE).
     """
     rng = np.random.default_rng([config.seed, 2])
@@ -193,8 +195,8 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     # z extent laying out the cell list (from the config alone, so every seed has the same scene)
     per_layer = int(config.lx // spacing) * int(config.ly // spacing)
     box_z = float(np.ceil(max(2.0 + spacing * (1 + -(-n_flow // per_layer)), 4.0 * (config.max_diameter + 0.2))))
-    friction = mu > 0
-    scene = _scene(config, friction, normal, integrator, limit_damping, box_z)
+    friction, dashpot = mu > 0, bool(np.any(np.asarray(gamma_t) != 0))
+    scene = _scene(config, friction, dashpot, normal, integrator, limit_damping, box_z)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, -1.0), dtype=dtype)
     state = init_state(scene, params, position, radius, frozen=frozen, dtype=dtype)

@@ -126,7 +126,8 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     Args:
       geom: `Geometry`.
       v_damp: relative normal velocity (scalar along the normal, d/tau) seen by the dashpot.
-      v_slip_damp: relative tangential contact-point velocity (vector) seen by gamma_t.
+      v_slip_damp: relative tangential contact-point velocity (vector) seen by gamma_t
+        (None without the tangential dashpot).
       v_slip_step: relative tangential contact-point velocity integrated into the
         history this step (the half-step velocity, as LAMMPS).
       history: elastic tangential displacement Delta s_t (vector, d) before this step.
@@ -152,9 +153,9 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     # Integrate the slip, then project into the current tangent plane (LAMMPS).
     s = add(history, scale(dt, v_slip_step))
     s = sub(s, scale(dot(s, n), n))
-    damp = scale(tp.gamma_t * geom.m_eff, v_slip_damp)
+    damp = None if v_slip_damp is None else scale(tp.gamma_t * geom.m_eff, v_slip_damp)
     s, damp, f_n = materialize((s, damp, f_n), dt == dt)
-    f_t = scale(-1.0, add(scale(tp.k_t, s), damp))
+    f_t = scale(-tp.k_t, s) if damp is None else scale(-1.0, add(scale(tp.k_t, s), damp))
     if pref is not None:
         f_t = scale(pref, f_t)
     f_t2 = dot(f_t, f_t)
@@ -163,9 +164,12 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     f_t_mag = safe_sqrt(f_t2, slipping)
     ratio = jnp.where(slipping, cap / jnp.where(slipping, f_t_mag, 1.0), 1.0)
     # Truncate the spring so that |F_t| = mu |F_n| (LAMMPS pair gran/*/history).
-    k_t_safe = jnp.where(tp.k_t > 0, tp.k_t, 1.0)
-    lever = scale(1.0 / k_t_safe, damp)
-    s_cap = sub(scale(ratio, add(s, lever)), lever)
+    if damp is None:
+        s_cap = scale(ratio, s)
+    else:
+        k_t_safe = jnp.where(tp.k_t > 0, tp.k_t, 1.0)
+        lever = scale(1.0 / k_t_safe, damp)
+        s_cap = sub(scale(ratio, add(s, lever)), lever)
     s = tuple(jnp.where(slipping, sc, si) for sc, si in zip(s_cap, s))
     f_t = scale(ratio * phi, f_t)
     f_t = tuple(jnp.where(geom.contact, c, 0.0) for c in f_t)

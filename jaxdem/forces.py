@@ -21,7 +21,8 @@ from .space import minimum_image
 class Kinematics(NamedTuple):
     """Per-grain data the contact law needs, as (N,) component tuples.
     v_step/w_step: half-step velocities (integrated into the slip);
-    v_damp/w_damp: velocities seen by the dashpots."""
+    v_damp/w_damp: velocities seen by the dashpots (w_damp None without the
+    tangential dashpot)."""
 
     position: tuple
     v_step: tuple
@@ -60,6 +61,17 @@ def _slip(scene, dv, n, r_i, w_i, r_j=None, w_j=None):
     if w_j is not None:
         rw = C.add(rw, C.scale(r_j, w_j))
     return C.sub(v_t, C.cross(rw, n))
+
+
+def _slips(scene, dv_step, dv_damp, n, r_i, w_i, r_j=None, w_j=None):
+    """(slip integrated into the history, slip seen by the tangential dashpot or None).
+    w_i, w_j: (step, damp) angular velocities of grain i and partner j (w_j None for walls)."""
+    slip_step = _slip(scene, dv_step, n, r_i, w_i[0], r_j, None if w_j is None else w_j[0])
+    if not scene.tangential_damping:
+        return slip_step, None
+    if scene.integrator == "lammps":
+        return slip_step, slip_step
+    return slip_step, _slip(scene, dv_damp, n, r_i, w_i[1], r_j, None if w_j is None else w_j[1])
 
 
 def _row_sums(f_n, f_t, n, r_i):
@@ -113,11 +125,8 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
         dv_step = tuple(col(kin.v_step[a]) - g(kin.v_step[a]) for a in range(3))
         wi = lambda w: None if w is None else tuple(col(c) for c in w)
         wj = lambda w: None if w is None else tuple(g(c) for c in w)
-        slip_step = _slip(scene, dv_step, n, r_i, wi(kin.w_step), r_j, wj(kin.w_step))
-        if scene.integrator == "lammps":
-            slip_damp = slip_step
-        else:
-            slip_damp = _slip(scene, dv_damp, n, r_i, wi(kin.w_damp), r_j, wj(kin.w_damp))
+        slip_step, slip_damp = _slips(scene, dv_step, dv_damp, n, r_i, (wi(kin.w_step), wi(kin.w_damp)),
+                                      r_j, (wj(kin.w_step), wj(kin.w_damp)))
         slip_step, slip_damp = C.materialize((slip_step, slip_damp), params.dt == params.dt)
         hist = (history[..., 0], history[..., 1], history[..., 2])
     else:
@@ -152,8 +161,8 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
     v_n = C.dot(dv_damp, n_full)
     if scene.friction:
         wi = lambda w: None if w is None else tuple(col(c) for c in w)
-        slip_step = _slip(scene, tuple(col(c) for c in kin.v_step), n_full, r_i, wi(kin.w_step))
-        slip_damp = slip_step if scene.integrator == "lammps" else _slip(scene, dv_damp, n_full, r_i, wi(kin.w_damp))
+        slip_step, slip_damp = _slips(scene, tuple(col(c) for c in kin.v_step), dv_damp, n_full, r_i,
+                                      (wi(kin.w_step), wi(kin.w_damp)))
         hist = (wall_history[..., 0], wall_history[..., 1], wall_history[..., 2])
     else:
         slip_damp = slip_step = hist = None

@@ -75,6 +75,11 @@ def _extrapolate(scene, current, previous):
     return 2.0 * current - previous[0]
 
 
+def extrapolates_spin(scene):
+    """The damping spin is needed only by the tangential dashpot."""
+    return scene.integrator == "extrapolated" and scene.rotation and scene.tangential_damping
+
+
 def kick(scene: Scene, params: Params, state):
     """Forces at the new positions and the second half-kick."""
     half = 0.5 * params.dt
@@ -83,7 +88,7 @@ def kick(scene: Scene, params: Params, state):
     if scene.integrator == "extrapolated":
         v_damp = v_half + half * _extrapolate(scene, state.force, state.force_prev) * inv_m
         w_damp = (w_half + half * _extrapolate(scene, state.torque, state.torque_prev) * _inv_inertia(state)
-                  if scene.rotation else None)
+                  if extrapolates_spin(scene) else None)
     else:
         v_damp, w_damp = v_half, w_half
     kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass, state.frozen)
@@ -93,7 +98,7 @@ def kick(scene: Scene, params: Params, state):
                    wall_history=f.wall_history, step=state.step + 1)
     if scene.integrator == "extrapolated":
         changes["force_prev"] = jnp.stack([state.force, state.force_prev[0]])
-        if scene.rotation:
+        if extrapolates_spin(scene):
             changes["torque_prev"] = jnp.stack([state.torque, state.torque_prev[0]])
     if scene.rotation:
         changes["torque"] = f.torque

@@ -101,7 +101,8 @@ def _params_leaves(params: Params) -> dict:
     for f in dataclasses.fields(params):
         value = getattr(params, f.name)
         if dataclasses.is_dataclass(value):
-            leaves.update({f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)})
+            leaves.update({f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)
+                           if getattr(value, g.name) is not None})
         elif value is not None:
             leaves[f.name] = value
     return leaves
@@ -118,7 +119,7 @@ def params_from_json(text: str) -> Params:
     """Inverse of `params_to_json` (same values, shapes and dtype)."""
     d = json.loads(text)
     a = {k: jnp.asarray(np.asarray(v, dtype=d["dtype"])) for k, v in d["leaves"].items()}
-    tangential = (TangentialParams(a["tangential.k_t"], a["tangential.gamma_t"], a["tangential.mu"])
+    tangential = (TangentialParams(a["tangential.k_t"], a.get("tangential.gamma_t"), a["tangential.mu"])
                   if "tangential.k_t" in a else None)
     return Params(NormalParams(a["normal.k_n"], a["normal.gamma_n"]), tangential, a["dt"], a["gravity"],
                   a["wall_offset"])

@@ -28,10 +28,11 @@ class NormalParams:
 @dataclasses.dataclass(frozen=True)
 class TangentialParams:
     """k_t: tangential history-spring stiffness (mg/d); gamma_t: tangential damping
-    rate (1/tau); mu: Coulomb friction coefficient (dimensionless)."""
+    rate (1/tau), None when the scene has no tangential dashpot; mu: Coulomb friction
+    coefficient (dimensionless)."""
 
     k_t: jax.Array
-    gamma_t: jax.Array
+    gamma_t: Optional[jax.Array]
     mu: jax.Array
 
 
@@ -63,7 +64,8 @@ def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, m
     """Builds `Params` for `scene`, defaulting to the Silbert (2001) reference grain.
 
     k_t defaults to (2/7) k_n. Tangential parameters are dropped when the scene is
-    frictionless. `dtype` defaults to float64 when x64 is enabled, else float32.
+    frictionless, gamma_t when it has no tangential dashpot (then gamma_t must be 0).
+    `dtype` defaults to float64 when x64 is enabled, else float32.
     """
     if dtype is None:
         dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -76,6 +78,9 @@ def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, m
     wall_offset = np.asarray(wall_offset, dtype=float).reshape(-1)
     if wall_offset.shape != (n_walls,):
         raise ValueError(f"wall_offset must have one entry per wall ({n_walls}), got {wall_offset.shape[0]}")
-    tangential = TangentialParams(f(k_t), f(gamma_t), f(mu)) if scene.friction else None
+    if scene.friction and not scene.tangential_damping and np.any(np.asarray(gamma_t) != 0):
+        raise ValueError(f"gamma_t must be 0 in a scene with tangential_damping=False, got {gamma_t}")
+    tangential = (TangentialParams(f(k_t), f(gamma_t) if scene.tangential_damping else None, f(mu))
+                  if scene.friction else None)
     return Params(NormalParams(f(k_n), f(gamma_n)), tangential, f(dt),
                   f(np.asarray(gravity, dtype=float).reshape(3)), f(wall_offset))

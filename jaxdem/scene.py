@@ -59,7 +59,10 @@ class Scene:
       normal: "hooke" (f = 1), "hertz" (f = sqrt(overlap/d), the talk's form) or
         "hertz_lammps" (f = sqrt(overlap R_i R_j/(R_i+R_j)), LAMMPS gran/hertz/history).
         For monodisperse d = 1, k_n(hertz_lammps) = 2 k_n(hertz) gives the same grain.
-      friction: tangential history spring with Coulomb cap (needs k_t, gamma_t, mu).
+      friction: tangential history spring with Coulomb cap (needs k_t, mu).
+      tangential_damping: the tangential dashpot gamma_t m_eff v_t (friction only).
+        False: no gamma_t parameter and no dashpot code (the Silbert grain has
+        gamma_t = 0); with the extrapolated integrator also no extrapolated spin.
       rotation: integrate angular velocity (torques from tangential forces).
       limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`); default False as in LAMMPS.
       walls: tuple of `PlaneWall`.
@@ -83,6 +86,7 @@ class Scene:
     boundary: Boundary = "periodic_xy"
     normal: NormalLaw = "hooke"
     friction: bool = True
+    tangential_damping: bool = True
     rotation: bool = True
     limit_damping: bool = False
     walls: tuple[PlaneWall, ...] = ()
@@ -120,6 +124,8 @@ class Scene:
         if self.rotation and not self.friction:
             # Without tangential forces nothing can exert a torque: drop the angular state.
             object.__setattr__(self, "rotation", False)
+        if not self.friction:
+            object.__setattr__(self, "tangential_damping", False)
 
     @property
     def periodic(self) -> tuple[bool, bool, bool]:

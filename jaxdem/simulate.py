@@ -128,7 +128,7 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
         changes["torque"] = f.torque
     if scene.integrator == "extrapolated":
         changes["force_prev"] = jnp.stack([force, force])
-        if scene.rotation:
+        if integrate.extrapolates_spin(scene):
             changes["torque_prev"] = jnp.stack([f.torque, f.torque])
     return state.replace(**changes)
 

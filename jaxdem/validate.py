@@ -60,7 +60,8 @@ def check_params(scene, params):
     check_finite("wall_offset", params.wall_offset)
     if params.tangential is not None:
         check_range("k_t", params.tangential.k_t, 0.0)
-        check_range("gamma_t", params.tangential.gamma_t, 0.0)
+        if scene.tangential_damping:
+            check_range("gamma_t", params.tangential.gamma_t, 0.0)
         check_range("mu", params.tangential.mu, 0.0)
 
 

@@ -160,6 +160,41 @@ def test_frictionless_scene_has_no_tangential_state_or_code():
     assert p.tangential is None
 
 
+@pytest.mark.parametrize("integrator", ["extrapolated", "lammps"])
+def test_scene_without_tangential_dashpot_drops_its_code_not_its_physics(integrator):
+    """tangential_damping=False: no gamma_t leaf, no extrapolated spin state, fewer ops,
+    and the same trajectory as the full law with gamma_t = 0 (sliding and rolling grains
+    on a bumpy frozen base and a wall), to round-off."""
+    def run(damping):
+        scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic_xy", integrator=integrator,
+                         tangential_damping=damping, walls=(jd.PlaneWall(),))
+        th = np.radians(60.0)
+        params = jd.make_params(scene, gravity=(20 * np.sin(th), 0.0, -20 * np.cos(th)))
+        gx, gy = np.meshgrid(np.arange(6) + 0.5, np.arange(3) + 0.5, indexing="ij")
+        base = np.stack([gx.ravel(), gy.ravel(), np.full(18, 0.5)], axis=1)  # y < 3; the wall z = 0 beyond
+        h = 0.5 + np.sqrt(0.5) + 1e-3
+        x = np.concatenate([base, [[1.0, 1.0, h], [2.0, 1.0, h], [1.0, 2.0, h + 0.3], [1.0, 4.5, 0.4999]]])
+        state = jd.init_state(scene, params, x, 0.5, frozen=np.arange(len(x)) < 18)
+        final, _ = jd.rollout(scene, params, state, 3000)
+        n_ops = count_eqns(jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, final).jaxpr)
+        return params, final, n_ops
+
+    p_full, s_full, n_full = run(True)
+    p_lean, s_lean, n_lean = run(False)
+    assert p_full.tangential.gamma_t is not None and p_lean.tangential.gamma_t is None
+    if integrator == "extrapolated":
+        assert s_full.torque_prev is not None and s_lean.torque_prev is None
+    assert n_lean < n_full, (n_lean, n_full)
+    # grain-grain and grain-wall contacts stuck and slipped; every grain moved
+    assert float(jnp.abs(s_full.history).max()) > 1e-6 and float(jnp.abs(s_full.wall_history).max()) > 1e-6
+    assert float(jnp.abs(s_full.velocity[18:, 0]).min()) > 0.1
+    for name in ("position", "velocity", "angular_velocity", "history", "wall_history"):
+        np.testing.assert_allclose(np.asarray(getattr(s_lean, name)), np.asarray(getattr(s_full, name)),
+                                   rtol=1e-9, atol=1e-10, err_msg=name)
+    with pytest.raises(ValueError, match="gamma_t"):
+        jd.make_params(jd.Scene(tangential_damping=False), gamma_t=1.0)
+
+
 def test_scene_without_walls_has_no_wall_code():
     base = dict(box=(5.0, 5.0, 5.0), boundary="periodic_xy")
     s_w, n_w = _step_size(jd.Scene(**base, walls=(jd.PlaneWall(),)))

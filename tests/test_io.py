@@ -50,6 +50,11 @@ def test_scene_and_params_json_round_trip():
     frictionless = jd.Scene(friction=False)
     back = io.params_from_json(io.params_to_json(jd.make_params(frictionless)))
     assert back.tangential is None and back.wall_offset.shape == (0,)
+    no_dashpot = jd.Scene(tangential_damping=False)
+    assert io.scene_from_json(io.scene_to_json(no_dashpot)) == no_dashpot
+    params = jd.make_params(no_dashpot, mu=0.3)
+    back = io.params_from_json(io.params_to_json(params))
+    assert back.tangential.gamma_t is None and jax.tree.structure(back) == jax.tree.structure(params)
 
 
 def test_series_profiles_snapshots_round_trip(tmp_path):
