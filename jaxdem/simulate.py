@@ -230,14 +230,18 @@ def _rollout_chunk(scene, params, state, n_steps, observe, ensemble, observe_eve
                    scan=False)
 
 
-# XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized.
-# Measured (N = 10k, float32, 2 cores): with friction, compiling without them is faster
-# (6.10 -> 5.20 ms/step: the reductions fuse with the pair kernel); frictionless, slower
-# (1.58 -> 1.94 ms/step). Options ignored by other backends.
+# Chunk compiler options for XLA CPU (ignored by other backends), measured at N = 10k,
+# float32, 2 cores. XLA CPU hands row reductions to YNNPACK fusions, which take their
+# inputs materialized: with friction, compiling without them is faster (6.10 -> 5.20
+# ms/step: the reductions fuse with the pair kernel); frictionless, slower (1.58 -> 1.94).
+# Copy insertion with region analysis inserts fewer buffer copies around the loops and
+# conds (which ones was not traced): with friction 3.7 -> 3.0-3.2 ms/step (no tangential dashpot), 4.9 -> 4.25
+# (with it); frictionless unchanged (1.48 / 1.46).
 _STATIC = ("scene", "n_steps", "observe", "ensemble", "observe_every")
 _CHUNK_JIT = {False: jax.jit(_rollout_chunk, static_argnames=_STATIC),
               True: jax.jit(_rollout_chunk, static_argnames=_STATIC,
-                            compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""})}
+                            compiler_options={"xla_cpu_experimental_ynn_fusion_type": "",
+                                              "xla_cpu_copy_insertion_use_region_analysis": True})}
 
 
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
