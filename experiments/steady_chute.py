@@ -1,15 +1,21 @@
 """Spins a small chute up to steady flow and stores its state as the fixture of the
 steady-flow test (tests/test_steady_chute.py).
 
-A chute started from rest takes tens of tau to reach steady flow (measured with LAMMPS on
-this pile, 300 tau at theta = 24: <v_x> levels off at ~1.35 d/tau after ~50 tau), far
-beyond a CI test;
-the test therefore starts from this stored steady state and checks the physics of the
-flow it runs itself. Writes the HDF5 run file (root attrs: scene, params, config, z_base,
-spin-up steps; /series of the spin-up; /checkpoint: the final state) and prints the
-spin-up series.
+A chute started from rest takes tens to hundreds of tau to reach steady flow, far beyond
+a CI test; the test therefore starts from this stored state and checks the physics of
+the flow it runs itself. Writes the HDF5 run file (root attrs: scene, params, config,
+z_base, spin-up steps; /series of the spin-up; /checkpoint: the final state) and prints
+the spin-up series. `--extend` runs a stored file further and appends to it.
 
-    python experiments/steady_chute.py [--theta 24 --height 10 --lx 10 --ly 5 --steps 1000000]
+The stored fixture: 1,000,000 steps from rest, then `--extend 450000` (jaxdem at git
+015835d), 145 tau in all; its <v_x>, sampled every 10 tau, was 0.144 0.531 0.676 0.860 1.049 1.073
+1.188 1.159 1.095 1.091 1.118 1.222 1.202 1.259 1.317; per tau it stayed within 1.15-1.34
+(mean 1.26) over the last 30 tau.
+Its scene and params were then stored with `tangential_damping=False` (gamma_t = 0: the
+same law without the dashpot code; the stored run attribute `note` says so).
+
+    python experiments/steady_chute.py [--theta 24 --height 10 --lx 10 --ly 5 --steps 1450000]
+    python experiments/steady_chute.py --extend 1000000   # run the stored fixture further
 """
 from __future__ import annotations
 
@@ -31,12 +37,16 @@ def main():
     ap.add_argument("--ly", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--polydispersity", type=float, default=0.0, help="diameters uniform in [1-p, 1+p]")
-    ap.add_argument("--steps", type=int, default=1_000_000, help="spin-up steps from rest")
+    ap.add_argument("--steps", type=int, default=1_450_000, help="spin-up steps from rest")
     ap.add_argument("--sample-every", type=int, default=10_000)
     ap.add_argument("--out", default=FIXTURE)
+    ap.add_argument("--extend", type=int, default=0,
+                    help="continue the run stored in --out by this many steps instead of a new spin-up")
     args = ap.parse_args()
     from jaxdem import chute as CH
     from jaxdem import io
+    if args.extend:
+        return extend(args.out, args.extend, args.sample_every)
     config = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed,
                             polydispersity=args.polydispersity)
     t0 = time.perf_counter()
@@ -51,6 +61,27 @@ def main():
     print(f"{config}: {res['n_mobile']} flowing grains, {args.steps} steps in {time.perf_counter() - t0:.0f} s")
     print("<v_x> every 10 samples:", " ".join(f"{x:.3f}" for x in v[::10]))
     print(f"regime {res['regime']}, last-window <v_x> {res['mean_vx']:.4f}, wrote {args.out}")
+
+
+def extend(path, steps, sample_every):
+    """Runs the stored fixture `steps` further; appends the series (time continuing
+    the stored series), replaces the checkpoint, adds the steps to the spin-up count."""
+    from jaxdem import chute as CH
+    from jaxdem import io
+    t0 = time.perf_counter()
+    scene, params, state = io.load_checkpoint(path)
+    stored = io.read_run(path)
+    meta, t_end = stored["meta"], float(stored["series"]["time"][-1])
+    config = CH.ChuteConfig(**json.loads(meta["config"]))
+    chute = CH.Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
+    res = CH.run_chute(chute, steps, sample_every=sample_every, progress=True)
+    with io.RunFile(path, mode="a", meta=dict(steps=int(meta["steps"]) + steps)) as writer:
+        writer.append_series({k: v + t_end if k == "time" else v for k, v in res["series"].items()})
+        writer.write_checkpoint(res["state"])
+    v = io.read_run(path)["series"]["mean_vx"]
+    print(f"{config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, {int(meta['steps']) + steps} in all")
+    print("<v_x> every 10 samples, whole spin-up:", " ".join(f"{x:.3f}" for x in v[::10]))
+    print(f"regime of the extension {res['regime']}, last-window <v_x> {res['mean_vx']:.4f}, wrote {path}")
 
 
 if __name__ == "__main__":

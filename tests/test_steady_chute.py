@@ -1,16 +1,18 @@
 """Steady chute flow: the physics checks of issue #3 in a flow that runs in the test.
 
 The pile (10 x 5 d, h = 10, 554 grains on a rough base, reference grain, theta = 24)
-starts from the state `experiments/steady_chute.py` stored after a 100 tau spin-up from
-rest (the flow takes ~50 tau to develop, beyond a CI test). The test runs 20 tau of flow
+starts from the state `experiments/steady_chute.py` stored after 145 tau of flow from
+rest (it takes ~100 tau to develop, beyond a CI test). The test runs 30 tau of flow
 itself and checks, over that run: the flow is steady (stated criterion below); the bulk
-stress ratio -sigma_xz / sigma_zz equals tan(theta) less the measured inertia of the
-grains above, within 3% (momentum balance); the bulk packing fraction is uniform with
-depth; sigma_zz equals the weight per area of the grains above. The flow is chaotic:
-another machine's round-off is another realisation. Measured here from the stored state
-and with its velocities perturbed by 1e-5, 2e-5, 3e-5: the plain ratio was 3.9, 1.9, 1.6
-and 3.6% below tan(theta), the inertia 3.6, 1.6, 1.9 and 3.0% of it, and the balance with
-the inertia held to 0.27, 0.28, 0.33 and 0.58%.
+stress ratio -sigma_xz / sigma_zz equals tan(theta) within 3%, and tan(theta) less the
+measured inertia of the grains above within 3% (momentum balance); the bulk packing
+fraction is uniform with depth; sigma_zz equals the weight per area of the grains above.
+The flow is chaotic: another machine's round-off is another realisation. Measured here
+from the stored state and with its velocities perturbed by 1e-5 ... 5e-5 (six runs):
+the plain ratio was 0.5, 1.6 below, 0.1 above, 0.6 below, 0.7 above and 0.6% below
+tan(theta); the balance with the inertia held to 0.21, 0.18, 0.52, 0.34, 0.20 and 0.22%;
+the three 10 tau window means of <v_x> (1.14-1.36 d/tau) changed by at most 8.9%
+between successive windows (4.9% in the other five runs).
 """
 import json
 import os
@@ -31,18 +33,19 @@ def steady_run():
     meta = io.read_run(FIXTURE)["meta"]
     config = CH.ChuteConfig(**json.loads(meta["config"]))
     chute = CH.Chute(config, scene, params, state, float(meta["z_base"]))
-    # 20 tau in 100 samples; profiles averaged over all of them; 5 windows of 4 tau
-    return chute, CH.run_chute(chute, 200_000, sample_every=2000, average_last=1.0)
+    # 30 tau in 100 samples; profiles averaged over all of them; 5 windows of 6 tau
+    return chute, CH.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
 
 
 def test_steady_flow_regime(steady_run):
-    """Steady by `measure.flow_regime` with rtol = 10% over 4 tau windows: in steady
-    flow this pile's window means fluctuate by up to ~7% (a throwaway LAMMPS run of the
-    same pile size over 200 tau: every set of three consecutive 4-10 tau windows was
-    within 10%; 5% held for 80-90% of them), so the default 5% would flag noise as
+    """Steady by `measure.flow_regime` with rtol = 10% over three 10 tau windows: in
+    steady flow this pile's window means fluctuate by up to ~7% (a throwaway LAMMPS run
+    of the same pile size over 200 tau: every set of three consecutive 4-10 tau windows
+    was within 10%; 5% held for 80-90% of them), so the default 5% would flag noise as
     unsteadiness."""
     chute, res = steady_run
-    series, window = res["series"]["mean_vx"], res["window"]
+    series = res["series"]["mean_vx"]
+    window = len(series) // 3
     assert M.flow_regime(series, window, rtol=0.10) == "steady", M.window_means(series, window)
     assert res["mean_vx"] > 0.5  # it flows
 
@@ -61,14 +64,13 @@ def _x_momentum_above(state, planes):
 
 
 def test_steady_flow_stress_ratio_is_tan_theta(steady_run):
-    """Momentum balance along x and z for the grains above each bulk plane, averaged over
-    the run: -sigma_xz / sigma_zz = tan(theta) - I, I = sum dP_x / (T A g cos(theta) sum m),
-    the inertia of the grains above (dP_x: their x-momentum change over the run, from
-    the start and end states; m: their mass per area A). In exactly steady flow I = 0;
-    a 20 tau window of this pile is steady to ~10% (its mean velocity wanders), which
-    moves the ratio by a few % (measured I up to 0.04 tan(theta) in other realisations),
-    so the check is the balance with the measured inertia: 3% of tan(theta) (issue #3),
-    and I itself below 10% of tan(theta)."""
+    """-sigma_xz / sigma_zz in the bulk = tan(theta) within 3% (issue #3), and the
+    momentum balance behind it: along x and z for the grains above each bulk plane,
+    averaged over the run, -sigma_xz / sigma_zz = tan(theta) - I with
+    I = sum dP_x / (T A g cos(theta) sum m) the inertia of the grains above (dP_x: their
+    x-momentum change over the run, from the start and end states; m: their mass per
+    area A), within 3% of tan(theta). I = 0 in exactly steady flow; it is what a
+    finite window of a pile that still accelerates moves the plain ratio by."""
     chute, res = steady_run
     theta = np.deg2rad(chute.config.theta)
     prof = res["profiles"]
@@ -79,7 +81,8 @@ def test_steady_flow_stress_ratio_is_tan_theta(steady_run):
     duration = float(res["state"].step - chute.state.step) * float(chute.params.dt)
     area = chute.config.lx * chute.config.ly
     inertia = d_p.sum() / (duration * area * np.cos(theta) * _mass_above(prof, res["dz"])[bulk].sum())
-    assert np.isfinite(res["stress_ratio"]) and abs(inertia) < 0.1 * np.tan(theta), inertia
+    assert np.isfinite(res["stress_ratio"])
+    assert abs(res["stress_ratio"] - np.tan(theta)) < 0.03 * np.tan(theta), (res["stress_ratio"], np.tan(theta))
     assert abs(res["stress_ratio"] - (np.tan(theta) - inertia)) < 0.03 * np.tan(theta), (
         res["stress_ratio"], np.tan(theta), inertia)
 
