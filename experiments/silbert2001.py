@@ -5,6 +5,8 @@ stops).
 Two parts, each its own results file (run them one after the other or side by side):
   profiles: one settled pile of height h = 20, all its tilt angles as one ensemble (one
             compiled call), long enough to reach steady flow; profiles averaged at the end.
+            It runs through a resumable sweep run file (results/cache/, as `jaxdem sweep`
+            writes): an interrupted run continues from its last chunk when started again.
   map:      for each height a settled pile tilted to a few angles around theta_r (one
             ensemble per height); then single angles (up to `extend` of them) until a
             stopped angle and the next flowing one are 1 degree apart (`next_angle`).
@@ -28,19 +30,21 @@ import time
 import numpy as np
 
 from jaxdem import chute as CH
+from jaxdem import io
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 TAU_STEPS = 10_000  # steps per tau at dt = 1e-4
 
 QUICK = dict(
-    profiles=dict(lx=10.0, ly=5.0, height=20.0, thetas=(22.0, 24.0), steps=1_200_000, average_last=1 / 3),
+    profiles=dict(lx=10.0, ly=5.0, height=20.0, thetas=(22.0, 24.0), steps=3_000_000, average_last=1 / 3,
+                  run_file="cache/silbert2001_profiles.h5"),
     map=dict(lx=5.25, ly=5.25, heights=(8.0, 12.0, 16.0),
              thetas=((22.0, 23.0, 24.0), (21.0, 22.0, 24.0), (20.0, 21.0, 24.0)), steps=1_000_000, extend=2),
     theta_fixed=24.0, settle=100_000)
 FULL = dict(
     profiles=dict(lx=20.0, ly=10.0, height=20.0, thetas=(20.0, 21.0, 22.0, 23.0, 24.0, 25.0, 26.0),
-                  steps=3_000_000, average_last=1 / 3),
+                  steps=3_000_000, average_last=1 / 3, run_file="cache/silbert2001_full_profiles.h5"),
     map=dict(lx=20.0, ly=10.0, heights=(10.0, 15.0, 20.0, 30.0),
              thetas=((21.0, 22.0, 23.0, 24.0), (20.0, 21.0, 22.0, 24.0), (19.0, 20.0, 21.0, 24.0),
                      (18.0, 19.0, 20.0, 24.0)), steps=2_000_000, extend=3),
@@ -81,12 +85,31 @@ def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
 
 
 def run_profiles(cfg, settle, sample_every):
+    """The h = 20 ensemble through its run file: continued when the file holds an
+    unfinished run, started otherwise (a finished file is refused: delete it to rerun)."""
     c = cfg["profiles"]
-    chute = pile(c, c["height"], c["thetas"][0], settle)
-    res, wall = run_ensemble(chute, c["thetas"], c["steps"], sample_every, c["average_last"])
+    path = os.path.join(RESULTS, c["run_file"])
+    t0 = time.perf_counter()
+    if os.path.exists(path):
+        run_file = io.read_run(path)
+        if "final" in run_file:
+            raise SystemExit(f"{path} holds a finished run (its results are in the .json); delete it to rerun")
+        sample_every = int(run_file["meta"]["sample_every"])
+        print(f"continuing {path} from step {len(run_file['series']['time']) * sample_every}", flush=True)
+        res, resumed = CH.resume_chute(path, progress=True), True
+    else:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        chute = pile(c, c["height"], c["thetas"][0], settle)
+        meta = CH.run_meta(chute, c["steps"], sample_every=sample_every, thetas=c["thetas"],
+                           average_last=c["average_last"])
+        with io.RunFile(path, chute.scene, chute.params, meta=meta) as writer:
+            res = CH.run_chute(chute, c["steps"], sample_every=sample_every, thetas=list(c["thetas"]),
+                               average_last=c["average_last"], writer=writer, progress=True)
+            writer.write_final(res["profiles"], CH.summary_of(res))
+        resumed = False
     return dict(config=c, n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(),
                 members=members(res, c["thetas"], sample_every), particle_steps_per_s=res["particle_steps_per_s"],
-                wall_s=wall, machine=machine())
+                wall_s=time.perf_counter() - t0, resumed=resumed, machine=machine())
 
 
 def bracket(ms):
@@ -190,8 +213,8 @@ def write_table(parts, path, flag):
         lines += [f"## Profiles at h = {c['height']:g}", "",
                   f"{c['lx']:g} x {c['ly']:g} d, {p['n_grains']} grains, {c['steps'] // TAU_STEPS} tau per angle, "
                   f"profiles averaged over the last {c['average_last'] * c['steps'] / TAU_STEPS:.0f} tau. "
-                  f"{p['machine']}: {p['wall_s'] / 60:.1f} min, {p['particle_steps_per_s'] / 1e6:.2f} M "
-                  "particle-steps/s.", ""] + HEAD
+                  f"{p['machine']}: {p['wall_s'] / 60:.1f} min{' (the last, resumed part)' if p.get('resumed') else ''}, "
+                  f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""] + HEAD
         lines += [row(c["height"], m) for m in p["members"]]
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
             f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in per_10_tau(m["vx_per_tau"]))

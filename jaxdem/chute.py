@@ -421,6 +421,22 @@ def _unflatten(extra, name):
     return got or None
 
 
+def run_meta(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float = 1.0,
+             snapshot_every: Optional[int] = None, profile_every: int = 50, thetas=None, seeds=None,
+             average_last: float = 0.5, float64: bool = False) -> dict:
+    """Root attributes of a `jaxdem chute` / `jaxdem sweep` run file: everything
+    `resume_chute` needs to continue the `run_chute` call with these arguments."""
+    meta = dict(job="sweep" if thetas is not None else "chute", config=json.dumps(dataclasses.asdict(chute.config)),
+                steps=n_steps, sample_every=sample_every, dz=dz, z_base=chute.z_base,
+                settle_steps=chute.settle_steps, snapshot_every=snapshot_every or 0, float64=bool(float64),
+                profile_every=profile_every, average_last=average_last)
+    if thetas is not None:
+        meta["thetas"] = np.asarray(thetas, float)
+    if seeds is not None:
+        meta["seeds"] = np.asarray(seeds)
+    return meta
+
+
 def resume_chute(path, progress: bool = False):
     """Continues an interrupted `jaxdem chute` or `jaxdem sweep` run from its HDF5
     checkpoint, appending to the same file; bit-identical to the uninterrupted run.
@@ -449,6 +465,7 @@ def resume_chute(path, progress: bool = False):
         res = run_chute(chute, int(meta["steps"]), sample_every=int(meta["sample_every"]), dz=float(meta["dz"]),
                         writer=writer, snapshot_every=int(meta["snapshot_every"]) or None, progress=progress,
                         profile_every=int(meta["profile_every"]),
+                        average_last=float(meta.get("average_last", 0.5)),
                         resume=dict(series=run_file["series"], extra=extra, batch=batch))
         writer.write_final(res["profiles"], summary_of(res))
     return res

@@ -63,18 +63,14 @@ def _run_chute_job(args, thetas=None):
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     config, chute = _chute_setup(args)
-    meta = dict(job="sweep" if thetas is not None else "chute", config=json.dumps(dataclasses.asdict(config)),
-                steps=args.steps, sample_every=args.sample_every, dz=args.dz, z_base=chute.z_base,
-                settle_steps=chute.settle_steps, snapshot_every=args.snapshot_every or 0, float64=bool(args.float64),
-                profile_every=args.profile_every)
-    if thetas is not None:
-        meta["thetas"] = np.asarray(thetas, float)
     others = []
     for seed in getattr(args, "seeds", None) or []:
         if seed != config.seed:
             others.append(CH.build(dataclasses.replace(config, seed=seed), **_material(args)))
-    if others:
-        meta["seeds"] = np.asarray([config.seed] + [o.config.seed for o in others])
+    meta = CH.run_meta(chute, args.steps, sample_every=args.sample_every, dz=args.dz,
+                       snapshot_every=args.snapshot_every, profile_every=args.profile_every, thetas=thetas,
+                       seeds=[config.seed] + [o.config.seed for o in others] if others else None,
+                       float64=args.float64)
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
         res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
                            snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas,
