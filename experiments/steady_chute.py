@@ -68,18 +68,16 @@ def extend(path, steps, sample_every):
     the stored series), replaces the checkpoint, adds the steps to the spin-up count."""
     from jaxdem import chute as CH
     from jaxdem import io
+    import numpy as np
     t0 = time.perf_counter()
-    scene, params, state = io.load_checkpoint(path)
-    stored = io.read_run(path)
+    chute, stored = CH.load_chute(path)
     meta, t_end = stored["meta"], float(stored["series"]["time"][-1])
-    config = CH.ChuteConfig(**json.loads(meta["config"]))
-    chute = CH.Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
     res = CH.run_chute(chute, steps, sample_every=sample_every, progress=True)
     with io.RunFile(path, mode="a", meta=dict(steps=int(meta["steps"]) + steps)) as writer:
         writer.append_series({k: v + t_end if k == "time" else v for k, v in res["series"].items()})
         writer.write_checkpoint(res["state"])
-    v = io.read_run(path)["series"]["mean_vx"]
-    print(f"{config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, {int(meta['steps']) + steps} in all")
+    v = np.concatenate([stored["series"]["mean_vx"], res["series"]["mean_vx"]])
+    print(f"{chute.config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, {int(meta['steps']) + steps} in all")
     print("<v_x> every 10 samples, whole spin-up:", " ".join(f"{x:.3f}" for x in v[::10]))
     print(f"regime of the extension {res['regime']}, last-window <v_x> {res['mean_vx']:.4f}, wrote {path}")
 

@@ -437,17 +437,27 @@ def run_meta(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float 
     return meta
 
 
+def load_chute(path):
+    """The `Chute` of a run file (its scene, parameters, checkpoint state, config and base
+    height; a sweep file's state keeps its member axis) and the file's contents
+    (`io.read_run`: meta, series, ...). Returns (chute, run_file)."""
+    from . import io
+    scene, params, state = io.load_checkpoint(path)
+    run_file = io.read_run(path)
+    meta = run_file["meta"]
+    config = ChuteConfig(**json.loads(meta["config"]))
+    return Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"])), run_file
+
+
 def resume_chute(path, progress: bool = False):
     """Continues an interrupted `jaxdem chute` or `jaxdem sweep` run from its HDF5
     checkpoint, appending to the same file; bit-identical to the uninterrupted run.
     Returns the `run_chute` result."""
     from . import io
-    scene, params, state = io.load_checkpoint(path)
-    run_file = io.read_run(path)
-    meta = run_file["meta"]
+    chute, run_file = load_chute(path)
+    meta, config, state = run_file["meta"], chute.config, chute.state
     if meta.get("job") not in ("chute", "sweep"):
         raise ValueError(f"{path}: not a chute or sweep run file (job = {meta.get('job')!r})")
-    config = ChuteConfig(**json.loads(meta["config"]))
     batch = None
     if meta["job"] == "sweep":
         thetas = [float(t) for t in np.atleast_1d(meta["thetas"])]
@@ -455,11 +465,9 @@ def resume_chute(path, progress: bool = False):
         members = [(seed, t) for seed in seeds for t in thetas]
         if state.position.ndim != 3 or state.position.shape[0] != len(members):
             raise ValueError(f"{path}: the checkpoint does not hold the {len(members)} sweep members")
-        first = Chute(config, scene, params, None, 0.0, 0)
-        member_params = jax.tree.map(lambda *a: jnp.stack(a), *[tilt(first, t).params for _, t in members])
+        member_params = jax.tree.map(lambda *a: jnp.stack(a), *[tilt(chute, t).params for _, t in members])
         batch = (member_params, state, members)  # run_chute shards them over the devices
-        state = jax.tree.map(lambda a: a[0], state)
-    chute = Chute(config, scene, params, state, float(meta["z_base"]), int(meta["settle_steps"]))
+        chute = dataclasses.replace(chute, state=jax.tree.map(lambda a: a[0], state))
     extra = io.load_checkpoint_extra(path)
     with io.RunFile(path, mode="a") as writer:
         res = run_chute(chute, int(meta["steps"]), sample_every=int(meta["sample_every"]), dz=float(meta["dz"]),

@@ -14,14 +14,12 @@ tan(theta); the balance with the inertia held to 0.21, 0.18, 0.52, 0.34, 0.20 an
 the three 10 tau window means of <v_x> (1.14-1.36 d/tau) changed by at most 8.9%
 between successive windows (4.9% in the other five runs).
 """
-import json
 import os
 
 import numpy as np
 import pytest
 
 from jaxdem import chute as CH
-from jaxdem import io
 from jaxdem import measure as M
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "data", "steady_chute.h5")
@@ -29,10 +27,7 @@ FIXTURE = os.path.join(os.path.dirname(__file__), "data", "steady_chute.h5")
 
 @pytest.fixture(scope="module")
 def steady_run():
-    scene, params, state = io.load_checkpoint(FIXTURE)
-    meta = io.read_run(FIXTURE)["meta"]
-    config = CH.ChuteConfig(**json.loads(meta["config"]))
-    chute = CH.Chute(config, scene, params, state, float(meta["z_base"]))
+    chute, _ = CH.load_chute(FIXTURE)
     # 30 tau in 100 samples; profiles averaged over all of them; 5 windows of 6 tau
     return chute, CH.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
 
