@@ -168,13 +168,23 @@ def run_map(cfg, settle, sample_every):
     return dict(config=c, heights=heights, wall_s=time.perf_counter() - t_start, machine=machine())
 
 
+def reclassify(ms):
+    """Regimes of stored members by the current `measure.flow_regime` (windows of a fifth
+    of the run, as `run_chute`), from their per-tau <v_x> series."""
+    for m in ms:
+        v = m["vx_per_tau"]
+        m["regime"] = CH.M.flow_regime(v, len(v) // 5)
+    return ms
+
+
 def refine_map(path, cfg, settle, sample_every):
-    """Continues a finished map (its .json): `refine` for every height, same piles."""
+    """Continues a finished map (its .json): stored members reclassified, then `refine`
+    for every height, same piles."""
     with open(path) as f:
         out = json.load(f)
     c, t_start = out["config"], time.perf_counter()
     for h, entry in out["heights"].items():
-        ms = entry["members"]
+        ms = reclassify(entry["members"])
         if next_angle(ms) is not None:
             ms = refine(pile(c, float(h), ms[0]["theta"], settle), ms, c, sample_every)
         entry.update(members=ms, theta_r=theta_r(ms))
@@ -205,7 +215,8 @@ HEAD = ["| h | theta | regime | <v_x> (d/tau, last window) | h measured | phi bu
 def write_table(parts, path, flag):
     lines = ["# Silbert (2001) chute: rough base, reference grain (PHYSICS.md), dt = 1e-4 tau", "",
              f"Made by `python experiments/silbert2001.py{flag}`. Regimes from the <v_x> series in windows of a "
-             "fifth of the run: no_flow = last window below 1e-3 d/tau; steady = window means within 5%; "
+             "fifth of the run: no_flow = last window below 1e-3 d/tau or below a tenth of the largest window (flowed after "
+             "tilting, then came to rest: creep); steady = window means within 5%; "
              "accelerating = rising more than 5% over each of the last two windows; transient = neither.", ""]
     if "profiles" in parts:
         p = parts["profiles"]

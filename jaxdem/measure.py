@@ -181,14 +181,16 @@ def steady_state(mean_vx, window, rtol=0.05, v_floor=1e-3):
     return bool(np.all(change <= rtol * np.maximum(np.abs(m[-2:]), v_floor))), m
 
 
-def flow_regime(mean_vx, window, rtol=0.05, v_stop=1e-3):
+def flow_regime(mean_vx, window, rtol=0.05, v_stop=1e-3, stop_drop=0.1):
     """Classifies a run from its mean-velocity series:
-    "no_flow": last window mean below v_stop (d/tau);
+    "no_flow": the last window mean is below v_stop (d/tau), or below stop_drop x the
+      largest window mean of the run (the pile flowed after tilting and came to rest:
+      what is left is creep, which never quite reaches zero);
     "steady": `steady_state` holds;
     "accelerating": the window means rose by more than rtol over each of the last two windows;
     "transient": none of these yet (e.g. still decelerating, or fewer than 3 windows)."""
     steady, m = steady_state(mean_vx, window, rtol)
-    if len(m) and abs(m[-1]) < v_stop:
+    if len(m) and (abs(m[-1]) < v_stop or abs(m[-1]) < stop_drop * np.max(np.abs(m))):
         return "no_flow"
     if steady:
         return "steady"

@@ -133,6 +133,11 @@ def test_flow_regime_classification():
     assert M.flow_regime(np.exp(-t / 20.0), 30) == "no_flow"
     assert M.flow_regime(1.0 - 0.002 * t, 30) == "transient"
     assert M.flow_regime(np.ones(40), 30) == "transient"  # one window: undecided
+    # flowed at 0.2 d/tau after tilting, then came to rest: creep at 5e-3 (above v_stop) is no flow
+    creep = np.where(t < 100, 0.2, 5e-3) + 1e-4 * np.sin(t)
+    assert M.flow_regime(creep, 30) == "no_flow"
+    assert M.flow_regime(creep, 30, stop_drop=0.01) == "steady"  # the drop criterion alone decides it
+    assert M.flow_regime(np.full(300, 5e-3) + 1e-5 * np.sin(t), 30) == "steady"  # slow but never faster
 
 
 def test_chute_config_errors():
