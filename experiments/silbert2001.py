@@ -7,9 +7,13 @@ Two parts, each its own results file (run them one after the other or side by si
             compiled call), long enough to reach steady flow; profiles averaged at the end.
             It runs through a resumable sweep run file (results/cache/, as `jaxdem sweep`
             writes): an interrupted run continues from its last chunk when started again.
-  map:      for each height a settled pile tilted to a few angles around theta_r (one
-            ensemble per height); then single angles (up to `extend` of them) until a
-            stopped angle and the next flowing one are 1 degree apart (`next_angle`).
+  map:      theta_r(h) as Silbert, Landry & Grest (2003) define it: the angle at which a
+            *flowing* pile comes to rest (a pile at rest tilted until it flows measures
+            the larger maximum angle of stability theta_m instead). For each height a
+            settled pile flows at `flow_theta` for `flow_steps`, then that flowing state
+            is tilted back to a few angles (one ensemble per height); then single angles
+            (up to `extend` of them) from the same flowing state until a stopped angle and
+            the next flowing one are 1 degree apart (`next_angle`).
 Writes experiments/results/silbert2001_{profiles,map}.json, then silbert2001.md and PNG
 figures from whichever parts exist.
 
@@ -22,6 +26,7 @@ figures from whichever parts exist.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -40,14 +45,15 @@ QUICK = dict(
     profiles=dict(lx=10.0, ly=5.0, height=20.0, thetas=(22.0, 24.0), steps=3_000_000, average_last=1 / 3,
                   run_file="cache/silbert2001_profiles.h5"),
     map=dict(lx=5.25, ly=5.25, heights=(8.0, 12.0, 16.0),
-             thetas=((22.0, 23.0, 24.0), (21.0, 22.0, 24.0), (20.0, 21.0, 24.0)), steps=1_000_000, extend=2),
+             thetas=((20.0, 21.0, 22.0, 23.0, 24.0), (19.0, 20.0, 21.0, 22.0, 24.0), (19.0, 20.0, 21.0, 22.0, 24.0)),
+             flow_theta=24.0, flow_steps=300_000, steps=400_000, extend=2),
     theta_fixed=24.0, settle=100_000)
 FULL = dict(
     profiles=dict(lx=20.0, ly=10.0, height=20.0, thetas=(20.0, 21.0, 22.0, 23.0, 24.0, 25.0, 26.0),
                   steps=3_000_000, average_last=1 / 3, run_file="cache/silbert2001_full_profiles.h5"),
     map=dict(lx=20.0, ly=10.0, heights=(10.0, 15.0, 20.0, 30.0),
-             thetas=((21.0, 22.0, 23.0, 24.0), (20.0, 21.0, 22.0, 24.0), (19.0, 20.0, 21.0, 24.0),
-                     (18.0, 19.0, 20.0, 24.0)), steps=2_000_000, extend=3),
+             thetas=((20.0, 21.0, 22.0, 23.0, 24.0), (19.0, 20.0, 21.0, 22.0, 24.0), (18.0, 19.0, 20.0, 21.0, 24.0),
+                     (18.0, 19.0, 20.0, 21.0, 24.0)), flow_theta=24.0, flow_steps=500_000, steps=1_000_000, extend=3),
     theta_fixed=24.0, settle=200_000)
 
 
@@ -75,6 +81,16 @@ def members(res, thetas, sample_every):
 def pile(c, h, theta, settle):
     """A settled pile of height h in the part's box (c: the part's config)."""
     return CH.build(CH.ChuteConfig(theta=theta, height=h, lx=c["lx"], ly=c["ly"]), settle_steps=settle)
+
+
+def flowing_pile(c, h, settle, sample_every):
+    """A settled pile of height h that has flowed at c["flow_theta"] for c["flow_steps"]
+    (the start of every map angle), and the <v_x> per tau of that flow."""
+    chute = pile(c, h, c["flow_theta"], settle)
+    res = CH.run_chute(chute, c["flow_steps"], sample_every=sample_every, progress=True)
+    per_tau = max(1, TAU_STEPS // sample_every)
+    vx = np.asarray(res["series"]["mean_vx"])
+    return dataclasses.replace(chute, state=res["state"]), vx[:len(vx) // per_tau * per_tau].reshape(-1, per_tau).mean(1)
 
 
 def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
@@ -160,10 +176,11 @@ def run_map(cfg, settle, sample_every):
     c = cfg["map"]
     heights, t_start = {}, time.perf_counter()
     for h, thetas in zip(c["heights"], c["thetas"]):
-        chute = pile(c, h, thetas[0], settle)
+        chute, flow_vx = flowing_pile(c, h, settle, sample_every)
         res, _ = run_ensemble(chute, thetas, c["steps"], sample_every)
         ms = refine(chute, members(res, thetas, sample_every), c, sample_every)
-        heights[h] = dict(n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(), members=ms, theta_r=theta_r(ms))
+        heights[h] = dict(n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(), members=ms, theta_r=theta_r(ms),
+                          flow_vx_per_tau=flow_vx.tolist())
         report_height(h, heights[h])
     return dict(config=c, heights=heights, wall_s=time.perf_counter() - t_start, machine=machine())
 
@@ -173,7 +190,7 @@ def reclassify(ms):
     of the run, as `run_chute`), from their per-tau <v_x> series."""
     for m in ms:
         v = m["vx_per_tau"]
-        m["regime"] = CH.M.flow_regime(v, len(v) // 5)
+        m["regime"] = CH.M.flow_regime(v, max(1, len(v) // 5))
     return ms
 
 
@@ -183,19 +200,21 @@ def refine_map(path, cfg, settle, sample_every):
     with open(path) as f:
         out = json.load(f)
     c, t_start = out["config"], time.perf_counter()
+    if "flow_theta" not in c:
+        raise SystemExit(f"{path} holds a map started from rest (theta_m, not theta_r): rerun --part map")
     for h, entry in out["heights"].items():
         ms = reclassify(entry["members"])
         if next_angle(ms) is not None:
-            ms = refine(pile(c, float(h), ms[0]["theta"], settle), ms, c, sample_every)
+            ms = refine(flowing_pile(c, float(h), settle, sample_every)[0], ms, c, sample_every)
         entry.update(members=ms, theta_r=theta_r(ms))
         report_height(float(h), entry)
     out["wall_s"] += time.perf_counter() - t_start
     return out
 
 
-def per_10_tau(v):
+def per_n_tau(v, n):
     v = np.asarray(v)
-    return v[:len(v) // 10 * 10].reshape(-1, 10).mean(1)
+    return v[:len(v) // n * n].reshape(-1, n).mean(1)
 
 
 def fmt(v, p=3):
@@ -228,16 +247,22 @@ def write_table(parts, path, flag):
                   f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""] + HEAD
         lines += [row(c["height"], m) for m in p["members"]]
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
-            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in per_10_tau(m["vx_per_tau"]))
+            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in per_n_tau(m["vx_per_tau"], 10))
             for m in p["members"]), ""]
     if "map" in parts:
         mp = parts["map"]
         c = mp["config"]
         lines += ["## Regime map", "",
-                  f"{c['lx']:g} x {c['ly']:g} d, {c['steps'] // TAU_STEPS} tau per angle from rest (settled, then "
-                  f"tilted). {mp['machine']}: {mp['wall_s'] / 60:.1f} min.", ""] + HEAD
+                  f"{c['lx']:g} x {c['ly']:g} d. Each height: a settled pile flows at {c['flow_theta']:g} deg for "
+                  f"{c['flow_steps'] // TAU_STEPS} tau; that flowing state is tilted back to each angle and run "
+                  f"{c['steps'] // TAU_STEPS} tau (theta_r: the angle at which a flowing pile comes to rest). "
+                  f"{mp['machine']}: {mp['wall_s'] / 60:.1f} min.", ""] + HEAD
         for h, r in mp["heights"].items():
             lines += [row(float(h), m) for m in r["members"]]
+        lines += [""] + [f"h = {float(h):g}: <v_x> per tau at the end of the {c['flow_theta']:g} deg flow "
+                         + " ".join(f"{v:.2f}" for v in r["flow_vx_per_tau"][-5:]) + "; per 5 tau after the tilt: "
+                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in per_n_tau(m["vx_per_tau"], 5))
+                                     for m in r["members"]) for h, r in mp["heights"].items()]
         lines += ["", "theta_r(h) (midpoint between the steepest stopped angle and the next flowing one, deg): " +
                   ", ".join(f"h = {float(h):g}: {fmt(r['theta_r'], 1)}" for h, r in mp["heights"].items()), ""]
     with open(path, "w") as f:

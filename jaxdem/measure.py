@@ -162,6 +162,8 @@ def bulk_series(state, area):
 def window_means(series, window):
     """Means of `series` over consecutive windows of `window` samples (the tail that
     does not fill a window is dropped)."""
+    if int(window) != window or window < 1:
+        raise ValueError(f"window must be a whole number of samples >= 1, got {window}")
     x = np.asarray(series, dtype=float)
     n = len(x) // window
     return x[: n * window].reshape(n, window).mean(axis=1)

@@ -138,6 +138,9 @@ def test_flow_regime_classification():
     assert M.flow_regime(creep, 30) == "no_flow"
     assert M.flow_regime(creep, 30, stop_drop=0.01) == "steady"  # the drop criterion alone decides it
     assert M.flow_regime(np.full(300, 5e-3) + 1e-5 * np.sin(t), 30) == "steady"  # slow but never faster
+    for window in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="window"):
+            M.flow_regime(creep, window)
 
 
 def test_chute_config_errors():
