@@ -54,7 +54,7 @@ def needs_rebuild(scene: Scene, state):
 
 def rebuild(scene: Scene, state):
     """Rebuilds the list at the current positions and carries history by partner id."""
-    new = state.neighbor.update(state.position)
+    new = nb.update(scene, state.neighbor, state.position)
     if state.history is None:
         return state.replace(neighbor=new)
     return state.replace(neighbor=new, history=nb.remap_history(state.neighbor.idx, new.idx, state.history))

@@ -222,6 +222,29 @@ def test_cell_list_forces_equal_all_pairs():
     np.testing.assert_allclose(np.asarray(out[0].force), np.asarray(out[1].force), atol=1e-8)
 
 
+@pytest.mark.parametrize("boundary", ["periodic", "periodic_xy", "free"])
+def test_list_rebuild_equals_jax_md_update(boundary):
+    """`neighbors.update` gives jax-md's Dense list (slot order included) and its
+    overflow bits, also when the neighbour or the cell capacity is too small."""
+    rng = np.random.default_rng(4)
+    box = (6.0, 5.0, 7.0)
+    x = rng.uniform(0.0, 1.0, (300, 3)) * np.asarray(box)  # dense enough: ~7 partners within 1.1
+    sc = jd.Scene(box=box, boundary=boundary)
+    nbrs = nb.allocate(sc, jnp.asarray(x))
+    moved = jnp.asarray(x + rng.normal(0.0, 0.1, x.shape))
+    if boundary == "periodic":
+        moved = jnp.mod(moved, jnp.asarray(box))
+    pec = nb.partition.PEC
+    for case, bits in ((nbrs, 0), (dataclasses.replace(nbrs, max_occupancy=3, idx=nbrs.idx[:, :3]),
+                                   int(pec.NEIGHBOR_LIST_OVERFLOW)),
+                       (dataclasses.replace(nbrs, cell_list_capacity=2), int(pec.CELL_LIST_OVERFLOW))):
+        ours, ref = jax.jit(lambda p, c=case: nb.update(sc, c, p))(moved), case.update(moved)
+        assert np.array_equal(np.asarray(ours.idx), np.asarray(ref.idx))
+        assert int(ours.error.code) == int(ref.error.code) and int(ours.error.code) & bits == bits
+        assert np.array_equal(np.asarray(ours.reference_position), np.asarray(moved))
+    assert int(nb.update(sc, nbrs, moved).error.code) == 0 and np.sum(np.asarray(nbrs.idx) < 300) > 300
+
+
 def brute_force_hooke(x, v, radius, box, k_n, gamma_n):
     """Independent O(N^2) numpy frictionless Hookean forces, fully periodic box."""
     n = len(x)
