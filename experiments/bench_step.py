@@ -18,11 +18,13 @@ of this script (x64 enabled at process start only for float64).
 Per case: the first call of the jitted chunk (`jaxdem.simulate._rollout_jit`: trace +
 compile + one chunk) is timed on its own, then the planned chunks (FULL_PLAN /
 QUICK_PLAN) with block_until_ready; throughput = (steps x N) / seconds over the quiet
-timed chunks; compile = trace + lowering + XLA compile from jax.monitoring. Neighbour
-rebuilds are counted through a cheap observable taken every OBSERVE_EVERY steps (sum
-of the reference positions of <= 64 sampled grains, which changes when the list was
-rebuilt; two rebuilds within OBSERVE_EVERY steps would count as one), over the first
-and the timed chunks.
+timed chunks; compile = trace + lowering + XLA compile from jax.monitoring. The timed
+chunks observe nothing. Neighbour rebuilds are counted afterwards in an untimed replay
+of the same chunks from the same start (the run is deterministic, so it rebuilds on the
+same steps), through a cheap observable taken every OBSERVE_EVERY steps (sum of the
+reference positions of <= 64 sampled grains, which changes when the list was rebuilt;
+two rebuilds within OBSERVE_EVERY steps would count as one). Observing in the timed
+chunks cost 4% (3.11 against 2.99 ms/step, N = 10k float32 history).
 
 The machine may be shared: before each case the script waits (bounded) for other
 processes to go quiet and records how many cores they kept busy while it measured
@@ -184,36 +186,35 @@ def child_main(args):
             k_slots = int(state.neighbor.idx.shape[1])
             regrowths = 0
 
-            def one_chunk(state):
+            def one_chunk(state, obs_fn=None):
                 nonlocal regrowths
                 while True:
                     keep = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
                     jax.block_until_ready(keep)
                     t = time.perf_counter()
-                    new, obs = simulate._rollout_jit(scene, params, state, chunk, observe, False, OBSERVE_EVERY)
+                    new, obs = simulate._rollout_jit(scene, params, state, chunk, obs_fn, False,
+                                                     OBSERVE_EVERY if obs_fn else 1)
                     jax.block_until_ready((new, obs))
                     dt = time.perf_counter() - t
                     if simulate._error_code(new) & nb.OVERFLOW_BITS:
                         state = simulate._grow(scene, keep, False)
                         regrowths += 1
                         continue
-                    return new, np.asarray(obs), dt
+                    return new, obs, dt
 
-            ref0 = float(jnp.sum(state.neighbor.reference_position[::stride]))
+            start = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
             compile_events.clear()
-            state, obs, t_first = one_chunk(state)
+            state, _, t_first = one_chunk(state)
             t_compile = float(sum(compile_events))
-            obs_all = [obs]
             times, loads = [], []
             extra = 0
             while True:
                 quiet, waited = wait_for_quiet(threshold=QUIET, max_wait_s=min(args.max_wait_case, wait_budget[0]))
                 wait_budget[0] = max(0.0, wait_budget[0] - waited)
                 meter = LoadMeter()
-                state, obs, dt = one_chunk(state)
+                state, _, dt = one_chunk(state)
                 loads.append(meter.foreign_cores())
                 times.append(dt)
-                obs_all.append(obs)
                 n_quiet = sum(1 for x in loads if x < QUIET)
                 if len(times) >= n_chunks and (n_quiet > 0 or extra >= args.extra_chunks
                                                or wait_budget[0] <= 0 or not quiet < QUIET):
@@ -223,9 +224,14 @@ def child_main(args):
             times_a, loads_a = np.asarray(times), np.asarray(loads)
             quiet_mask = loads_a < QUIET
             use = quiet_mask if quiet_mask.any() else np.ones_like(quiet_mask)
-            seq = np.concatenate([[ref0]] + obs_all)
-            rebuilds = int(np.count_nonzero(np.diff(seq) != 0))
             steps_total = chunk * (1 + len(times))
+            replay, seq, timed_regrowths = start, [float(jnp.sum(start.neighbor.reference_position[::stride]))], regrowths
+            for _ in range(1 + len(times)):
+                replay, obs, _ = one_chunk(replay, observe)
+                seq.extend(np.asarray(obs).tolist())
+            regrowths = timed_regrowths
+            rebuilds = int(np.count_nonzero(np.diff(seq) != 0))
+            same_end = bool(np.array_equal(np.asarray(replay.position), np.asarray(state.position)))
             p_end = np.asarray(state.position)
             finite = bool(np.all(np.isfinite(p_end)) and np.all(np.isfinite(np.asarray(state.velocity))))
             idx = np.asarray(state.neighbor.idx)
@@ -240,7 +246,7 @@ def child_main(args):
                        rebuilds_per_1000=1000.0 * rebuilds / steps_total,
                        k_slots=k_slots, k_slots_final=int(idx.shape[1]),
                        mean_listed=float(np.mean(np.sum(idx < n, axis=1))), regrowths=regrowths,
-                       finite=finite, z_top_end=float(np.max(p_end[:, 2])),
+                       finite=finite, replay_same_end=same_end, z_top_end=float(np.max(p_end[:, 2])),
                        other_load=float(loads_a[use].mean()), waited_s=args.max_wait - wait_budget[0])
             other = res["other_load"]
             print(f"    jaxdem N={n} {model} {args.dtype}: {res['psteps_per_s'] / 1e6:.3f} M p-steps/s "
@@ -304,6 +310,8 @@ def make_report(machine, configs, jres, lres, args, notes):
         flag = "" if r["n_quiet_chunks"] else "*"
         if not r["finite"]:
             flag += " NON-FINITE"
+        elif not r.get("replay_same_end", True):
+            flag += " (replay differs: rebuild count unreliable)"
         elif r["regrowths"]:
             flag += f" ({r['regrowths']} regrowths)"
         L.append(f"| {r['n']} | {r['model']} | {r['dtype']} | {r['chunk']} x {r['n_chunks']} | "
@@ -428,8 +436,8 @@ def main():
     if git_end != machine["git"]:
         notes.append(f"WARNING: the library changed during the run (git {machine['git']} -> {git_end}); "
                      "cases may have run different code")
-    notes.append(f"rebuild counting adds one (64-row) observable per {OBSERVE_EVERY} steps to the timed chunks; total benchmark "
-                 f"wall time {time.perf_counter() - t_start:.0f} s")
+    notes.append(f"timed chunks observe nothing; rebuilds counted in an untimed replay (one 64-row observable per "
+                 f"{OBSERVE_EVERY} steps); total benchmark wall time {time.perf_counter() - t_start:.0f} s")
     report = make_report(machine, configs, jres, lres, args, notes)
     print()
     print(report)
