@@ -2,9 +2,10 @@
 
 The jax-md list is built with `dr_threshold = 0` and cutoff `max_diameter + skin`,
 and the rebuild decision is ours (`needs_rebuild`): that is what lets the history be
-remapped only on steps that rebuilt, and lets an ensemble share one decision.
-Capacity never overflows silently: jax-md sets error bits, the host checks them after
-each chunk (`check_overflow`) and `grow` reallocates with more room.
+remapped only on steps that rebuilt, and lets an ensemble share one decision. Inside a
+run the list is rebuilt by `update` (jax-md's cell list, our pruning: the same list,
+faster). Capacity never overflows silently: both set jax-md's error bits, the host
+checks them after each chunk (`overflowed`) and `grow` reallocates with more room.
 """
 from __future__ import annotations
 
