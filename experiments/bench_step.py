@@ -35,7 +35,7 @@ data file, 1 MPI rank, OMP_NUM_THREADS=1, the same number of steps as jaxdem's f
 timed chunks, atom-steps/s from its "Loop time" line. LAMMPS is double precision.
 
 Usage:
-  python experiments/bench_step.py              # full run: ~4.5 min on 2 quiet cores, ~7 min the
+  python experiments/bench_step.py              # full run: ~8 min on 2 quiet cores, ~10 min the
                                                 # first time (FIRE + LAMMPS settling, then cached)
   python experiments/bench_step.py --quick      # smoke test (N = 2000, 10000; short chunks)
   python experiments/bench_step.py --sizes 2000 10000 --dtypes float32
