@@ -186,10 +186,13 @@ def child_main(args):
             k_slots = int(state.neighbor.idx.shape[1])
             regrowths = 0
 
+            def copy(state):
+                return jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
+
             def one_chunk(state, obs_fn=None):
                 nonlocal regrowths
                 while True:
-                    keep = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
+                    keep = copy(state)
                     jax.block_until_ready(keep)
                     t = time.perf_counter()
                     new, obs = simulate._rollout_jit(scene, params, state, chunk, obs_fn, False,
@@ -202,7 +205,7 @@ def child_main(args):
                         continue
                     return new, obs, dt
 
-            start = jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
+            start = copy(state)
             compile_events.clear()
             state, _, t_first = one_chunk(state)
             t_compile = float(sum(compile_events))

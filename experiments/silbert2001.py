@@ -64,18 +64,20 @@ def machine():
 def members(res, thetas, sample_every):
     """Per-member records of an ensemble result (numpy -> lists), with the <v_x> series
     coarsened to one value per tau."""
-    per_tau = max(1, TAU_STEPS // sample_every)
     vx = np.asarray(res["series"]["mean_vx"])  # (samples, members)
-    n = (len(vx) // per_tau) * per_tau
-    coarse = vx[:n].reshape(-1, per_tau, vx.shape[1]).mean(axis=1)
     out = []
     for b, th in enumerate(thetas):
         out.append(dict(theta=th, regime=res["regime"][b], mean_vx=res["mean_vx"][b], h=res["h"][b],
                         phi_bulk=res["phi_bulk"][b], stress_ratio=res["stress_ratio"][b],
                         bagnold_A=res["bagnold_A"][b], bagnold_r2=res["bagnold_r2"][b],
                         vx=res["profiles"]["vx"][b].tolist(), phi=res["profiles"]["phi"][b].tolist(),
-                        vx_per_tau=coarse[:, b].tolist()))
+                        vx_per_tau=per_tau(vx[:, b], sample_every).tolist()))
     return out
+
+
+def per_tau(series, sample_every):
+    """A series sampled every `sample_every` steps as one mean per tau."""
+    return CH.M.window_means(series, max(1, TAU_STEPS // sample_every))
 
 
 def pile(c, h, theta, settle):
@@ -88,9 +90,7 @@ def flowing_pile(c, h, settle, sample_every):
     (the start of every map angle), and the <v_x> per tau of that flow."""
     chute = pile(c, h, c["flow_theta"], settle)
     res = CH.run_chute(chute, c["flow_steps"], sample_every=sample_every, progress=True)
-    per_tau = max(1, TAU_STEPS // sample_every)
-    vx = np.asarray(res["series"]["mean_vx"])
-    return dataclasses.replace(chute, state=res["state"]), vx[:len(vx) // per_tau * per_tau].reshape(-1, per_tau).mean(1)
+    return dataclasses.replace(chute, state=res["state"]), per_tau(res["series"]["mean_vx"], sample_every)
 
 
 def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
@@ -212,11 +212,6 @@ def refine_map(path, cfg, settle, sample_every):
     return out
 
 
-def per_n_tau(v, n):
-    v = np.asarray(v)
-    return v[:len(v) // n * n].reshape(-1, n).mean(1)
-
-
 def fmt(v, p=3):
     return "-" if v is None or not np.isfinite(v) else f"{v:.{p}f}"
 
@@ -247,7 +242,7 @@ def write_table(parts, path, flag):
                   f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""] + HEAD
         lines += [row(c["height"], m) for m in p["members"]]
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
-            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in per_n_tau(m["vx_per_tau"], 10))
+            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in CH.M.window_means(m["vx_per_tau"], 10))
             for m in p["members"]), ""]
     if "map" in parts:
         mp = parts["map"]
@@ -261,7 +256,7 @@ def write_table(parts, path, flag):
             lines += [row(float(h), m) for m in r["members"]]
         lines += [""] + [f"h = {float(h):g}: <v_x> per tau at the end of the {c['flow_theta']:g} deg flow "
                          + " ".join(f"{v:.2f}" for v in r["flow_vx_per_tau"][-5:]) + "; per 5 tau after the tilt: "
-                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in per_n_tau(m["vx_per_tau"], 5))
+                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in CH.M.window_means(m["vx_per_tau"], 5))
                                      for m in r["members"]) for h, r in mp["heights"].items()]
         lines += ["", "theta_r(h) (midpoint between the steepest stopped angle and the next flowing one, deg): " +
                   ", ".join(f"h = {float(h):g}: {fmt(r['theta_r'], 1)}" for h, r in mp["heights"].items()), ""]
