@@ -24,7 +24,7 @@ of the same chunks from the same start (the run is deterministic, so it rebuilds
 same steps), through a cheap observable taken every OBSERVE_EVERY steps (sum of the
 reference positions of <= 64 sampled grains, which changes when the list was rebuilt;
 two rebuilds within OBSERVE_EVERY steps would count as one). Observing in the timed
-chunks cost 4% (3.11 against 2.99 ms/step, N = 10k float32 history).
+chunks cost 4% in a throwaway harness (3.11 against 2.99 ms/step, N = 10k float32 history).
 
 The machine may be shared: before each case the script waits (bounded) for other
 processes to go quiet and records how many cores they kept busy while it measured

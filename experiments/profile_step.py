@@ -1,7 +1,7 @@
 """Where the time of one jaxdem step goes (N = 10k, float32 by default, history on).
 
 Times each phase of `jaxdem.integrate.step` jitted on its own (drift, needs_rebuild,
-rebuild = jax-md update + history remap, kick = forces + half kick), plus the pair
+rebuild = neighbors.update + history remap, with jax-md's own update alongside; kick = forces + half kick), plus the pair
 and wall force kernels alone and a full `lax.scan` step, on the benchmark configuration
 of bench_step.py (best of --reps; the machine may be shared). Usage: python experiments/profile_step.py [--n 10000] [--x64] [--frictionless]
 """
@@ -84,7 +84,8 @@ def kin_of(s):
 drift = jax.jit(lambda p, s: I.drift(scene, p, s))
 need = jax.jit(lambda s: I.needs_rebuild(scene, s))
 rebuild = jax.jit(lambda s: I.rebuild(scene, s))
-nl_update = jax.jit(lambda s: s.neighbor.update(s.position))
+nl_update = jax.jit(lambda s: nb.update(scene, s.neighbor, s.position))
+jaxmd_update = jax.jit(lambda s: s.neighbor.update(s.position))
 remap = jax.jit(lambda s: nb.remap_history(s.neighbor.idx, s.neighbor.idx, s.history)) if fr else None
 kick = jax.jit(lambda p, s: I.kick(scene, p, s))
 pair = jax.jit(lambda p, s: F.pair_forces(scene, p, kin_of(s), s.neighbor.idx, s.history))
@@ -95,8 +96,9 @@ cond_only = jax.jit(lambda s: I.maybe_rebuild(scene, s, jnp.zeros((), bool)))
 t_drift = bench("drift", drift, params, state)
 t_need = bench("needs_rebuild", need, state)
 t_cond = bench("maybe_rebuild(False) (cond, no rebuild)", cond_only, state)
-t_reb = bench("rebuild (jax-md update + remap)", rebuild, state, reps=3)
-bench("  jax-md neighbor.update alone", nl_update, state, reps=3)
+t_reb = bench("rebuild (neighbors.update + remap)", rebuild, state, reps=3)
+bench("  neighbors.update alone", nl_update, state, reps=3)
+bench("  jax-md neighbor.update alone (not used)", jaxmd_update, state, reps=3)
 if fr:
     bench("  remap_history alone", remap, state, reps=3)
 t_kick = bench("kick (all forces + half kick)", kick, params, state)
