@@ -4,7 +4,9 @@ System (every case): N unit spheres (d = 1, m = 1) in an x,y-periodic slab fille
 H = 20 d above a PlaneWall floor at z = 0 (normal (0, 0, 1)), gravity (0, 0, -1),
 Hookean contacts with the reference grain of `jaxdem.make_params` (k_n = 2e5,
 gamma_n = 50, k_t = 2/7 k_n, gamma_t = 0, mu = 0.5, dt = 1e-4), skin 0.1, default
-integrator. Configuration (bench_config.py, cached under experiments/results/cache/):
+integrator, Scene(monodisperse=True, frozen_grains=False) (what this system is: one grain
+size, no frozen grains; --general for the general scene, which gathers each partner's
+radius and mass). Configuration (bench_config.py, cached under experiments/results/cache/):
 a random FIRE-relaxed pack at phi = 0.58, then settled under gravity for 15,000 steps
 with LAMMPS gran/hooke/history when `lmp` exists (a loaded pile, as in a real run;
 tangential history is not carried over); without LAMMPS the unsettled pack is used.
@@ -176,7 +178,8 @@ def child_main(args):
             hist = model != "frictionless"
             scene = jaxdem.Scene(box=(lx, ly, h + HEADROOM), boundary="periodic_xy", friction=hist,
                                  rotation=hist, tangential_damping=model == "history+dashpot",
-                                 walls=(jaxdem.PlaneWall((0.0, 0.0, 1.0)),))
+                                 walls=(jaxdem.PlaneWall((0.0, 0.0, 1.0)),), monodisperse=args.monodisperse,
+                                 frozen_grains=not args.monodisperse)
             params = jaxdem.make_params(scene, dtype=dtype)
             t0 = time.perf_counter()
             state = jaxdem.init_state(scene, params, pos, 0.5, velocity=vel,
@@ -281,7 +284,9 @@ def make_report(machine, configs, jres, lres, args, notes):
              "LAMMPS: 1 MPI rank x 1 OpenMP thread, double precision")
     L.append("- system: unit spheres (m = 1), x,y-periodic slab above a PlaneWall floor at z = 0, gravity "
              "(0, 0, -1); Hooke, k_n = 2e5, gamma_n = 50, k_t = 2/7 k_n, gamma_t = 0, mu = 0.5, dt = 1e-4, "
-             "skin 0.1; jaxdem integrator 'extrapolated' (the default)")
+             "skin 0.1; jaxdem integrator 'extrapolated' (the default); "
+             + ("Scene(monodisperse=True, frozen_grains=False)" if args.monodisperse
+                else "the general scene (--general: per-pair radius/mass gathers, frozen masks)"))
     for n, (_, _, _, box, info) in sorted(configs.items()):
         settled = (f"settled {info['settle_steps']} steps with LAMMPS (KE/grain after "
                    f"{info['settle_ke_per_grain']:.1e})" if info.get("settle_steps") else "NOT settled")
@@ -339,6 +344,9 @@ def main():
     ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--no-lammps", action="store_true", help="skip the LAMMPS runs (settling still uses it)")
+    ap.add_argument("--general", dest="monodisperse", action="store_false",
+                    help="the general scene (per-pair radius and mass gathers, frozen masks) instead of "
+                         "Scene(monodisperse=True, frozen_grains=False)")
     ap.add_argument("--settle-steps", type=int, default=SETTLE_STEPS, help="LAMMPS settling steps (0: none)")
     ap.add_argument("--max-wait", type=float, default=90.0,
                     help="total seconds to wait for other processes to go quiet (per case at most --max-wait-case)")
@@ -391,7 +399,8 @@ def main():
         cmd = [sys.executable, os.path.abspath(__file__), "--child", "--dtype", dtype, "--json-out", out,
                "--max-wait", str(args.max_wait / len(args.dtypes)), "--max-wait-case", str(args.max_wait_case),
                "--extra-chunks", str(args.extra_chunks),
-               "--configs", *cfg_paths, "--models", *args.models] + (["--quick"] if args.quick else [])
+               "--configs", *cfg_paths, "--models", *args.models] + (["--quick"] if args.quick else []) + (
+                   [] if args.monodisperse else ["--general"])
         p = subprocess.run(cmd)
         if p.returncode != 0 or not os.path.exists(out):
             notes.append(f"jaxdem {dtype} subprocess failed (exit {p.returncode})")

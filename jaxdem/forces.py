@@ -31,7 +31,7 @@ class Kinematics(NamedTuple):
     w_damp: Optional[tuple]
     radius: jnp.ndarray
     inv_mass: jnp.ndarray
-    frozen: jnp.ndarray
+    frozen: Optional[jnp.ndarray]  # None in a scene without frozen grains
 
 
 class Forces(NamedTuple):
@@ -46,7 +46,7 @@ def _split(a):
 
 
 def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen) -> Kinematics:
-    inv_mass = jnp.where(frozen, 0.0, 1.0 / mass)
+    inv_mass = 1.0 / mass if frozen is None else jnp.where(frozen, 0.0, 1.0 / mass)
     sp = lambda a: None if a is None else _split(a)
     return Kinematics(_split(position), _split(v_step), _split(v_damp), sp(w_step), sp(w_damp),
                       radius, inv_mass, frozen)
@@ -103,10 +103,15 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
-    r_i, r_j = col(kin.radius), g(kin.radius)
+    # a monodisperse scene's partners have the grain's own radius (and, without frozen
+    # grains, its mass): the same numbers without two gathers (~10% of a step at N = 10k)
+    r_i = col(kin.radius)
+    r_j = r_i if scene.monodisperse else g(kin.radius)
     rsum = r_i + r_j
     r2 = C.dot(d, d)
-    inv_m_sum = col(kin.inv_mass) + g(kin.inv_mass)  # 0 only for frozen-frozen pairs
+    inv_m_i = col(kin.inv_mass)
+    inv_m_sum = inv_m_i + (inv_m_i if scene.monodisperse and not scene.frozen_grains
+                           else g(kin.inv_mass))  # 0 only for frozen-frozen pairs
     # every listed pair closer than the contact distance plus the pre-contact margin
     reach = rsum + PRECONTACT_MARGIN * scene.max_diameter
     real = valid & (r2 > 0) & (r2 < reach * reach) & (inv_m_sum > 0)
@@ -151,7 +156,9 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
     height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
     r_i = col(kin.radius)
     overlap_raw = r_i - height
-    real = (overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter) & ~col(kin.frozen)
+    real = overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter
+    if kin.frozen is not None:
+        real = real & ~col(kin.frozen)
     overlap = jnp.where(real, overlap_raw, 0.0)
     contact = real & (overlap > 0)
     m_eff = jnp.where(real, 1.0 / jnp.where(real, col(kin.inv_mass), 1.0), 0.0)

@@ -26,23 +26,29 @@ from .space import make_space
 INERTIA = 0.4  # solid sphere: I = 2/5 m R^2
 
 
-def _inv_mass(state):
-    return jnp.where(state.frozen, 0.0, 1.0 / state.mass)[:, None]
+def _frozen(scene, state):
+    return state.frozen if scene.frozen_grains else None
 
 
-def _inv_inertia(state):
-    return jnp.where(state.frozen, 0.0, 1.0 / (INERTIA * state.mass * state.radius ** 2))[:, None]
+def _inv_mass(scene, state):
+    inv = 1.0 / state.mass
+    return (inv if not scene.frozen_grains else jnp.where(state.frozen, 0.0, inv))[:, None]
+
+
+def _inv_inertia(scene, state):
+    inv = 1.0 / (INERTIA * state.mass * state.radius ** 2)
+    return (inv if not scene.frozen_grains else jnp.where(state.frozen, 0.0, inv))[:, None]
 
 
 def drift(scene: Scene, params: Params, state):
     """First half-kick and the position update."""
     _, shift_fn = make_space(scene.box, scene.periodic)
     half = 0.5 * params.dt
-    v = state.velocity + half * state.force * _inv_mass(state)
+    v = state.velocity + half * state.force * _inv_mass(scene, state)
     x = shift_fn(state.position, params.dt * v)
     changes = dict(position=x, velocity=v)
     if scene.rotation:
-        changes["angular_velocity"] = state.angular_velocity + half * state.torque * _inv_inertia(state)
+        changes["angular_velocity"] = state.angular_velocity + half * state.torque * _inv_inertia(scene, state)
     return state.replace(**changes)
 
 
@@ -83,15 +89,16 @@ def extrapolates_spin(scene):
 def kick(scene: Scene, params: Params, state):
     """Forces at the new positions and the second half-kick."""
     half = 0.5 * params.dt
-    inv_m = _inv_mass(state)
+    inv_m = _inv_mass(scene, state)
     v_half, w_half = state.velocity, state.angular_velocity
     if scene.integrator == "extrapolated":
         v_damp = v_half + half * _extrapolate(scene, state.force, state.force_prev) * inv_m
-        w_damp = (w_half + half * _extrapolate(scene, state.torque, state.torque_prev) * _inv_inertia(state)
+        w_damp = (w_half + half * _extrapolate(scene, state.torque, state.torque_prev) * _inv_inertia(scene, state)
                   if extrapolates_spin(scene) else None)
     else:
         v_damp, w_damp = v_half, w_half
-    kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass, state.frozen)
+    kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass,
+                     _frozen(scene, state))
     f = total_forces(scene, params, kin, state.neighbor, state.history, state.wall_history)
     force = f.force + state.mass[:, None] * params.gravity[None, :]
     changes = dict(force=force, velocity=v_half + half * force * inv_m, history=f.history,
@@ -102,7 +109,7 @@ def kick(scene: Scene, params: Params, state):
             changes["torque_prev"] = jnp.stack([state.torque, state.torque_prev[0]])
     if scene.rotation:
         changes["torque"] = f.torque
-        changes["angular_velocity"] = w_half + half * f.torque * _inv_inertia(state)
+        changes["angular_velocity"] = w_half + half * f.torque * _inv_inertia(scene, state)
     return state.replace(**changes)
 
 

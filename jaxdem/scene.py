@@ -67,6 +67,12 @@ class Scene:
       limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`); default False as in LAMMPS.
       walls: tuple of `PlaneWall`.
       max_diameter: largest grain diameter in d (sets the neighbour cutoff).
+      monodisperse: every grain has one radius and every mobile grain one mass; the
+        pair kernel takes the partner's radius (and, without frozen grains, its mass)
+        from the grain's own row instead of gathering them per neighbour slot: the same
+        numbers, two gathers fewer (init_state refuses unequal radii or masses).
+      frozen_grains: the scene may hold frozen grains (rough walls). False compiles out
+        the frozen masks (init_state refuses frozen grains).
       skin: neighbour-list skin in d; the list is rebuilt when a grain moved > skin/2.
       neighbor_method: "cell" (cell list, O(N)) or "all_pairs" (O(N^2), small N).
       integrator: "lammps" is velocity Verlet exactly as LAMMPS `fix nve/sphere`
@@ -91,6 +97,8 @@ class Scene:
     limit_damping: bool = False
     walls: tuple[PlaneWall, ...] = ()
     max_diameter: float = 1.0
+    monodisperse: bool = False
+    frozen_grains: bool = True
     skin: float = 0.1
     neighbor_method: Literal["cell", "all_pairs"] = "cell"
     integrator: Integrator = "extrapolated"

@@ -59,6 +59,21 @@ def _check_initial_overlaps(scene, position, radius, tolerance):
                 "(pass a larger overlap_tolerance to accept compressed starts)")
 
 
+def _check_scene_grains(scene, radius, mass, frozen):
+    """The grains a scene promises: one radius and mass (monodisperse), no frozen grains."""
+    if scene.monodisperse:
+        if np.ptp(radius) > 0:
+            raise ValueError(f"radius: Scene(monodisperse=True) needs one radius for every grain, got radii "
+                             f"{radius.min():.6g} to {radius.max():.6g} d (use monodisperse=False)")
+        m = mass[~frozen]
+        if m.size and np.ptp(m) > 0:
+            raise ValueError(f"mass: Scene(monodisperse=True) needs one mass for every mobile grain, got "
+                             f"{m.min():.6g} to {m.max():.6g} m (use monodisperse=False)")
+    if not scene.frozen_grains and frozen.any():
+        raise ValueError(f"frozen: Scene(frozen_grains=False) has no frozen grains, got {int(frozen.sum())} "
+                         "(use frozen_grains=True)")
+
+
 def init_state(scene: Scene, params: Params, position, radius, mass=None, velocity=None,
                angular_velocity=None, frozen=None, *, overlap_tolerance: float = OVERLAP_TOLERANCE,
                extra_capacity: int = 2, force_dt: bool = False, dtype=None) -> State:
@@ -87,6 +102,7 @@ def init_state(scene: Scene, params: Params, position, radius, mass=None, veloci
     velocity = np.zeros((n, 3)) if velocity is None else np.asarray(velocity, dtype=float).reshape(n, 3)
     V.check_finite("velocity", velocity)
     frozen = np.zeros(n, bool) if frozen is None else np.asarray(frozen, dtype=bool).reshape(n)
+    _check_scene_grains(scene, radius, mass, frozen)
     if angular_velocity is not None:
         angular_velocity = np.asarray(angular_velocity, dtype=float).reshape(n, 3)
         V.check_finite("angular_velocity", angular_velocity)

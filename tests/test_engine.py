@@ -178,7 +178,8 @@ def test_scene_without_tangential_dashpot_drops_its_code_not_its_physics(integra
         h = 0.5 + np.sqrt(0.5) + 1e-3
         x = np.concatenate([base, [[1.0, 1.0, h], [2.0, 1.0, h], [1.0, 2.0, h + 0.3], [1.0, 4.5, 0.4999]]])
         state = jd.init_state(scene, params, x, 0.5, frozen=np.arange(len(x)) < 18)
-        final, _ = jd.rollout(scene, params, state, 3000)
+        final, load = jd.rollout(scene, params, state, 3000, observe=lambda s: (
+            jnp.abs(s.history).max(), 0.0 if s.wall_history is None else jnp.abs(s.wall_history).max()))
         n_ops = count_eqns(jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, final).jaxpr)
         return params, final, n_ops
 
@@ -204,6 +205,74 @@ def test_scene_without_walls_has_no_wall_code():
     s_0, n_0 = _step_size(jd.Scene(**base))
     assert s_0.wall_history is None and s_w.wall_history is not None
     assert n_0 < n_w
+
+
+def _count_primitive(jaxpr, name):
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else [v]):
+                sub = j.jaxpr if hasattr(j, "jaxpr") and hasattr(j.jaxpr, "eqns") else j
+                if hasattr(sub, "eqns"):
+                    n += _count_primitive(sub, name)
+    return n
+
+
+@pytest.mark.parametrize("frozen_base", [True, False])
+def test_monodisperse_scene_drops_partner_gathers_not_physics(frozen_base):
+    """Scene(monodisperse=True) (and frozen_grains=False without a frozen base): fewer
+    gathers in the force phase and the same trajectory, bit for bit, as the general
+    scene: grains sliding and rolling over a frozen bumpy base, or colliding on a wall."""
+    rng = np.random.default_rng(7)
+    if frozen_base:
+        def build(**flags):
+            scene, params, state = bumpy_chute(0.1)
+            scene = scene.replace(**flags)
+            return scene, params, jd.init_state(scene, params, state.position, 0.5, frozen=state.frozen)
+        lean = dict(monodisperse=True)
+    else:
+        x = np.stack(np.meshgrid(*[np.arange(4) * 1.1 + 0.55] * 2, [0.55, 1.65, 2.75], indexing="ij"),
+                     -1).reshape(-1, 3)
+        v = 2.0 * rng.normal(size=x.shape)
+
+        def build(**flags):
+            scene = jd.Scene(box=(4.4, 4.4, 8.0), boundary="periodic_xy", walls=(jd.PlaneWall(),), **flags)
+            params = jd.make_params(scene, gravity=(5.0, 0.0, -10.0))
+            return scene, params, jd.init_state(scene, params, x, 0.5, velocity=v)
+        lean = dict(monodisperse=True, frozen_grains=False)
+    out = {}
+    for name, flags in (("general", {}), ("lean", lean)):
+        scene, params, state = build(**flags)
+        final, load = jd.rollout(scene, params, state, 3000, observe=lambda s: (
+            jnp.abs(s.history).max(), 0.0 if s.wall_history is None else jnp.abs(s.wall_history).max()))
+        gathers = _count_primitive(jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, final).jaxpr,
+                                   "gather")
+        out[name] = (final, gathers, load)
+    (s_gen, g_gen, load), (s_lean, g_lean, _) = out["general"], out["lean"]
+    assert g_lean == g_gen - (1 if frozen_base else 2), (g_lean, g_gen)
+    # grain-grain (and grain-wall) tangential springs were loaded; grains spun
+    assert float(jnp.max(load[0])) > 1e-4 and (frozen_base or float(jnp.max(load[1])) > 1e-4)
+    assert float(jnp.abs(s_gen.angular_velocity).max()) > 0.1
+    names = ("position", "velocity", "angular_velocity", "history") + (() if frozen_base else ("wall_history",))
+    for name in names:
+        np.testing.assert_array_equal(np.asarray(getattr(s_lean, name)), np.asarray(getattr(s_gen, name)),
+                                      err_msg=name)
+
+
+def test_scene_grain_promises_are_checked():
+    x = np.array([[1.0, 1.0, 1.0], [2.5, 1.0, 1.0]])
+    scene = jd.Scene(box=(10.0, 10.0, 10.0), boundary="free", neighbor_method="all_pairs", monodisperse=True,
+                     frozen_grains=False)
+    params = jd.make_params(scene)
+    with pytest.raises(ValueError, match="radius: .*monodisperse"):
+        jd.init_state(scene, params, x, np.array([0.5, 0.4]))
+    with pytest.raises(ValueError, match="mass: .*monodisperse"):
+        jd.init_state(scene, params, x, 0.5, mass=np.array([1.0, 2.0]))
+    with pytest.raises(ValueError, match="frozen: .*frozen_grains"):
+        jd.init_state(scene, params, x, 0.5, frozen=np.array([True, False]))
+    jd.init_state(scene.replace(frozen_grains=True), params, x, 0.5, mass=np.array([2.0, 1.0]),
+                  frozen=np.array([True, False]))  # a frozen grain's mass is not used
 
 
 def test_cell_list_forces_equal_all_pairs():
