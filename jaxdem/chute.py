@@ -160,7 +160,8 @@ def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator
     return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
                  friction=friction, tangential_damping=tangential_damping, rotation=friction,
                  limit_damping=limit_damping, walls=walls, max_diameter=config.max_diameter,
-                 integrator=integrator)
+                 integrator=integrator, monodisperse=config.polydispersity == 0,
+                 frozen_grains=config.base != "smooth")
 
 
 def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
