@@ -45,6 +45,16 @@ def _split(a):
     return (a[:, 0], a[:, 1], a[:, 2])
 
 
+def _interleave(c):
+    """(x, y, z) component arrays of shape S -> one array (*S, 3). Written as a select on
+    the last index, not `jnp.stack`: XLA CPU does not vectorize the concatenate a stack
+    becomes (a (10k, 14, 3) history write: 1.09 ms stacked, 0.55 ms so, one core, in a throwaway
+    micro-benchmark)."""
+    lane = jnp.arange(3)
+    x, y, z = (a[..., None] for a in c)
+    return jnp.where(lane == 0, x, jnp.where(lane == 1, y, z))
+
+
 def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen) -> Kinematics:
     inv_mass = 1.0 / mass if frozen is None else jnp.where(frozen, 0.0, 1.0 / mass)
     sp = lambda a: None if a is None else _split(a)
@@ -144,7 +154,7 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     _, n, out = pair_contacts(scene, params, kin, idx, history)
     r_i = kin.radius[:, None] if scene.rotation else None
     force, torque = _row_sums(out.f_n, out.f_t, n, r_i)
-    new_hist = None if out.history is None else jnp.stack(out.history, axis=-1)
+    new_hist = None if out.history is None else _interleave(out.history)
     return Forces(force, torque, new_hist, None)
 
 
@@ -175,7 +185,7 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
         slip_damp = slip_step = hist = None
     out = C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
     force, torque = _row_sums(out.f_n, out.f_t, n_full, r_i if scene.rotation else None)
-    new_hist = None if out.history is None else jnp.stack(out.history, axis=-1)
+    new_hist = None if out.history is None else _interleave(out.history)
     return Forces(force, torque, None, new_hist)
 
 
