@@ -114,7 +114,8 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
     # a monodisperse scene's partners have the grain's own radius (and, without frozen
-    # grains, its mass): the same numbers without two gathers (~10% of a step at N = 10k)
+    # grains, its mass): the same numbers without the gathers (both: +9% on one core at
+    # N = 10k, README's bench section)
     r_i = col(kin.radius)
     r_j = r_i if scene.monodisperse else g(kin.radius)
     rsum = r_i + r_j

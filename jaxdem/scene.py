@@ -70,7 +70,8 @@ class Scene:
       monodisperse: every grain has one radius and every mobile grain one mass; the
         pair kernel takes the partner's radius (and, without frozen grains, its mass)
         from the grain's own row instead of gathering them per neighbour slot: the same
-        numbers, two gathers fewer (init_state refuses unequal radii or masses).
+        numbers, one gather fewer (two without frozen grains); init_state refuses
+        unequal radii or masses.
       frozen_grains: the scene may hold frozen grains (rough walls). False compiles out
         the frozen masks (init_state refuses frozen grains).
       skin: neighbour-list skin in d; the list is rebuilt when a grain moved > skin/2.
