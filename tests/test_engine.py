@@ -127,16 +127,17 @@ def test_overflow_is_recovered_and_equals_a_big_enough_run():
     np.testing.assert_allclose(np.asarray(f_small.position), np.asarray(f_big.position), rtol=0, atol=1e-9)
 
 
-def count_eqns(jaxpr):
+def count_eqns(jaxpr, primitive=None):
+    """Equations in a jaxpr and its sub-jaxprs (only those of `primitive` when given)."""
     n = 0
     for eqn in jaxpr.eqns:
-        n += 1
+        n += primitive is None or eqn.primitive.name == primitive
         for v in eqn.params.values():
             for j in (v if isinstance(v, (tuple, list)) else [v]):
                 if hasattr(j, "jaxpr") and hasattr(j.jaxpr, "eqns"):
-                    n += count_eqns(j.jaxpr)
+                    n += count_eqns(j.jaxpr, primitive)
                 elif hasattr(j, "eqns"):
-                    n += count_eqns(j)
+                    n += count_eqns(j, primitive)
     return n
 
 
@@ -207,18 +208,6 @@ def test_scene_without_walls_has_no_wall_code():
     assert n_0 < n_w
 
 
-def _count_primitive(jaxpr, name):
-    n = 0
-    for eqn in jaxpr.eqns:
-        n += eqn.primitive.name == name
-        for v in eqn.params.values():
-            for j in (v if isinstance(v, (tuple, list)) else [v]):
-                sub = j.jaxpr if hasattr(j, "jaxpr") and hasattr(j.jaxpr, "eqns") else j
-                if hasattr(sub, "eqns"):
-                    n += _count_primitive(sub, name)
-    return n
-
-
 @pytest.mark.parametrize("frozen_base", [True, False])
 def test_monodisperse_scene_drops_partner_gathers_not_physics(frozen_base):
     """Scene(monodisperse=True) (and frozen_grains=False without a frozen base): fewer
@@ -246,8 +235,8 @@ def test_monodisperse_scene_drops_partner_gathers_not_physics(frozen_base):
         scene, params, state = build(**flags)
         final, load = jd.rollout(scene, params, state, 3000, observe=lambda s: (
             jnp.abs(s.history).max(), 0.0 if s.wall_history is None else jnp.abs(s.wall_history).max()))
-        gathers = _count_primitive(jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, final).jaxpr,
-                                   "gather")
+        gathers = count_eqns(jax.make_jaxpr(lambda p, st: integrate.kick(scene, p, st))(params, final).jaxpr,
+                             "gather")
         out[name] = (final, gathers, load)
     (s_gen, g_gen, load), (s_lean, g_lean, _) = out["general"], out["lean"]
     assert g_lean == g_gen - (1 if frozen_base else 2), (g_lean, g_gen)
