@@ -30,14 +30,17 @@ def _frozen(scene, state):
     return state.frozen if scene.frozen_grains else None
 
 
+def _zero_if_frozen(scene, state, inv):
+    frozen = _frozen(scene, state)
+    return (inv if frozen is None else jnp.where(frozen, 0.0, inv))[:, None]
+
+
 def _inv_mass(scene, state):
-    inv = 1.0 / state.mass
-    return (inv if not scene.frozen_grains else jnp.where(state.frozen, 0.0, inv))[:, None]
+    return _zero_if_frozen(scene, state, 1.0 / state.mass)
 
 
 def _inv_inertia(scene, state):
-    inv = 1.0 / (INERTIA * state.mass * state.radius ** 2)
-    return (inv if not scene.frozen_grains else jnp.where(state.frozen, 0.0, inv))[:, None]
+    return _zero_if_frozen(scene, state, 1.0 / (INERTIA * state.mass * state.radius ** 2))
 
 
 def drift(scene: Scene, params: Params, state):
