@@ -11,8 +11,14 @@ v - (R_0 w_0 + R_1 w_1) x n; subscript t: tangential part, t-hat its incoming di
         the collision reach zero overlap
   e_t = -(c_t,after . t-hat) / |c_t,before|   (+1: tangential reversal, 0: rolling)
   rebound_angle = atan2(v_after . t-hat, v_after . n_exit) in degrees from the normal
-e_t and rebound_angle's sign need an incoming tangential velocity: e_t is None
-(NaN in `measure`) for a head-on impact.
+  vt_ratio = (v_after . t-hat) / |v_t,before|   (centre velocity)
+  spin_out = w_0,after . (n_entry x t-hat) (rad/tau; the sense of `omega`: R w = v_t
+             for rolling without slip)
+  max_overlap: the peak of the parabola through the largest sampled overlap and its
+             two neighbours (third order in dt, smooth in the parameters)
+e_t, vt_ratio, spin_out and rebound_angle's sign need an incoming tangential velocity
+(t-hat is along it, or along the contact-point slip if the centres have none): they are
+None (NaN in `measure`) for a head-on impact without spin.
 """
 from __future__ import annotations
 
@@ -41,7 +47,8 @@ class Collision(NamedTuple):
 
 def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
                     v_normal=1.0, v_tangential=0.0, omega=0.0, radius_ratio=1.0, dt=1e-4,
-                    wall=False, friction=None, limit_damping=False, integrator="extrapolated",
+                    wall=False, friction=None, tangential_damping=True, limit_damping=False,
+                    integrator="extrapolated",
                     contact_edges="sampled", force_dt=False, entry_phase=0.5) -> Collision:
     """Builds a collision of sphere 0 (d = 1, m = 1) with sphere 1 (radius ratio
     R_1/R_0, same density, at rest) or with the wall z = 0.
@@ -50,7 +57,8 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
       v_normal: approach speed along the normal (d/tau), > 0.  v_tangential: tangential
       speed of sphere 0 (d/tau).  omega: spin of sphere 0 (rad/tau) about the axis
       normal x tangent (z for spheres, y for the wall; + reduces contact-point slip).
-      friction: default mu > 0.  entry_phase: fraction of a step at which the contact
+      friction: default mu > 0.  tangential_damping: the gamma_t dashpot exists
+      (`Scene.tangential_damping`; False needs gamma_t = 0).  entry_phase: fraction of a step at which the contact
       starts (the gap is entry_phase * dt * v_normal).
     """
     V.check_range("v_normal", v_normal, 0.0, low_open=True)
@@ -64,7 +72,7 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
     walls = (PlaneWall((0.0, 0.0, 1.0)),) if wall else ()
     d_max = 1.0 if wall else 2 * max(r0, r1)
     scene = Scene(box=(1e3, 1e3, 1e3), boundary="free", normal=model, friction=friction,
-                  limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
+                  tangential_damping=tangential_damping, limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
                   neighbor_method="all_pairs", integrator=integrator, contact_edges=contact_edges)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, 0.0))
@@ -88,6 +96,41 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
     overdamped = model == "hooke" and gamma_n ** 2 / 4 >= k_n / m_eff
     n_steps = int(math.ceil((gap / v_normal + (20.0 if overdamped else 3.0) * t_c) / dt)) + 20
     return Collision(scene, params, state, n_steps, wall)
+
+
+def impact_state(col: Collision, dt, v_normal, v_tangential=0.0, omega=0.0, entry_phase=0.5) -> State:
+    """`col.state` with sphere 0 approaching at normal speed `v_normal` and tangential
+    speed `v_tangential` (d/tau), spin `omega` (rad/tau, the sense of `collision_setup`),
+    from a gap entry_phase * dt * v_normal: the layout of `collision_setup`, as a
+    traceable function of the conditions (calibration maps it over table rows).
+    Nothing else changes: the collision starts out of contact, so the stored zero
+    forces and history stay valid."""
+    s = col.state
+    gap = entry_phase * dt * v_normal
+    zero = jnp.zeros_like(gap)
+    r = s.radius
+    if col.wall:
+        position = jnp.stack([zero, zero, r[0] + gap])[None]
+        velocity = jnp.stack([v_tangential + zero, zero, -v_normal + zero])[None]
+        spin = jnp.stack([zero, omega + zero, zero])[None]
+    else:
+        position = jnp.stack([jnp.zeros(3, gap.dtype), jnp.stack([r[0] + r[1] + gap, zero, zero])])
+        velocity = jnp.stack([jnp.stack([v_normal + zero, v_tangential + zero, zero]), jnp.zeros(3, gap.dtype)])
+        spin = jnp.stack([jnp.stack([zero, zero, -omega + zero]), jnp.zeros(3, gap.dtype)])
+    changes = dict(position=position.astype(s.position.dtype), velocity=velocity.astype(s.velocity.dtype))
+    if s.angular_velocity is not None:
+        changes["angular_velocity"] = spin.astype(s.angular_velocity.dtype)
+    return s.replace(**changes)
+
+
+def _peak(samples):
+    """Peak of the parabola through the largest sample and its two neighbours."""
+    k = jnp.clip(jnp.argmax(samples), 1, samples.shape[0] - 2)
+    a, b, c = samples[k - 1], samples[k], samples[k + 1]
+    curv = a - 2.0 * b + c
+    concave = curv < 0
+    vertex = b - 0.125 * (c - a) ** 2 / jnp.where(concave, curv, -1.0)
+    return jnp.where(concave, vertex, jnp.max(samples))
 
 
 def _frame(col: Collision, state: State):
@@ -167,8 +210,13 @@ def measure(col: Collision, params: Params = None, state: State = None):
     t_ref = jnp.where(v_t_mag2 > 0, v_t_in / jnp.sqrt(jnp.where(v_t_mag2 > 0, v_t_mag2, 1.0)), t_hat)
     e_t = jnp.where(has_t, -jnp.dot(c_out, t_hat) / c_t_mag, jnp.nan)
     rebound = jnp.degrees(jnp.arctan2(jnp.dot(v_out, t_ref), jnp.dot(v_out, n_out)))
-    return dict(e_n=e_n, t_c=t_c, e_t=e_t, rebound_angle=rebound, max_overlap=jnp.max(overlaps),
-                separated=separated)
+    has_v_t = v_t_mag2 > 0
+    vt_ratio = jnp.where(has_v_t, jnp.dot(v_out, t_ref) / jnp.sqrt(jnp.where(has_v_t, v_t_mag2, 1.0)), jnp.nan)
+    w_out = final.angular_velocity
+    spin_out = (jnp.where(has_t | has_v_t, jnp.dot(w_out[0], jnp.cross(n_in, t_ref)), jnp.nan)
+                if w_out is not None else jnp.nan)
+    return dict(e_n=e_n, t_c=t_c, e_t=e_t, rebound_angle=rebound, vt_ratio=vt_ratio, spin_out=spin_out,
+                max_overlap=_peak(overlaps), separated=separated)
 
 
 def collide(**kwargs) -> dict:
@@ -177,8 +225,9 @@ def collide(**kwargs) -> dict:
     out = jax.jit(lambda p: measure(col, p))(col.params)
     res = {k: float(v) for k, v in out.items() if k != "separated"}
     res["separated"] = bool(out["separated"])
-    if not math.isfinite(res["e_t"]):
-        res["e_t"] = None
+    for key in ("e_t", "vt_ratio", "spin_out"):
+        if not math.isfinite(res[key]):
+            res[key] = None
     if not res["separated"]:
         res["t_c"] = None
     res["dt"] = float(kwargs.get("dt", 1e-4))

@@ -98,6 +98,20 @@ def impulse_window(scene: Scene, overlap, v_n, dt, real):
     return near, phi, jnp.where(near, overlap_eval, 0.0)
 
 
+def slip_time(scene: Scene, geom: Geometry, v_n, dt, history):
+    """Time over which this step's slip velocity is integrated into the history: dt, and
+    with contact_edges="window" for a contact that began inside the step (no history
+    yet, overlap smaller than one step's approach -v_n dt) only the part since it began,
+    overlap / (-v_n) (overlap linear in t). A full dt there leaves an O(dt) offset in
+    the spring for the rest of the contact: first order in the tangential impulse."""
+    if scene.contact_edges == "sampled":
+        return dt
+    approach = -v_n * dt
+    fresh = (dot(history, history) == 0) & (approach > geom.overlap)
+    since = jnp.clip(geom.overlap / jnp.where(fresh, approach, 1.0), 0.0, 1.0)
+    return jnp.where(fresh, since * dt, dt)
+
+
 class ContactForce(NamedTuple):
     """Force on grain i: normal part `f_n` (scalar along the normal, + = repulsive),
     tangential vector `f_t`, and the updated elastic tangential displacement
@@ -151,7 +165,7 @@ def contact_force(scene: Scene, params: Params, geom: Geometry, v_damp, v_slip_d
     tp = params.tangential
     n = geom.normal
     # Integrate the slip, then project into the current tangent plane (LAMMPS).
-    s = add(history, scale(dt, v_slip_step))
+    s = add(history, scale(slip_time(scene, geom, v_damp, dt, history), v_slip_step))
     s = sub(s, scale(dot(s, n), n))
     damp = None if v_slip_damp is None else scale(tp.gamma_t * geom.m_eff, v_slip_damp)
     s, damp, f_n = materialize((s, damp, f_n), dt == dt)

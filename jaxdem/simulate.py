@@ -131,8 +131,10 @@ def init_state(scene: Scene, params: Params, position, radius, mass=None, veloci
     return initial_forces(scene, params, state)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def initial_forces(scene: Scene, params: Params, state: State) -> State:
-    """Fills `force`/`torque` at the current positions (history unchanged)."""
+    """Fills `force`/`torque` at the current positions (history unchanged). Jitted
+    (once per scene): evaluated op by op, each primitive compiled on a first call."""
     kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
                      state.angular_velocity, state.radius, state.mass, state.frozen)
     # Zero dt: forces of the current contacts without integrating their slip again.

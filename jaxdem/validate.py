@@ -8,6 +8,7 @@ from __future__ import annotations
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 WARN_DT_FRACTION = 1.0 / 20.0   # warn when dt > t_c / 20
@@ -68,12 +69,13 @@ def check_params(scene, params):
 def contact_time(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):
     """Binary contact time (tau). Hooke: pi / sqrt(k_n/m_eff - gamma_n^2/4) (undamped
     value when overdamped). Hertz: undamped 3.218 (m_eff/k)^(2/5) v^(-1/5) at `impact_speed`,
-    with k = k_n (hertz) or k_n sqrt(r_eff) (hertz_lammps)."""
+    with k = k_n (hertz) or k_n sqrt(r_eff) (hertz_lammps). Traceable (jnp): calibration
+    ties its time step to it inside differentiated functions."""
     if scene.normal == "hooke":
         w2 = k_n / m_eff - 0.25 * gamma_n ** 2
-        w2 = np.where(w2 > 0, w2, k_n / m_eff)
-        return np.pi / np.sqrt(w2)
-    k = k_n if scene.normal == "hertz" else k_n * np.sqrt(r_eff)
+        w2 = jnp.where(w2 > 0, w2, k_n / m_eff)
+        return jnp.pi / jnp.sqrt(w2)
+    k = k_n if scene.normal == "hertz" else k_n * jnp.sqrt(r_eff)
     return 3.218 * (m_eff / k) ** 0.4 * impact_speed ** -0.2
 
 

@@ -230,3 +230,20 @@ def test_window_edges_second_order_at_any_step_fraction(k_n, gamma_n):
     assert e1 <= 1e-3 and t1 <= 1e-3, (e1, t1)
     # second order: halving dt divides the error by > 3
     assert e1 / e2 > 3.0 and t1 / t2 > 3.0, (e1, e2, t1, t2)
+
+
+def test_window_edges_integrate_a_new_contact_slip_from_its_start():
+    """contact_edges="window": a contact that begins inside a step integrates only the
+    part of that step since it began into its tangential spring (`contact.slip_time`).
+    A full step there leaves an O(dt) offset in the spring for the whole contact, a
+    first-order error in the tangential impulse: measured at 45 degrees (mu = 0.3,
+    gamma_n = 50, sphere on the wall, dt = t_0/200) 0.118 degrees of rebound angle before,
+    0.008 after, against dt = t_0/3200."""
+    t0 = math.pi / math.sqrt(K_N)  # undamped, m_eff = 1
+    a = math.radians(45.0)
+    kw = dict(k_n=K_N, gamma_n=50.0, k_t=2.0 / 7.0 * K_N, gamma_t=0.0, mu=0.3, v_normal=math.cos(a),
+              v_tangential=math.sin(a), wall=True, contact_edges="window")
+    ref = collide(dt=t0 / 3200, **kw)["rebound_angle"]
+    coarse = collide(dt=t0 / 200, **kw)["rebound_angle"]
+    # tolerance: 0.02 degrees at t_0/200 (a sixth of the first-order error it replaces)
+    assert abs(coarse - ref) <= 0.02, (coarse, ref)
