@@ -140,8 +140,14 @@ def _sweep(args):
 
 
 def _plot(args):
-    from .plot import plot_file
-    paths = plot_file(args.file, args.out_dir)
+    paths = None
+    for plotter in _plugins("jaxdem.plotters"):  # e.g. saved calibration results
+        paths = plotter(args.file, args.out_dir)
+        if paths is not None:
+            break
+    if paths is None:
+        from .plot import plot_file
+        paths = plot_file(args.file, args.out_dir)
     if args.json:
         print(json.dumps({"figures": paths}))
     else:
@@ -231,7 +237,17 @@ def build_parser():
     c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=_plot)
+    for add_commands in _plugins("jaxdem.commands"):  # e.g. `jaxdem calibrate` (calibrate/cli.py)
+        add_commands(sub)
     return p
+
+
+def _plugins(group):
+    """Objects registered under an entry-point group by installed packages (the
+    calibration layer registers its command and plotter this way, so the library
+    never imports it)."""
+    from importlib.metadata import entry_points
+    return [ep.load() for ep in entry_points(group=group)]
 
 
 def main(argv=None):

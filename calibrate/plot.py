@@ -1,0 +1,98 @@
+"""PNG figures of a fit result (matplotlib, Agg): the loss per iteration, the fitted
+curve against the data, and the loss with its gradient along each fitted parameter.
+`plot_result_file` is what `jaxdem plot` calls for a saved result (`jaxdem.plotters`
+entry point); it returns None for files that are not fit results."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from jaxdem.plot import _plt
+
+FORMAT = "jaxdem-calibration"  # the "format" key of a saved result
+
+LABELS = {"e_n": "e_n", "t_c": "t_c (tau)", "max_overlap": "max overlap (d)",
+          "rebound_angle_deg": "rebound angle (deg)", "vt_ratio": "v_t,out / v_t,in", "spin_out": "spin out (rad/tau)"}
+
+
+def plot_result(result: dict, stem: str) -> list:
+    """Writes stem_loss.png, stem_fit.png and (when the result holds loss profiles)
+    stem_profile.png. Returns their paths."""
+    plt = _plt()
+    written = []
+
+    def save(fig, name):
+        path = f"{stem}_{name}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+
+    fig, ax = plt.subplots(figsize=(4.5, 3.5))
+    loss = np.asarray([np.nan if v is None else v for v in result["loss_history"]], float)
+    ax.semilogy(np.arange(len(loss)), np.maximum(loss, 1e-300), "k.-")
+    ax.set(xlabel="iterate", ylabel="loss  1/2 sum r^2",
+           title=f"{result['optimizer']}: {'converged' if result['converged'] else 'not converged'}")
+    save(fig, "loss")
+
+    observables = list(result["measured"])
+    curve = result.get("curve") or {}
+    x_name = "v_normal" if result["kind"] == "restitution" else "incidence_deg"
+    x_data = np.asarray(result["conditions"][x_name], float)
+    fig, axes = plt.subplots(1, len(observables), figsize=(4.2 * len(observables), 3.6), squeeze=False)
+    fitted = ", ".join(f"{k} = {v:.5g}" if v is not None else f"{k}: not identifiable"
+                       for k, v in result["fitted"].items())
+    for ax, k in zip(axes[0], observables):
+        data = np.asarray([np.nan if v is None else v for v in result["measured"][k]], float)
+        ax.plot(x_data, data, "ko", mfc="none", label="data")
+        if k in curve:
+            ax.plot(curve[x_name], curve[k], "r-", label="fit")
+        ax.set(xlabel="impact speed (d/tau)" if x_name == "v_normal" else "incidence (deg from normal)",
+               ylabel=LABELS[k])
+        ax.legend(fontsize=7)
+    fig.suptitle(fitted, fontsize=9)
+    save(fig, "fit")
+
+    profiles = result.get("profiles") or []
+    if profiles:
+        fig, axes = plt.subplots(2, len(profiles), figsize=(4.2 * len(profiles), 5.5), squeeze=False, sharex="col")
+        for b, prof in enumerate(profiles):
+            v = np.asarray(prof["value"])
+            axes[0, b].plot(v, prof["loss"], "k-")
+            axes[0, b].set(ylabel="loss", xscale="log", title=f"along {prof['name']} (others at the fit)")
+            axes[1, b].plot(v, prof["grad"], "b-", label="jax.grad")
+            axes[1, b].plot(v, prof["fd_grad"], "r:", label="finite differences")
+            axes[1, b].axhline(0.0, color="0.6", lw=0.5)
+            axes[1, b].set(xlabel=prof["name"], ylabel=f"dL/d ln {prof['name']}")
+            axes[1, b].legend(fontsize=7)
+            end = result["endpoint"][prof["name"]]
+            for ax in axes[:, b]:
+                ax.axvline(end, color="g", ls="--", lw=0.8)
+        save(fig, "profile")
+    return written
+
+
+def read_result(path: str):
+    """The fit result saved at `path`, or None if the file is not one."""
+    if not path.endswith(".json") or not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            result = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return result if isinstance(result, dict) and result.get("format") == FORMAT else None
+
+
+def plot_result_file(path: str, out_dir=None):
+    """`jaxdem plot` hook: figures of a saved fit result next to it (or in out_dir);
+    None when `path` is not a fit result."""
+    result = read_result(path)
+    if result is None:
+        return None
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+    stem = os.path.join(out_dir or os.path.dirname(path), os.path.splitext(os.path.basename(path))[0])
+    return plot_result(result, stem)
