@@ -39,7 +39,7 @@ from jaxdem import validate as V
 from jaxdem.collide import Collision, collision_setup, impact_state, measure
 from jaxdem.params import NormalParams, TangentialParams
 
-from .targets import ObliqueImpacts, Restitution, observed
+from .targets import ObliqueImpacts, Restitution, observed, sigma_column
 
 STEPS_PER_CONTACT = 200
 
@@ -253,7 +253,7 @@ class CollisionModel:
         for k in self.observables:
             mask = observed(targets, k)
             d = np.where(mask, getattr(targets, k), 1.0)
-            given = getattr(targets, "sigma" if k == "rebound_angle_deg" else f"sigma_{k}", None)
+            given = getattr(targets, sigma_column(k), None)
             s = default_sigma(k, d, v_t)
             if given is not None:
                 s = np.where(np.isnan(given), s, given)
@@ -276,6 +276,13 @@ class CollisionModel:
                          state=col.state, scene=col.scene,
                          n_steps=n_steps(setup, col.scene, float(m["k_n"]), float(np.min(v_n))),
                          setup=setup, kind=kind, observables=self.observables)
+
+    def simulated(self, material: dict) -> dict:
+        """The kind's observables per row simulated at `material` (numpy): synthetic
+        data at these conditions, e.g. to check identifiability before an experiment."""
+        dtype = self.rows.params.dt.dtype
+        pred = jax.jit(predict)(self.rows, {k: jnp.asarray(v, dtype) for k, v in material.items()})
+        return {k: np.asarray(v, float) for k, v in pred.items()}
 
     def data(self) -> dict:
         """Measured values per observable (NaN where not measured)."""

@@ -257,6 +257,12 @@ def _as_columns(record, columns):
     _check_columns(values, columns, record.source)
 
 
+def sigma_column(name: str) -> str:
+    """The column holding observable `name`'s measurement error ("sigma" for the
+    rebound angle, as tables of impacts usually carry one error, "sigma_<name>" else)."""
+    return "sigma" if name == "rebound_angle_deg" else f"sigma_{name}"
+
+
 def observed(targets, name) -> Optional[np.ndarray]:
     """Mask (n,) of the rows where observable `name` was measured, or None if never."""
     v = getattr(targets, name, None)

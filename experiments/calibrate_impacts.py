@@ -43,7 +43,6 @@ import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 from bench_step import machine_info  # noqa: E402
-from calibrate import collisions as C  # noqa: E402
 from calibrate import diagnostics as D  # noqa: E402
 from calibrate import fitting as F  # noqa: E402
 from calibrate.collisions import CollisionModel, ImpactSetup  # noqa: E402
@@ -69,10 +68,7 @@ def held_out(targets, setup, truth):
     """The table re-measured by the engine at `truth` with other settings."""
     other = ImpactSetup(**{**setup.__dict__, "integrator": "lammps", "contact_edges": "sampled",
                            "steps_per_contact": 1000})
-    model = CollisionModel(targets, other, truth)
-    dtype = model.rows.params.dt.dtype
-    pred = jax.jit(C.predict)(model.rows, {k: jnp.asarray(v, dtype) for k, v in truth.items()})
-    return {k: np.asarray(v, float) for k, v in pred.items()}
+    return CollisionModel(targets, other, truth).simulated(truth)
 
 
 def cases():

@@ -39,8 +39,7 @@ def held_out(targets, setup, truth):
     sampled contact edges and 1000 steps per contact: (simulated observables per row)."""
     other = ImpactSetup(**{**setup.__dict__, "integrator": "lammps", "contact_edges": "sampled",
                            "steps_per_contact": 1000})
-    model = CollisionModel(targets, other, truth)
-    return {k: np.asarray(v, float) for k, v in jax.jit(C.predict)(model.rows, _as_jnp(truth)).items()}
+    return CollisionModel(targets, other, truth).simulated(truth)
 
 
 def _as_jnp(material):
