@@ -1,10 +1,12 @@
 """Forces and torques on every grain from grain-grain and grain-wall contacts.
 
 Data flow: positions, half-step velocities (slip integration) and damping velocities
--> gather partner data over the Dense neighbour list (N, K) -> `contact.contact_force`
--> sum over slots -> (N, 3) force, torque and the new (N, K, 3) history. Walls do the
-same on (N, W). Each grain's row is summed on its own (full list, no scatter), so
-the forces on i and j are exact negatives of each other.
+-> gather partner data over the Dense neighbour list (N, K) into one
+`contact.Geometry` and `contact.Relative` -> `contact.evaluate` (the scene's contact
+model) -> sum over slots -> (N, 3) force, torque and the new (N, K, H) history (H
+components per contact, `ContactModel.history_size`). Walls do the same on (N, W).
+Each grain's row is summed on its own (full list, no scatter), so the forces on i and
+j are exact negatives of each other.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from typing import NamedTuple, Optional
 import jax.numpy as jnp
 
 from . import contact as C
+from .backend import materialize
 from .params import Params
 from .scene import PRECONTACT_MARGIN, Scene
 from .space import minimum_image
@@ -46,13 +49,19 @@ def _split(a):
 
 
 def _interleave(c):
-    """(x, y, z) component arrays of shape S -> one array (*S, 3). Written as a select on
-    the last index, not `jnp.stack`: XLA CPU does not vectorize the concatenate a stack
-    becomes (a (10k, 14, 3) history write: 1.09 ms stacked, 0.55 ms so, one core, in a throwaway
+    """H component arrays of shape S -> one array (*S, H). Written as a select on the last
+    index, not `jnp.stack`: XLA CPU does not vectorize the concatenate a stack becomes
+    (a (10k, 14, 3) history write: 1.09 ms stacked, 0.55 ms so, one core, in a throwaway
     micro-benchmark)."""
-    lane = jnp.arange(3)
-    x, y, z = (a[..., None] for a in c)
-    return jnp.where(lane == 0, x, jnp.where(lane == 1, y, z))
+    lane = jnp.arange(len(c))
+    out = c[-1][..., None]
+    for h in range(len(c) - 2, -1, -1):
+        out = jnp.where(lane == h, c[h][..., None], out)
+    return out
+
+
+def _components(history, model):
+    return None if history is None else tuple(history[..., h] for h in range(model.history_size))
 
 
 def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen) -> Kinematics:
@@ -84,14 +93,29 @@ def _slips(scene, dv_step, dv_damp, n, r_i, w_i, r_j=None, w_j=None):
     return slip_step, _slip(scene, dv_damp, n, r_i, w_i[1], r_j, None if w_j is None else w_j[1])
 
 
-def _row_sums(f_n, f_t, n, r_i):
-    f = C.scale(f_n, n)
-    if f_t is not None:
-        f = C.add(f, f_t)
+def _spins(scene, w_i, w_j):
+    """(w_i - w_j at the step, at the damping velocity or None) for rolling/twisting
+    (None without them). w_i, w_j: (step, damp) tuples (w_j None for walls)."""
+    if not scene.contact.spins:
+        return None, None
+    rel = lambda a, b: a if b is None else C.sub(a, b)
+    step = rel(w_i[0], None if w_j is None else w_j[0])
+    damp = None if w_i[1] is None else rel(w_i[1], None if w_j is None else w_j[1])
+    return step, damp
+
+
+def _row_sums(out, n, r_i):
+    """Sums over the slots of each row: force (N, 3) and, with rotation (r_i given),
+    torque (N, 3) = sum -R_i n x f_t + the rolling/twisting torques."""
+    f = C.scale(out.f_n, n)
+    if out.f_t is not None:
+        f = C.add(f, out.f_t)
     force = jnp.stack([jnp.sum(c, axis=1) for c in f], axis=-1)
     if r_i is None:
         return force, None
-    tau = C.scale(-r_i, C.cross(n, f_t))
+    tau = C.scale(-r_i, C.cross(n, out.f_t))
+    if out.torque is not None:
+        tau = C.add(tau, out.torque)
     return force, jnp.stack([jnp.sum(c, axis=1) for c in tau], axis=-1)
 
 
@@ -100,7 +124,7 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
 
     Returns:
       (branch vector x_i - x_j (minimum image) as an (N, K) component tuple, d;
-       unit normal tuple; `contact.ContactForce` on grain i from slot k, zero on
+       unit normal tuple; `contact.ContactOut` on grain i from slot k, zero on
        padding and non-contacts).
     """
     n_part = idx.shape[0]
@@ -108,7 +132,7 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
     # Per-grain inputs written once: XLA CPU otherwise fuses their producers (e.g. the
     # extrapolated damping velocity) into every gather and computes them K times per
     # grain (measured 0.25 against 0.09 ms per gathered component at N = 10k).
-    kin = Kinematics(*C.materialize(tuple(kin), params.dt == params.dt))
+    kin = Kinematics(*materialize(tuple(kin), params.dt == params.dt))
     g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
@@ -136,25 +160,25 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
     geom = C.Geometry(n, overlap, contact, real, r_eff, m_eff)
 
     dv_damp = tuple(col(kin.v_damp[a]) - g(kin.v_damp[a]) for a in range(3))
-    v_n = C.dot(dv_damp, n)
+    rel = C.Relative(C.dot(dv_damp, n))
     if scene.friction:
         dv_step = tuple(col(kin.v_step[a]) - g(kin.v_step[a]) for a in range(3))
         wi = lambda w: None if w is None else tuple(col(c) for c in w)
         wj = lambda w: None if w is None else tuple(g(c) for c in w)
-        slip_step, slip_damp = _slips(scene, dv_step, dv_damp, n, r_i, (wi(kin.w_step), wi(kin.w_damp)),
-                                      r_j, (wj(kin.w_step), wj(kin.w_damp)))
-        slip_step, slip_damp = C.materialize((slip_step, slip_damp), params.dt == params.dt)
-        hist = (history[..., 0], history[..., 1], history[..., 2])
-    else:
-        slip_damp = slip_step = hist = None
-    return d, n, C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
+        w_i, w_j = (wi(kin.w_step), wi(kin.w_damp)), (wj(kin.w_step), wj(kin.w_damp))
+        slip_step, slip_damp = _slips(scene, dv_step, dv_damp, n, r_i, w_i, r_j, w_j)
+        slip_step, slip_damp = materialize((slip_step, slip_damp), params.dt == params.dt)
+        rel = rel._replace(slip_step=slip_step, slip_damp=slip_damp)
+        if scene.contact.spins:
+            spin_step, spin_damp = _spins(scene, w_i, w_j)
+            rel = rel._replace(spin_step=spin_step, spin_damp=spin_damp)
+    return d, n, C.evaluate(scene.contact, params, geom, rel, _components(history, scene.contact))
 
 
 def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> Forces:
     """Grain-grain contact forces summed per grain over the Dense list idx (N, K)."""
     _, n, out = pair_contacts(scene, params, kin, idx, history)
-    r_i = kin.radius[:, None] if scene.rotation else None
-    force, torque = _row_sums(out.f_n, out.f_t, n, r_i)
+    force, torque = _row_sums(out, n, kin.radius[:, None] if scene.rotation else None)
     new_hist = None if out.history is None else _interleave(out.history)
     return Forces(force, torque, new_hist, None)
 
@@ -176,16 +200,15 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
     n_full = tuple(jnp.broadcast_to(c, overlap.shape) for c in n)
     geom = C.Geometry(n_full, overlap, contact, real, jnp.broadcast_to(r_i, overlap.shape), m_eff)
     dv_damp = tuple(col(c) for c in kin.v_damp)
-    v_n = C.dot(dv_damp, n_full)
+    rel = C.Relative(C.dot(dv_damp, n_full))
     if scene.friction:
         wi = lambda w: None if w is None else tuple(col(c) for c in w)
-        slip_step, slip_damp = _slips(scene, tuple(col(c) for c in kin.v_step), dv_damp, n_full, r_i,
-                                      (wi(kin.w_step), wi(kin.w_damp)))
-        hist = (wall_history[..., 0], wall_history[..., 1], wall_history[..., 2])
-    else:
-        slip_damp = slip_step = hist = None
-    out = C.contact_force(scene, params, geom, v_n, slip_damp, slip_step, hist)
-    force, torque = _row_sums(out.f_n, out.f_t, n_full, r_i if scene.rotation else None)
+        w_i = (wi(kin.w_step), wi(kin.w_damp))
+        slip_step, slip_damp = _slips(scene, tuple(col(c) for c in kin.v_step), dv_damp, n_full, r_i, w_i)
+        spin_step, spin_damp = _spins(scene, w_i, None)
+        rel = rel._replace(slip_step=slip_step, slip_damp=slip_damp, spin_step=spin_step, spin_damp=spin_damp)
+    out = C.evaluate(scene.contact, params, geom, rel, _components(wall_history, scene.contact))
+    force, torque = _row_sums(out, n_full, r_i if scene.rotation else None)
     new_hist = None if out.history is None else _interleave(out.history)
     return Forces(force, torque, None, new_hist)
 

@@ -85,8 +85,8 @@ def _extrapolate(scene, current, previous):
 
 
 def extrapolates_spin(scene):
-    """The damping spin is needed only by the tangential dashpot."""
-    return scene.integrator == "extrapolated" and scene.rotation and scene.tangential_damping
+    """The damping spin is needed only by the tangential, rolling and twisting dashpots."""
+    return scene.integrator == "extrapolated" and scene.rotation and (scene.tangential_damping or scene.contact.spins)
 
 
 def kick(scene: Scene, params: Params, state):

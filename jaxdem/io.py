@@ -48,7 +48,7 @@ import numpy as np
 from jax_md import partition
 
 from . import neighbors as nb
-from .params import NormalParams, Params, TangentialParams
+from .params import GROUPS, NormalParams, Params, TangentialParams
 from .scene import PlaneWall, Scene
 from .state import State
 
@@ -121,8 +121,13 @@ def params_from_json(text: str) -> Params:
     a = {k: jnp.asarray(np.asarray(v, dtype=d["dtype"])) for k, v in d["leaves"].items()}
     tangential = (TangentialParams(a["tangential.k_t"], a.get("tangential.gamma_t"), a["tangential.mu"])
                   if "tangential.k_t" in a else None)
+    groups = {}
+    for group, cls in GROUPS.items():
+        fields = {k.split(".", 1)[1]: v for k, v in a.items() if k.startswith(group + ".")}
+        if fields:
+            groups[group] = cls(**fields)
     return Params(NormalParams(a["normal.k_n"], a["normal.gamma_n"]), tangential, a["dt"], a["gravity"],
-                  a["wall_offset"])
+                  a["wall_offset"], **groups)
 
 
 def _state_arrays(state: State) -> dict:

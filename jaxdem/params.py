@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import validate as V
 from .scene import Scene
 
 
@@ -38,6 +39,31 @@ class TangentialParams:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class RollingParams:
+    """Rolling resistance (`contact.rolling.SDSRolling`): k_roll spring (mg/d),
+    gamma_roll dashpot (m/tau), mu_roll cap coefficient (dimensionless)."""
+
+    k_roll: jax.Array
+    gamma_roll: jax.Array
+    mu_roll: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TwistingParams:
+    """Twisting resistance (`contact.twisting.SDSTwisting`): k_twist spring (mg d per
+    rad), gamma_twist dashpot (m d^2/tau), mu_twist cap (d)."""
+
+    k_twist: jax.Array
+    gamma_twist: jax.Array
+    mu_twist: jax.Array
+
+
+GROUPS = {"rolling": RollingParams, "twisting": TwistingParams}
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Params:
     """All differentiable parameters of a scene.
 
@@ -47,6 +73,8 @@ class Params:
       dt: time step (tau), scalar.
       gravity: (3,) acceleration (g).
       wall_offset: (n_walls,) plane offsets (d), wall i is {x : n_i . x = offset_i}.
+      rolling, twisting: `RollingParams`, `TwistingParams`, or None where the scene has
+        no such sub-model (Marshall twisting has no parameters of its own: None).
     """
 
     normal: NormalParams
@@ -54,18 +82,23 @@ class Params:
     dt: jax.Array
     gravity: jax.Array
     wall_offset: jax.Array
+    rolling: Optional[RollingParams] = None
+    twisting: Optional[TwistingParams] = None
 
     def replace(self, **changes) -> "Params":
         return dataclasses.replace(self, **changes)
 
 
 def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
-                dt=1e-4, gravity=(0.0, 0.0, -1.0), wall_offset=None, dtype=None) -> Params:
+                dt=1e-4, gravity=(0.0, 0.0, -1.0), wall_offset=None, dtype=None, **resistance) -> Params:
     """Builds `Params` for `scene`, defaulting to the Silbert (2001) reference grain.
 
     k_t defaults to (2/7) k_n. Tangential parameters are dropped when the scene is
     frictionless, gamma_t when it has no tangential dashpot (then gamma_t must be 0).
-    `dtype` defaults to float64 when x64 is enabled, else float32.
+    `resistance`: the parameters the scene's rolling and twisting sub-models declare
+    (k_roll, gamma_roll, mu_roll; k_twist, gamma_twist, mu_twist), required when the
+    sub-model is on, refused when it is off. `dtype` defaults to float64 when x64 is
+    enabled, else float32.
     """
     if dtype is None:
         dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -82,5 +115,22 @@ def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, m
         raise ValueError(f"gamma_t must be 0 in a scene with tangential_damping=False, got {gamma_t}")
     tangential = (TangentialParams(f(k_t), f(gamma_t) if scene.tangential_damping else None, f(mu))
                   if scene.friction else None)
+    groups = {}
+    declared = {p.name: p for p in scene.contact.parameters if p.group in GROUPS}
+    for name in resistance:
+        if name not in declared:
+            raise ValueError(f"{name}: not a parameter of this scene's contact model (rolling={scene.rolling!r}, "
+                             f"twisting={scene.twisting!r})")
+    for group, cls in GROUPS.items():
+        names = [p.name for p in declared.values() if p.group == group]
+        if not names:
+            continue
+        missing = [k for k in names if resistance.get(k) is None]
+        if missing:
+            raise ValueError(f"{', '.join(missing)}: required by {group}={getattr(scene, group)!r} (no default)")
+        for k in names:
+            p = declared[k]
+            V.check_range(k, resistance[k], p.low, low_open=p.low_open)
+        groups[group] = cls(**{k: f(resistance[k]) for k in names})
     return Params(NormalParams(f(k_n), f(gamma_n)), tangential, f(dt),
-                  f(np.asarray(gravity, dtype=float).reshape(3)), f(wall_offset))
+                  f(np.asarray(gravity, dtype=float).reshape(3)), f(wall_offset), **groups)

@@ -8,7 +8,8 @@ code, a scene without rotation no angular state.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import functools
+from typing import Literal, Optional
 
 import numpy as np
 
@@ -28,6 +29,19 @@ _NORMAL_LAWS = ("hooke", "hertz", "hertz_lammps")
 _INTEGRATORS = ("extrapolated", "lammps")
 _CONTACT_EDGES = ("sampled", "window")
 _NEIGHBOR_METHODS = ("cell", "all_pairs")
+_ROLLING = ("sds",)
+_TWISTING = ("sds", "marshall")
+
+
+@functools.lru_cache(maxsize=None)
+def _contact_model(normal, friction, tangential_damping, rolling, twisting, limit_damping, edges):
+    from .contact import NORMAL, ROLLING, TWISTING, ContactModel
+    from .contact.tangential import LinearHistoryTangential
+    return ContactModel(normal=NORMAL[normal],
+                        tangential=LinearHistoryTangential(tangential_damping) if friction else None,
+                        rolling=None if rolling is None else ROLLING[rolling],
+                        twisting=None if twisting is None else TWISTING[twisting],
+                        limit_damping=limit_damping, edges=edges)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +94,8 @@ class Scene:
         (damping sees half-step velocities, first order in dt for dashpots);
         "extrapolated" (default) is the same scheme with the damping evaluated at a
         full-step velocity extrapolated from the last forces (second order for t_c).
+      rolling: None or "sds" (rolling resistance, `contact.rolling`; needs friction).
+      twisting: None, "sds" or "marshall" (twisting resistance, `contact.twisting`).
       contact_edges: "sampled" (default, as LAMMPS): a contact force acts on the steps
         where the overlap is positive; the dashpot's jump at contact opening then makes
         e_n a sawtooth in the parameters at fixed dt. "window" (extrapolated integrator
@@ -104,6 +120,8 @@ class Scene:
     neighbor_method: Literal["cell", "all_pairs"] = "cell"
     integrator: Integrator = "extrapolated"
     contact_edges: ContactEdges = "sampled"
+    rolling: Optional[str] = None
+    twisting: Optional[str] = None
 
     def __post_init__(self):
         box = tuple(float(b) for b in self.box)
@@ -130,6 +148,12 @@ class Scene:
             raise ValueError(f"Scene.skin must be >= 0 (in d), got {self.skin}")
         if not all(isinstance(w, PlaneWall) for w in self.walls):
             raise ValueError("Scene.walls must be a tuple of PlaneWall")
+        for slot, names in (("rolling", _ROLLING), ("twisting", _TWISTING)):
+            value = getattr(self, slot)
+            if value is not None and value not in names:
+                raise ValueError(f"Scene.{slot} must be None or one of {names}, got {value!r}")
+            if value is not None and not (self.friction and self.rotation):
+                raise ValueError(f"Scene.{slot}={value!r} needs friction=True and rotation=True")
         if self.rotation and not self.friction:
             # Without tangential forces nothing can exert a torque: drop the angular state.
             object.__setattr__(self, "rotation", False)
@@ -147,6 +171,12 @@ class Scene:
         """Neighbour-list cutoff in d: the largest contact distance, the pre-contact
         margin and the skin."""
         return self.max_diameter * (1.0 + PRECONTACT_MARGIN) + self.skin
+
+    @property
+    def contact(self):
+        """The `contact.ContactModel` these switches name (slots filled by name)."""
+        return _contact_model(self.normal, self.friction, self.tangential_damping, self.rolling, self.twisting,
+                              self.limit_damping, self.contact_edges)
 
     def replace(self, **changes) -> "Scene":
         return dataclasses.replace(self, **changes)

@@ -22,6 +22,7 @@ from jax import lax
 from . import integrate
 from . import neighbors as nb
 from . import validate as V
+from .backend import CHUNK_COMPILER_OPTIONS
 from .forces import kinematics, total_forces
 from .params import Params
 from .scene import Scene
@@ -118,14 +119,15 @@ def init_state(scene: Scene, params: Params, position, radius, mass=None, veloci
     x = f(position)
     neighbor = nb.allocate(scene, x, extra_capacity=extra_capacity) if n > 1 else None
     k = 0 if neighbor is None else neighbor.idx.shape[1]
+    h = scene.contact.history_size
     zeros = jnp.zeros((n, 3), dtype)
     rot = scene.rotation
     w = (f(angular_velocity) if angular_velocity is not None else zeros) if rot else None
     state = State(
         position=x, velocity=f(velocity), angular_velocity=w, force=zeros,
         torque=zeros if rot else None, force_prev=None, torque_prev=None,
-        history=jnp.zeros((n, k, 3), dtype) if scene.friction and neighbor is not None else None,
-        wall_history=jnp.zeros((n, len(scene.walls), 3), dtype) if scene.friction and scene.walls else None,
+        history=jnp.zeros((n, k, h), dtype) if h and neighbor is not None else None,
+        wall_history=jnp.zeros((n, len(scene.walls), h), dtype) if h and scene.walls else None,
         radius=f(radius), mass=f(mass), frozen=jnp.asarray(frozen), neighbor=neighbor,
         step=jnp.zeros((), jnp.int32))
     return initial_forces(scene, params, state)
@@ -248,18 +250,9 @@ def _rollout_chunk(scene, params, state, n_steps, observe, ensemble, observe_eve
                    scan=False)
 
 
-# Chunk compiler options for XLA CPU (ignored by other backends), measured at N = 10k,
-# float32, 2 cores. XLA CPU hands row reductions to YNNPACK fusions, which take their
-# inputs materialized: with friction, compiling without them is faster (6.10 -> 5.20
-# ms/step: the reductions fuse with the pair kernel); frictionless, slower (1.58 -> 1.94).
-# Copy insertion with region analysis inserts fewer buffer copies around the loops and
-# conds (which ones was not traced): with friction 3.7 -> 3.0-3.2 ms/step (no tangential dashpot), 4.9 -> 4.25
-# (with it); frictionless unchanged (1.48 / 1.46).
 _STATIC = ("scene", "n_steps", "observe", "ensemble", "observe_every")
-_CHUNK_JIT = {False: jax.jit(_rollout_chunk, static_argnames=_STATIC),
-              True: jax.jit(_rollout_chunk, static_argnames=_STATIC,
-                            compiler_options={"xla_cpu_experimental_ynn_fusion_type": "",
-                                              "xla_cpu_copy_insertion_use_region_analysis": True})}
+_CHUNK_JIT = {friction: jax.jit(_rollout_chunk, static_argnames=_STATIC, compiler_options=options)
+              for friction, options in CHUNK_COMPILER_OPTIONS.items()}
 
 
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):

@@ -59,6 +59,10 @@ def check_params(scene, params):
     check_range("dt", params.dt, 0.0, low_open=True)
     check_finite("gravity", params.gravity)
     check_finite("wall_offset", params.wall_offset)
+    for group in (params.rolling, params.twisting):
+        if group is not None:
+            for name, value in vars(group).items():
+                check_range(name, value, 0.0)
     if params.tangential is not None:
         check_range("k_t", params.tangential.k_t, 0.0)
         if scene.tangential_damping:
@@ -67,27 +71,36 @@ def check_params(scene, params):
 
 
 def contact_time(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):
-    """Binary contact time (tau). Hooke: pi / sqrt(k_n/m_eff - gamma_n^2/4) (undamped
-    value when overdamped). Hertz: undamped 3.218 (m_eff/k)^(2/5) v^(-1/5) at `impact_speed`,
-    with k = k_n (hertz) or k_n sqrt(r_eff) (hertz_lammps). Traceable (jnp): calibration
-    ties its time step to it inside differentiated functions."""
-    if scene.normal == "hooke":
-        w2 = k_n / m_eff - 0.25 * gamma_n ** 2
-        w2 = jnp.where(w2 > 0, w2, k_n / m_eff)
-        return jnp.pi / jnp.sqrt(w2)
-    k = k_n if scene.normal == "hertz" else k_n * jnp.sqrt(r_eff)
-    return 3.218 * (m_eff / k) ** 0.4 * impact_speed ** -0.2
+    """Binary contact time (tau) of the scene's normal sub-model (`contact.normal`):
+    Hooke pi / sqrt(k_n/m_eff - gamma_n^2/4) (undamped value when overdamped); Hertz
+    undamped 3.218 (m_eff/k)^(2/5) v^(-1/5) at `impact_speed`. Traceable (jnp):
+    calibration ties its time step to it inside differentiated functions."""
+    return scene.contact.normal.contact_time(k_n, gamma_n, m_eff, r_eff, impact_speed)
 
 
 def damping_rate(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):
     """Decay rate (1/tau) of a binary contact's relative normal velocity under its dashpot
-    alone: gamma_n (Hooke); gamma_n f(delta_max) for Hertz, f at the undamped peak overlap
-    (5 m_eff v^2 / (4 k))^(2/5) of an impact at `impact_speed` (k as in `contact_time`)."""
-    if scene.normal == "hooke":
-        return gamma_n
-    k = k_n if scene.normal == "hertz" else k_n * np.sqrt(r_eff)
-    delta = (1.25 * m_eff * impact_speed ** 2 / k) ** 0.4
-    return gamma_n * np.sqrt(delta if scene.normal == "hertz" else delta * r_eff)
+    alone (`contact.damping`): gamma_n times the normal prefactor at the undamped peak
+    overlap of an impact at `impact_speed` (1 for Hooke)."""
+    model = scene.contact
+    return model.damping.rate(model.normal, k_n, gamma_n, m_eff, r_eff, impact_speed)
+
+
+def resistance_time(scene, params, mass, radius):
+    """Half-period (tau) of the fastest rolling or twisting spring oscillation of a grain
+    (moment of inertia I = 2/5 m R^2): pi sqrt(I / (k_roll R^2)) (rolling, R_eff = R
+    against a wall), pi sqrt(I / k_twist) (SDS twisting); None without them."""
+    times = []
+    inertia = 0.4 * mass * radius ** 2
+    if params.rolling is not None:
+        k = _concrete(params.rolling.k_roll)
+        if k is not None and np.max(k) > 0:
+            times.append(np.pi * np.sqrt(np.min(inertia / (np.max(k) * radius ** 2))))
+    if params.twisting is not None:
+        k = _concrete(params.twisting.k_twist)
+        if k is not None and np.max(k) > 0:
+            times.append(np.pi * np.sqrt(np.min(inertia) / np.max(k)))
+    return min(times) if times else None
 
 
 def dashpot_limit(scene):
@@ -115,6 +128,9 @@ def check_time_step(scene, params, mass, radius, frozen, force: bool = False, im
     r_min = float(np.min(_concrete(radius)))
     t_c = float(np.min(contact_time(scene, k_n, gamma_n, m_eff, r_eff=r_min / 2,
                                     impact_speed=impact_speed or HERTZ_IMPACT_SPEED)))
+    t_res = resistance_time(scene, params, m[mobile], np.broadcast_to(_concrete(radius), m.shape)[mobile])
+    if t_res is not None and t_res < t_c:
+        t_c = float(t_res)  # a rolling or twisting spring oscillates faster than a contact
     ratio = float(np.max(dt)) / t_c
     if ratio > MAX_DT_FRACTION and not force:
         raise ValueError(

@@ -1,0 +1,39 @@
+"""Workarounds for XLA's CPU backend, measured, kept out of the physics.
+
+- `materialize`: a fusion boundary the physics calls where XLA CPU would otherwise
+  recompute an expression in each of its consumers.
+- `CHUNK_COMPILER_OPTIONS`: compiler options of `simulate.run`'s chunks, by whether the
+  scene has friction.
+Other backends ignore both (a `lax.cond` on a true predicate costs nothing there; the
+options are XLA-CPU flags).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+
+def materialize(tree, always_true):
+    """Returns `tree` unchanged, written to memory once.
+
+    XLA's CPU backend fuses the whole tangential expression (slip, projection, Coulomb
+    cap) into each of its consumers and recomputes it there (five copies measured in the
+    pair kernel), and it drops `optimization_barrier`. A `lax.cond` on a runtime
+    predicate is a fusion boundary (README's bench section: 1.13 -> 1.78 M
+    particle-steps/s at N = 10k when it was introduced). `always_true` must be a traced
+    boolean that is true (callers pass dt == dt: dt is validated finite, and 0 in
+    `initial_forces`); under vmap it becomes a select, which is still correct.
+    """
+    return lax.cond(always_true, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), tree)
+
+
+# XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized:
+# with friction, compiling without them is faster (6.10 -> 5.20 ms/step at N = 10k,
+# float32, 2 cores: the reductions fuse with the pair kernel); frictionless, slower
+# (1.58 -> 1.94). Copy insertion with region analysis inserts fewer buffer copies around
+# the loops and conds: with friction 3.7 -> 3.0-3.2 ms/step (no tangential dashpot),
+# 4.9 -> 4.25 (with it); frictionless unchanged (1.48 / 1.46).
+CHUNK_COMPILER_OPTIONS = {False: None,
+                          True: {"xla_cpu_experimental_ynn_fusion_type": "",
+                                 "xla_cpu_copy_insertion_use_region_analysis": True}}
