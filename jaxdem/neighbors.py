@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -20,9 +19,6 @@ from jax_md import partition
 
 from .scene import Scene
 from .space import make_space
-
-# jax-md 0.2.29 scatters int64 ids into int32 buffers under x64 (harmless, ids < 2^31).
-warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
 
 OVERFLOW_BITS = int(partition.PEC.NEIGHBOR_LIST_OVERFLOW | partition.PEC.CELL_LIST_OVERFLOW)
 
@@ -44,7 +40,15 @@ def neighbor_fn(scene: Scene):
     return partition.neighbor_list(
         displacement_fn, np.asarray(scene.box), r_cutoff=scene.cutoff, dr_threshold=0.0,
         capacity_multiplier=1.0, disable_cell_list=scene.neighbor_method == "all_pairs",
-        format=partition.NeighborListFormat.Dense)
+        format=partition.NeighborListFormat.Dense, custom_mask_function=_int32_ids)
+
+
+def _int32_ids(idx):
+    """Candidate ids as int32, the dtype of jax-md's list buffer: its all-pairs candidates
+    are `jnp.arange(N)`, int64 under x64, and scattering them into the int32 list is a
+    FutureWarning in JAX (an error in later releases). jax-md applies this mask to the
+    candidates before pruning them."""
+    return idx.astype(jnp.int32)
 
 
 _CANONICAL_CELL_FNS = {}

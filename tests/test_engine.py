@@ -303,6 +303,24 @@ def test_list_rebuild_equals_jax_md_update(boundary):
     assert int(nb.update(sc, nbrs, moved).error.code) == 0 and np.sum(np.asarray(nbrs.idx) < 300) > 300
 
 
+@pytest.mark.parametrize("method", ["all_pairs", "cell"])
+def test_neighbor_lists_scatter_no_int64_into_int32(method):
+    """Under x64 no list build or rebuild casts int64 ids into the int32 list (JAX's
+    FutureWarning "scatter inputs have incompatible types", an error in later JAX); and
+    the ids are int32. N = 29 and 31: shapes no other test compiles (warnings are raised
+    while tracing)."""
+    import warnings
+    rng = np.random.default_rng(6)
+    n = 29 if method == "all_pairs" else 31
+    sc = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic", neighbor_method=method)
+    x = jnp.asarray(rng.uniform(0.0, 6.0, (n, 3)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        nbrs = nb.allocate(sc, x)
+        moved = nb.update(sc, nbrs, jnp.mod(x + 0.05, 6.0))
+    assert nbrs.idx.dtype == moved.idx.dtype == jnp.int32
+
+
 def brute_force_hooke(x, v, radius, box, k_n, gamma_n):
     """Independent O(N^2) numpy frictionless Hookean forces, fully periodic box."""
     n = len(x)
