@@ -143,6 +143,92 @@ def test_flow_regime_classification():
             M.flow_regime(creep, window)
 
 
+TAN24 = float(np.tan(np.deg2rad(24.0)))
+
+
+def _steady_flow(v, tau=200.0, h=10.0, flow_time=0.0, ratio=TAN24, inertia=0.0, scatter=0.002, seed=1):
+    """`measure.steady_flow` of a constructed series v over `tau`, averaged over its last
+    half, with block stress ratios and inertia terms scattered by `scatter` about the
+    given window values."""
+    v = np.asarray(v, float)
+    t = tau * np.arange(1, len(v) + 1) / len(v)
+    rng = np.random.default_rng(seed)
+    ratio_b, inertia_b = ratio + scatter * rng.normal(size=10), inertia + scatter * rng.normal(size=10)
+    return M.steady_flow(t, v, len(v) // 2, h=h, theta=24.0, flow_time=flow_time, ratio=ratio, ratio_blocks=ratio_b,
+                         inertia=inertia, inertia_blocks=inertia_b, dt=1e-4)
+
+
+def test_steady_flow_criterion_on_constructed_series():
+    """`measure.steady_flow` calls a flow steady only on its stated evidence; each
+    series below fails one of its criteria (the reason says which)."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.1, 200.0, 2000)
+    noise = 0.02 * rng.normal(size=t.size)
+    steady = _steady_flow(1.2 + noise)  # noise around a constant: 200 tau = 24 flow times h/<v_x>
+    assert steady.regime == "steady", steady.reason
+    # slow monotone growth: +11% over the averaging window (the last 100 tau), while
+    # successive 40 tau windows differ by 4.6%, within the 5% rule the chute reported before
+    growth = 1.2 + 0.0016 * t + 0.005 * rng.normal(size=t.size)
+    assert M.flow_regime(growth, 400) == "steady"
+    verdict = _steady_flow(growth)
+    assert verdict.regime == "transient" and "more than 10%" in verdict.reason, verdict.reason
+    assert _steady_flow(1.2 + 0.0008 * t + 0.005 * rng.normal(size=t.size)).regime == "steady"  # +5.7%: within 10%
+    # a plateau (after a start-up), then a rise: at 60 tau the run has seen only the
+    # plateau, which is too short a flow; at 200 tau the rise shows
+    rise = np.minimum(1.1, 0.04 * t) + 0.004 * np.clip(t - 140.0, 0.0, None) + 0.005 * rng.normal(size=t.size)
+    early = _steady_flow(rise[:600], tau=60.0)
+    assert M.flow_regime(rise[:600], 120) == "steady"
+    assert early.regime == "transient" and "flow times" in early.reason, early.reason
+    late = _steady_flow(rise)
+    assert late.regime == "transient" and "more than 10%" in late.reason, late.reason
+    # the start-up plateau of the old quickstart: 5 tau at 0.23 d/tau in a 10 d pile
+    short = _steady_flow(0.23 + 0.002 * rng.normal(size=50), tau=5.0)
+    assert short.regime == "transient" and "flow times" in short.reason and "steps" in short.reason, short.reason
+    assert _steady_flow(1.2 + noise, tau=5.0, flow_time=195.0).regime == "steady"  # the flow before the run counts
+    # so noisy that a 10% drift would not show (correlated noise: a random walk)
+    walk = 1.2 + np.cumsum(0.01 * rng.normal(size=t.size))
+    verdict = _steady_flow(walk)
+    assert verdict.regime == "transient" and "too noisy" in verdict.reason, verdict.reason
+    # momentum balance: a stress ratio 5% below tan(theta) with no inertia to explain it
+    off = _steady_flow(1.2 + noise, ratio=0.95 * TAN24)
+    assert off.regime == "transient" and "balance off" in off.reason, off.reason
+    # the balance holds, with an inertia term of 2% of tan(theta): the grains above still accelerate
+    acc = _steady_flow(1.2 + noise, ratio=0.98 * TAN24, inertia=0.02 * TAN24)
+    assert acc.regime == "transient" and "accelerate" in acc.reason, acc.reason
+    unmeasured = M.steady_flow(t, 1.2 + noise, 1000, h=10.0, theta=24.0)  # no stresses: no verdict
+    assert unmeasured.regime == "transient" and "not measured" in unmeasured.reason
+    few = M.steady_flow(t[:6], 1.2 + noise[:6], 3, h=10.0, theta=24.0, flow_time=500.0)
+    assert few.regime == "transient" and "blocks" in few.reason
+
+
+def test_trend_blocks_and_inertia_helpers():
+    """linear_trend against numpy's fit and covariance; statistical_inefficiency of white
+    noise (1) and of an AR(1) series ((1 + a)/(1 - a)); block_bounds splits the window
+    evenly; inertia_above against a hand count of two slabs."""
+    rng = np.random.default_rng(2)
+    x = np.linspace(0.0, 10.0, 12)
+    y = 0.3 * x + rng.normal(size=12)
+    p, cov = np.polyfit(x, y, 1, cov=True)
+    np.testing.assert_allclose(M.linear_trend(x, y), (p[0], np.sqrt(cov[0, 0])), rtol=1e-10)
+    assert M.linear_trend(x, 2.0 - 0.5 * x) == pytest.approx((-0.5, 0.0), abs=1e-12)
+    assert M.statistical_inefficiency(rng.normal(size=20_000)) == pytest.approx(1.0, abs=0.05)
+    ar = np.zeros(200_000)
+    kicks = rng.normal(size=ar.size)
+    for i in range(1, ar.size):
+        ar[i] = 0.8 * ar[i - 1] + kicks[i]
+    assert M.statistical_inefficiency(ar) == pytest.approx(9.0, rel=0.05)  # (1 + 0.8) / (1 - 0.8)
+    b = M.block_bounds(7, 40)
+    assert b[0] == 7 and b[-1] == 40 and len(b) == M.STEADY_BLOCKS + 1 and set(np.diff(b)) == {3, 4}
+    assert list(M.block_bounds(2, 5)) == [2, 3, 4, 5]  # fewer samples than blocks: one sample each
+    # slabs (mass, x momentum): grains above the lower edges of slabs 1 and 2 gain 0.3 and 0.1 in 2 tau
+    start = np.array([[1.0, 2.0, 1.0], [0.5, 1.0, 0.2]])
+    end = np.array([[1.0, 2.0, 1.0], [0.5, 1.2, 0.3]])
+    planes = np.array([False, True, True])
+    mass_above = (2.0 + 1.0) + 1.0
+    expected = (0.3 + 0.1) / (2.0 * np.cos(np.deg2rad(24.0)) * mass_above)
+    np.testing.assert_allclose(M.inertia_above(np.stack([start, end]), np.array([3.0, 5.0]), planes, 24.0), expected)
+
+
 def test_chute_config_errors():
     for kw, match in ((dict(theta=95.0), "theta"), (dict(height=0.0), "height"), (dict(lx=2.0), "lx"),
                       (dict(base="bumpy"), "base"), (dict(polydispersity=0.6), "polydispersity")):
