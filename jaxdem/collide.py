@@ -41,7 +41,7 @@ class Collision(NamedTuple):
 
 def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
                     v_normal=1.0, v_tangential=0.0, omega=0.0, radius_ratio=1.0, dt=1e-4,
-                    wall=False, friction=None, limit_damping=False, integrator="extrapolated",
+                    wall=False, friction=True, limit_damping=False, integrator="extrapolated",
                     contact_edges="sampled", force_dt=False, entry_phase=0.5) -> Collision:
     """Builds a collision of sphere 0 (d = 1, m = 1) with sphere 1 (radius ratio
     R_1/R_0, same density, at rest) or with the wall z = 0.
@@ -50,15 +50,17 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
       v_normal: approach speed along the normal (d/tau), > 0.  v_tangential: tangential
       speed of sphere 0 (d/tau).  omega: spin of sphere 0 (rad/tau) about the axis
       normal x tangent (z for spheres, y for the wall; + reduces contact-point slip).
-      friction: default mu > 0.  entry_phase: fraction of a step at which the contact
-      starts (the gap is entry_phase * dt * v_normal).
+      friction: a frictional scene (tangential history spring with the Coulomb cap mu,
+      rotation); False: normal forces only. Asked for, never inferred from mu (mu = 0
+      with friction is a frictional scene without sliding resistance, as LAMMPS's
+      xmu = 0).  entry_phase: fraction of a step at which the contact starts (the gap
+      is entry_phase * dt * v_normal).
     """
     V.check_range("v_normal", v_normal, 0.0, low_open=True)
     V.check_finite("v_tangential", v_tangential)
     V.check_finite("omega", omega)
     V.check_range("radius_ratio", radius_ratio, 0.0, 1e3, low_open=True)
     V.check_range("entry_phase", entry_phase, 0.0, 1.0, low_open=True)
-    friction = bool(mu > 0) if friction is None else friction
     r0 = 0.5
     r1 = 0.5 * radius_ratio
     walls = (PlaneWall((0.0, 0.0, 1.0)),) if wall else ()

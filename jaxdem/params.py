@@ -1,6 +1,6 @@
 """Material and run parameters: a pytree of float arrays (what optax, grad and vmap see).
 
-Units (PHYSICS.md): d = 1, m = 1, g = 1, tau = sqrt(d/g).
+Units: grain diameter d = 1, grain mass m = 1, gravity g = 1, tau = sqrt(d/g).
 """
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import validate as V
 from .scene import Scene
 
 
@@ -64,9 +65,11 @@ def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, m
     """Builds `Params` for `scene`, defaulting to the Silbert (2001) reference grain.
 
     k_t defaults to (2/7) k_n. Tangential parameters are dropped when the scene is
-    frictionless, gamma_t when it has no tangential dashpot (then gamma_t must be 0).
+    frictionless, gamma_t when it has no tangential dashpot (then gamma_t must be 0);
+    every value given is range-checked either way (`validate.check_material`).
     `dtype` defaults to float64 when x64 is enabled, else float32.
     """
+    V.check_material(k_n, gamma_n, k_t, gamma_t, mu, dt)
     if dtype is None:
         dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     f = lambda v: jnp.asarray(v, dtype=dtype)

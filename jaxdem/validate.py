@@ -52,17 +52,24 @@ def check_range(name, value, low=None, high=None, low_open=False):
         raise ValueError(f"{name} must be <= {high}, got {value if v.size < 8 else v.max()}")
 
 
+def check_material(k_n, gamma_n, k_t=None, gamma_t=None, mu=None, dt=None):
+    """The contact law's ranges: k_n > 0, gamma_n >= 0, k_t >= 0, gamma_t >= 0, mu >= 0,
+    dt > 0, all finite (None: not given). LAMMPS refuses the same negative coefficients."""
+    check_range("k_n", k_n, 0.0, low_open=True)
+    check_range("gamma_n", gamma_n, 0.0)
+    for name, value in (("k_t", k_t), ("gamma_t", gamma_t), ("mu", mu)):
+        if value is not None:
+            check_range(name, value, 0.0)
+    if dt is not None:
+        check_range("dt", dt, 0.0, low_open=True)
+
+
 def check_params(scene, params):
-    check_range("k_n", params.normal.k_n, 0.0, low_open=True)
-    check_range("gamma_n", params.normal.gamma_n, 0.0)
-    check_range("dt", params.dt, 0.0, low_open=True)
+    t = params.tangential
+    check_material(params.normal.k_n, params.normal.gamma_n, *((t.k_t, t.gamma_t, t.mu) if t else ()),
+                   dt=params.dt)
     check_finite("gravity", params.gravity)
     check_finite("wall_offset", params.wall_offset)
-    if params.tangential is not None:
-        check_range("k_t", params.tangential.k_t, 0.0)
-        if scene.tangential_damping:
-            check_range("gamma_t", params.tangential.gamma_t, 0.0)
-        check_range("mu", params.tangential.mu, 0.0)
 
 
 def contact_time(scene, k_n, gamma_n, m_eff, r_eff=0.25, impact_speed=HERTZ_IMPACT_SPEED):

@@ -439,6 +439,17 @@ def test_bad_input_raises_naming_the_argument(kw, name):
         _two(**kw)
 
 
+def test_material_is_checked_in_a_frictionless_scene_too():
+    """A frictionless scene drops mu, k_t and gamma_t, but bad values are still refused
+    (they used to pass unchecked)."""
+    sc = jd.Scene(friction=False)
+    for kw, name in ((dict(mu=-1.0), "mu"), (dict(mu=float("nan")), "mu"), (dict(k_t=-1.0), "k_t"),
+                     (dict(gamma_t=-2.0), "gamma_t")):
+        with pytest.raises(ValueError, match=f"{name} must be"):
+            jd.make_params(sc, **kw)
+    assert jd.make_params(sc, mu=0.0).tangential is None
+
+
 def test_bad_scene_raises():
     with pytest.raises(ValueError, match="boundary"):
         jd.Scene(boundary="helical")
