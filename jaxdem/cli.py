@@ -1,37 +1,345 @@
 """The `jaxdem` command line. Every job is a subcommand; `--json` makes the last line of
-output one JSON object (key names are stable: scripts depend on them)."""
+output one JSON object (key names are stable: scripts depend on them; paths in it are
+absolute).
+
+Bad input never runs: every option is parsed against its stated range (argparse
+`type` functions, so `--help`, a bad value and a misspelt option cost no engine
+import), the cross-option and file checks follow, then the time-step check (it imports
+jax, not the chute engine), and only then is the engine imported and the job run.
+Errors are one line naming the option, exit status 2; warnings are one line each.
+"""
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
 import sys
+import warnings
 
-import numpy as np
+from . import __version__
 
-
-def _collide(args):
-    if args.float64:
-        import jax
-        jax.config.update("jax_enable_x64", True)
-    from .collide import collide
-    res = collide(model=args.model, k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t,
-                  mu=args.mu, v_normal=args.v_normal, v_tangential=args.v_tangential, omega=args.omega,
-                  radius_ratio=args.radius_ratio, dt=args.dt, wall=args.wall, force_dt=args.force,
-                  integrator=args.integrator, limit_damping=args.limit_damping,
-                  contact_edges=args.contact_edges)
-    res.update(model=args.model, wall=args.wall, float64=args.float64)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        t_c = "did not separate" if res["t_c"] is None else f"{res['t_c']:.6g} tau"
-        e_t = "undefined (head-on)" if res["e_t"] is None else f"{res['e_t']:.6g}"
-        print(f"{args.model} {'sphere-wall' if args.wall else 'sphere-sphere'} collision, dt = {args.dt:g} tau")
-        print(f"  e_n = {res['e_n']:.6g}   t_c = {t_c}   e_t = {e_t}   "
-              f"rebound_angle = {res['rebound_angle']:.4g} deg   max_overlap = {res['max_overlap']:.4g} d")
+# ---------------------------------------------------------------- option values
 
 
-PRESETS = {"small": dict(theta=24.0, height=10.0, lx=10.0, ly=5.0, steps=50_000)}
-CHUTE_DEFAULTS = dict(theta=24.0, height=20.0, lx=20.0, ly=10.0, steps=200_000)
+def _range_text(low, high, low_open, high_open):
+    if low is not None and high is not None:
+        return f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    if low is not None:
+        return f"{'>' if low_open else '>='} {low:g}"
+    return f"{'<' if high_open else '<='} {high:g}" if high is not None else "a finite number"
+
+
+def _real(low=None, high=None, low_open=False, high_open=False):
+    """argparse type: a finite number in the stated range (the message states it)."""
+    domain = _range_text(low, high, low_open, high_open)
+
+    def parse(text):
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number {domain}, got {text!r}") from None
+        if (not math.isfinite(x) or (low is not None and (x <= low if low_open else x < low))
+                or (high is not None and (x >= high if high_open else x > high))):
+            raise argparse.ArgumentTypeError(f"must be {domain}, got {text}")
+        return x
+    return parse
+
+
+def _whole(low=0):
+    """argparse type: a whole number >= low (also written 2e5 or 200_000)."""
+    def parse(text):
+        try:
+            x = int(text)
+        except ValueError:
+            try:
+                f = float(text)
+            except ValueError:
+                f = float("nan")
+            if not (math.isfinite(f) and f.is_integer()):
+                raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text!r}") from None
+            x = int(f)
+        if x < low:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text}")
+        return x
+    return parse
+
+
+def _angles(text):
+    """argparse type of `sweep --theta`: 'start:stop:count' (evenly spaced) or 'a,b,c'."""
+    form = "must be start:stop:count or a comma list of angles in [0, 90) degrees"
+    parts = text.split(":")
+    if len(parts) not in (1, 3):
+        raise argparse.ArgumentTypeError(f"{form}, got {text!r}")
+    values = parts[:2] if len(parts) == 3 else text.split(",")
+    angles = []
+    for v in values:
+        try:
+            angles.append(float(v))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{form}: {v!r} is not a number") from None
+        if not 0.0 <= angles[-1] < 90.0:  # NaN fails too
+            raise argparse.ArgumentTypeError(f"{form}: {v} is not in [0, 90)")
+    if len(parts) == 1:
+        return angles
+    if not re.fullmatch(r"\d+", parts[2].strip()) or int(parts[2]) < 1:
+        raise argparse.ArgumentTypeError(f"{form}: count {parts[2]!r} is not a whole number >= 1")
+    start, stop, count = *angles, int(parts[2])
+    return [start] if count == 1 else [start + (stop - start) * i / (count - 1) for i in range(count)]
+
+
+def _seeds(text):
+    """argparse type of `sweep --seeds`: a comma list of distinct whole numbers >= 0."""
+    form = "must be a comma list of distinct whole numbers >= 0"
+    try:
+        seeds = [_whole(0)(v) for v in text.split(",")]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"{form}, got {text!r}") from None
+    if len(set(seeds)) < len(seeds):
+        raise argparse.ArgumentTypeError(f"{form}: {text} repeats a seed")
+    return seeds
+
+
+# ---------------------------------------------------------------- parser
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Appends '(default: X)' to an option's help unless it has no default or states it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or "default" in text or action.default in (None, False, argparse.SUPPRESS)
+                or isinstance(action, (argparse._HelpAction, argparse._VersionAction))):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser that reads '-1e-4', '-inf' or '-nan' as a value (argparse takes
+    them for options), so that the option's range refuses them by name."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.I)
+
+    def error(self, message):
+        """One line naming the option and its range (argparse prints the whole usage
+        first), exit status 2."""
+        message = re.sub(r"^argument (\S+): must", r"\1 must", message)
+        self.exit(2, f"{self.prog}: error: {message} ({self.prog} --help lists the options)\n")
+
+
+class UsageError(ValueError):
+    """A bad combination of options or a bad file: one line, exit status 2."""
+
+
+MATERIAL = dict(k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5)  # Silbert's reference grain
+TANGENTIAL = ("mu", "k_t", "gamma_t")
+
+
+def _material_arguments(c, dt_default):
+    """The contact-law options every job shares (the values of MATERIAL when not given)."""
+    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke", help="normal force law")
+    c.add_argument("--k-n", type=_real(0.0, low_open=True), help="normal stiffness (mg/d), > 0 (default: 2e5)")
+    c.add_argument("--gamma-n", type=_real(0.0), help="normal damping rate (1/tau), >= 0 (default: 50)")
+    c.add_argument("--k-t", type=_real(0.0), help="tangential stiffness (mg/d), >= 0 (default: 2/7 k_n)")
+    c.add_argument("--gamma-t", type=_real(0.0), help="tangential damping rate (1/tau), >= 0 (default: 0)")
+    c.add_argument("--mu", type=_real(0.0),
+                   help="Coulomb friction coefficient, >= 0 (default: 0.5; 0 keeps the frictional scene "
+                        "without sliding resistance, as LAMMPS's xmu = 0)")
+    c.add_argument("--frictionless", action="store_true",
+                   help="no tangential force at all: no history, no rotation (mu, k_t, gamma_t must not be given)")
+    c.add_argument("--dt", type=_real(0.0, low_open=True), default=dt_default,
+                   help="time step (tau), > 0; refused above t_c/5 unless --force, warned above t_c/20"
+                        + ("" if dt_default else " (default: 1e-4)"))
+    c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated",
+                   help="lammps: exactly LAMMPS's velocity Verlet (fix nve/sphere)")
+    c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0 (LAMMPS limit_damping)")
+    c.add_argument("--float64", action="store_true", help="double precision")
+    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+
+
+def _material(args) -> dict:
+    """Keyword arguments of the contact law from the options (MATERIAL's values where not
+    given). Refuses tangential options with --frictionless."""
+    given = [name for name in TANGENTIAL if getattr(args, name) is not None]
+    if args.frictionless and given:
+        raise UsageError(f"--{given[0].replace('_', '-')} has no effect with --frictionless "
+                         "(a frictionless scene has no tangential force)")
+    out = {k: default if getattr(args, k) is None else getattr(args, k) for k, default in MATERIAL.items()}
+    return dict(out, dt=args.dt, friction=not args.frictionless, limit_damping=args.limit_damping,
+                integrator=args.integrator)
+
+
+# small: a pile that reaches steady flow within minutes on 2 cores (README, Quickstart:
+# measured); dt = 2e-4 is t_c/25 (the reference grain's t_c = 4.97e-3 tau)
+PRESETS = {"small": dict(theta=23.5, height=10.0, lx=10.0, ly=5.0, dt=2e-4, steps=1_000_000)}
+CHUTE_DEFAULTS = dict(theta=24.0, height=20.0, lx=20.0, ly=10.0, dt=1e-4, steps=200_000)
+
+
+def _chute_arguments(c):
+    geometry = dict(low=3.5)
+    c.add_argument("--height", type=_real(0.0, low_open=True), help="pile height h (d), > 0 (default: 20)")
+    c.add_argument("--lx", type=_real(**geometry), help="box length along the flow (d), >= 3.5 (default: 20)")
+    c.add_argument("--ly", type=_real(**geometry), help="box width (d), >= 3.5 (default: 10)")
+    c.add_argument("--steps", type=_whole(1), help="time steps after settling, a multiple of --sample-every "
+                                                   "(default: 200000)")
+    c.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help=f"small: {_describe(PRESETS['small'])} (its values replace the defaults)")
+    c.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough", help="chute base")
+    c.add_argument("--polydispersity", type=_real(0.0, 0.5, high_open=True), default=0.0,
+                   help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
+    _material_arguments(c, None)
+    c.add_argument("--settle-steps", type=_whole(0), default=100_000,
+                   help="bound on the settling run before tilting (a pile still moving then is warned about)")
+    c.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per chunk and per series sample")
+    c.add_argument("--dz", type=_real(0.0, low_open=True), default=1.0, help="profile slab width (d), > 0")
+    c.add_argument("--profile-every", type=_whole(1), default=50,
+                   help="steps between profile (density, velocity, stress) samples; divides --sample-every")
+    c.add_argument("--snapshot-every", type=_whole(1), default=None,
+                   help="steps between HDF5 snapshots, a multiple of --sample-every (default: none)")
+    c.add_argument("--out", default="chute.h5", help="HDF5 run file (refused if it exists, unless --overwrite)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument("--plot", action="store_true", help="also write the PNG figures (jaxdem plot)")
+    c.add_argument("--quiet", action="store_true", help="no progress bars")
+    c.add_argument("--force", action="store_true", help="accept dt > t_c/5 (and a dashpot step beyond its limit)")
+    c.add_argument("--resume", default=None, metavar="FILE",
+                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
+
+
+def _describe(preset):
+    return (f"theta {preset['theta']:g}, h {preset['height']:g}, {preset['lx']:g} x {preset['ly']:g} d, "
+            f"dt {preset['dt']:g}, {preset['steps']} steps")
+
+
+def build_parser():
+    p = _Parser(prog="jaxdem", description="Differentiable DEM for granular matter (JAX).")
+    p.add_argument("--version", action="version", version=f"jaxdem {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    c = sub.add_parser("collide", help="one binary collision: e_n, t_c, e_t, rebound angle")
+    _material_arguments(c, 1e-4)
+    c.add_argument("--v-normal", type=_real(0.0, low_open=True), default=1.0, help="approach speed (d/tau), > 0")
+    c.add_argument("--v-tangential", type=_real(), default=0.0, help="tangential speed (d/tau)")
+    c.add_argument("--omega", type=_real(), default=0.0, help="spin of the moving sphere (rad/tau)")
+    c.add_argument("--radius-ratio", type=_real(0.0, 1e3, low_open=True), default=1.0,
+                   help="R_1/R_0 of the target sphere, in (0, 1000]")
+    c.add_argument("--wall", action="store_true", help="sphere on a flat wall instead of two spheres")
+    c.add_argument("--contact-edges", choices=["sampled", "window"], default="sampled",
+                   help="window: weight contact forces by their impulse window (smooth e_n)")
+    c.add_argument("--force", action="store_true", help="accept dt > t_c/5")
+    c.set_defaults(func=_collide)
+
+    c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
+    c.add_argument("--theta", type=_real(0.0, 90.0, high_open=True), help="tilt angle (degrees), 0 <= theta < 90 (default: 24)")
+    c.add_argument("--seed", type=_whole(0), default=0, help="pile seed")
+    _chute_arguments(c)
+    c.set_defaults(func=_chute)
+
+    c = sub.add_parser("sweep", help="ensemble of chutes over tilt angles (and seeds) in one compiled call")
+    c.add_argument("--theta", dest="thetas", type=_angles, default=_angles("18:28:11"),
+                   help="tilt angles: start:stop:count or a comma list, each in [0, 90) degrees "
+                        "(default: 18:28:11)")
+    c.add_argument("--seeds", "--seed", dest="seeds", type=_seeds, default=[0],
+                   help="comma list of pile seeds; every seed runs at every theta (default: 0)")
+    _chute_arguments(c)
+    c.set_defaults(func=_sweep)
+
+    c = sub.add_parser("plot", help="PNG figures of a chute or sweep HDF5 file")
+    c.add_argument("file", help="run file of jaxdem chute or sweep")
+    c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
+    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    c.set_defaults(func=_plot)
+    return p
+
+
+# ---------------------------------------------------------------- checks before any work
+
+
+def _check_out(path, overwrite):
+    """--out: its directory exists and is writable; an existing file only with --overwrite."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise UsageError(f"--out {path}: directory {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UsageError(f"--out {path}: directory {folder} is not writable")
+    if os.path.isdir(path):
+        raise UsageError(f"--out {path} is a directory")
+    if os.path.exists(path) and not overwrite:
+        raise UsageError(f"--out {path} exists: pass --overwrite to replace it (or --resume {path} "
+                         "to continue an interrupted run)")
+
+
+def _check_run_file(path, option):
+    """A jaxdem chute/sweep run file whose datasets can all be read. Returns its job,
+    scene and params attributes, whether it has a checkpoint, and the finished run's
+    summary (None if unfinished)."""
+    import h5py
+    what = f"{option} {path}" if option else path
+    if not os.path.exists(path):
+        raise UsageError(f"{what}: no such file")
+    if not os.path.isfile(path):
+        raise UsageError(f"{what}: not a file")
+    if not h5py.is_hdf5(path):
+        raise UsageError(f"{what}: not an HDF5 file")
+    def read(_, obj):  # every dataset a run or a resume reads
+        if isinstance(obj, h5py.Dataset):
+            obj[()]
+
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = {k: f.attrs[k] for k in ("job", "scene", "params") if k in f.attrs}
+            attrs["checkpoint"] = "checkpoint" in f or "checkpoint.partial" in f
+            attrs["summary"] = json.loads(f["final"].attrs["summary"]) if "final" in f else None
+            for name in ("series", "profiles", "final", "checkpoint"):
+                if name in f:
+                    f[name].visititems(read)
+    except (OSError, RuntimeError, KeyError, ValueError) as err:
+        raise UsageError(f"{what}: unreadable HDF5 file (truncated or corrupt: {err})") from None
+    if attrs.get("job") not in ("chute", "sweep") or "scene" not in attrs:
+        raise UsageError(f"{what}: not a jaxdem chute or sweep run file (job = {attrs.get('job')!r})")
+    return attrs
+
+
+def _chute_checks(args, job):
+    """Options of a new chute/sweep run that are wrong together, before any work; fills
+    the preset and defaults. Returns the contact law's keyword arguments."""
+    for key, value in {**CHUTE_DEFAULTS, **PRESETS.get(args.preset or "", {})}.items():
+        if key != "theta" or job == "chute":
+            if getattr(args, key) is None:
+                setattr(args, key, value)
+    if args.steps % args.sample_every:
+        raise UsageError(f"--steps ({args.steps}) must be a multiple of --sample-every ({args.sample_every})")
+    if args.sample_every % args.profile_every:
+        raise UsageError(f"--sample-every ({args.sample_every}) must be a multiple of --profile-every "
+                         f"({args.profile_every})")
+    if args.snapshot_every is not None and args.snapshot_every % args.sample_every:
+        raise UsageError(f"--snapshot-every ({args.snapshot_every}) must be a multiple of --sample-every "
+                         f"({args.sample_every}): snapshots are taken between chunks")
+    material = _material(args)
+    _check_out(args.out, args.overwrite)
+    _x64(args)
+    _check_time_step(args, material)
+    return material
+
+
+def _check_time_step(args, material):
+    """The time-step refusal (dt > t_c/5, or the dashpot's limit; unless --force) for the
+    pile's grains (diameters in [1 - p, 1 + p]) by the check the chute runs
+    (`validate.check_time_step`, which reads the scene's law and integrator). Imports jax
+    (validate, params), not the engine."""
+    import numpy as np
+
+    from . import validate as V
+    from .params import make_params
+    from .scene import Scene
+    scene = Scene(normal=args.model, integrator=material["integrator"], friction=material["friction"])
+    params = make_params(scene, **{k: material[k] for k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")})
+    d = np.array([1.0 - args.polydispersity, 1.0 + args.polydispersity])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the run warns once, when it builds the pile
+        V.check_time_step(scene, params, d ** 3, 0.5 * d, np.zeros(2, bool), force=args.force)
 
 
 def _x64(args):
@@ -40,106 +348,124 @@ def _x64(args):
         jax.config.update("jax_enable_x64", True)
 
 
-def _chute_setup(args):
-    """ChuteConfig and built chute from the common chute/sweep arguments."""
+# ---------------------------------------------------------------- jobs
+
+
+def _collide(args):
+    material = _material(args)
+    _x64(args)
+    from .collide import collide
+    res = collide(model=args.model, **material, v_normal=args.v_normal, v_tangential=args.v_tangential,
+                  omega=args.omega, radius_ratio=args.radius_ratio, wall=args.wall, force_dt=args.force,
+                  contact_edges=args.contact_edges)
+    res.update(model=args.model, wall=args.wall, float64=args.float64, friction=material["friction"])
+    if args.json:
+        print(json.dumps(res))
+        return
+    t_c = "did not separate" if res["t_c"] is None else f"{res['t_c']:.6g} tau"
+    e_t = "undefined (head-on)" if res["e_t"] is None else f"{res['e_t']:.6g}"
+    print(f"{args.model} {'sphere-wall' if args.wall else 'sphere-sphere'} collision, dt = {args.dt:g} tau")
+    print(f"  e_n = {res['e_n']:.6g}   t_c = {t_c}   e_t = {e_t}   "
+          f"rebound_angle = {res['rebound_angle']:.4g} deg   max_overlap = {res['max_overlap']:.4g} d")
+
+
+def _build(args, material, theta, seed):
+    """The settled, tilted chute of the options."""
     from . import chute as CH
-    for key, value in {**CHUTE_DEFAULTS, **PRESETS.get(args.preset or "", {})}.items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
-    theta = args.theta if isinstance(args.theta, float) else args.theta[0]
     config = CH.ChuteConfig(theta=theta, height=args.height, lx=args.lx, ly=args.ly, base=args.base,
-                            polydispersity=args.polydispersity, seed=args.seed)
+                            polydispersity=args.polydispersity, seed=seed)
     if not args.quiet:
-        print(f"building chute: {config}", file=sys.stderr)
-    chute = CH.build(config, **_material(args))
-    return config, chute
+        print(f"building chute: h = {config.height:g} d, {config.lx:g} x {config.ly:g} d box, {config.base} base, "
+              f"polydispersity {config.polydispersity:g}, seed {seed}", file=sys.stderr)
+    return CH.build(config, **material, normal=args.model, settle_steps=args.settle_steps, force_dt=args.force,
+                    progress=not args.quiet)
 
 
-def _run_chute_job(args, thetas=None):
-    import dataclasses
+def _run_chute_job(args, material, thetas=None, seeds=(0,)):
     from . import chute as CH
     from . import io
-    _x64(args)
-    if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
-    config, chute = _chute_setup(args)
-    others = []
-    for seed in getattr(args, "seeds", None) or []:
-        if seed != config.seed:
-            others.append(CH.build(dataclasses.replace(config, seed=seed), **_material(args)))
-    meta = CH.run_meta(chute, args.steps, sample_every=args.sample_every, dz=args.dz,
+    first, *others = [_build(args, material, args.theta if thetas is None else thetas[0], s) for s in seeds]
+    meta = CH.run_meta(first, args.steps, sample_every=args.sample_every, dz=args.dz,
                        snapshot_every=args.snapshot_every, profile_every=args.profile_every, thetas=thetas,
-                       seeds=[config.seed] + [o.config.seed for o in others] if others else None,
-                       float64=args.float64)
-    with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
-        res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
+                       seeds=list(seeds) if others else None, float64=args.float64)
+    with io.RunFile(args.out, first.scene, first.params, meta=meta) as writer:
+        res = CH.run_chute(first, args.steps, sample_every=args.sample_every, dz=args.dz, writer=writer,
                            snapshot_every=args.snapshot_every, progress=not args.quiet, thetas=thetas,
                            seeds=others or None, profile_every=args.profile_every)
-        writer.write_final(res["profiles"], CH.summary_of(res))
-    out = CH.summary_of(res)
+        out = CH.summary_of(res)
+        writer.write_final(res["profiles"], out)
+    return _finish(args, out, args.out)
+
+
+def _finish(args, out, path):
     if args.plot:
         from .plot import plot_file
-        out["figures"] = plot_file(args.out)
-    out["out"] = args.out
+        out["figures"] = plot_file(path)
+    out["out"] = os.path.abspath(path)
     return out
 
 
 def _resume(args):
-    """Continues the interrupted run in args.resume (chute or sweep) with its own settings."""
+    """Continues the interrupted run in args.resume (chute or sweep) with its own
+    settings; a finished run is left as it is and its stored summary reported."""
+    attrs = _check_run_file(args.resume, "--resume")
+    if not attrs["checkpoint"]:
+        raise UsageError(f"--resume {args.resume}: the file has no checkpoint to continue from")
+    if attrs["summary"] is not None:
+        print(f"jaxdem {args.command}: {args.resume} is a finished run; nothing to resume, the file is left "
+              "as it is (its summary follows)", file=sys.stderr)
+        return _finish(args, attrs["summary"], args.resume)
     import h5py
     with h5py.File(args.resume, "r") as f:
         args.float64 = bool(f.attrs.get("float64", False))  # the run's precision
     _x64(args)
     from . import chute as CH
     res = CH.resume_chute(args.resume, progress=not args.quiet)
-    out = CH.summary_of(res)
-    if args.plot:
-        from .plot import plot_file
-        out["figures"] = plot_file(args.resume)
-    args.out = out["out"] = args.resume
-    return out
+    return _finish(args, CH.summary_of(res), args.resume)
+
+
+def _number(x, spec):
+    return "n/a" if x is None else format(x, spec)
 
 
 def _chute(args):
-    out = _resume(args) if args.resume else _run_chute_job(args)
+    if args.resume:
+        out = _resume(args)
+    else:
+        out = _run_chute_job(args, _chute_checks(args, "chute"), seeds=(args.seed,))
     if args.json:
         print(json.dumps(out))
-    else:
-        print(f"theta = {out['theta']:g} deg, h = {out['h']:.3g} d: regime {out['regime']}, <v_x> = {out['mean_vx']:.4g} "
-              f"d/tau, phi_bulk = {out['phi_bulk']:.3f}, stress ratio = {out['stress_ratio']:.4f} "
-              f"(tan theta = {np.tan(np.deg2rad(out['theta'])):.4f}), Bagnold A = {out['bagnold_A']:.4g}; "
-              f"{out['particle_steps_per_s']:.3g} particle-steps/s; wrote {args.out}")
-
-
-def _parse_range(text):
-    """'a:b:n' -> n evenly spaced values from a to b; 'a,b,c' -> the list."""
-    if ":" in text:
-        parts = text.split(":")
-        if len(parts) != 3 or int(parts[2]) < 1:
-            raise ValueError(f"--theta range must be start:stop:count with count >= 1, got {text!r}")
-        return list(np.linspace(float(parts[0]), float(parts[1]), int(parts[2])))
-    return [float(t) for t in text.split(",")]
+        return
+    rate = out["particle_steps_per_s"]
+    print(f"theta = {out['theta']:g} deg, h = {_number(out['h'], '.3g')} d: regime {out['regime']}"
+          f"{' (' + out['regime_reason'] + ')' if out.get('regime_reason') else ''}, "
+          f"<v_x> = {_number(out['mean_vx'], '.4g')} d/tau, phi_bulk = {_number(out['phi_bulk'], '.3f')}, "
+          f"stress ratio = {_number(out['stress_ratio'], '.4f')} (tan theta = {math.tan(math.radians(out['theta'])):.4f}), "
+          f"Bagnold A = {_number(out['bagnold_A'], '.4g')}; "
+          f"{'particle-steps/s not measured (one chunk: it includes compilation)' if rate is None else f'{rate:.3g} particle-steps/s'}; "
+          f"wrote {out['out']}")
 
 
 def _sweep(args):
     if args.resume:
         out = _resume(args)
     else:
-        thetas = _parse_range(args.theta_range)
-        args.theta = thetas[0]
-        if args.seeds:
-            args.seeds = [int(v) for v in args.seeds.split(",")]
-            args.seed = args.seeds[0]
-        out = _run_chute_job(args, thetas=thetas)
+        args.theta = None
+        out = _run_chute_job(args, _chute_checks(args, "sweep"), thetas=args.thetas, seeds=args.seeds)
     if args.json:
         print(json.dumps(out))
-    else:
-        for (seed, th), reg, v in zip(out["members"], out["regime"], out["mean_vx"]):
-            print(f"seed {seed}, theta = {th:6.2f} deg: {reg:12s} <v_x> = {v:.4g} d/tau")
-        print(f"{out['particle_steps_per_s']:.3g} particle-steps/s; wrote {args.out}")
+        return
+    for (seed, th), reg, v in zip(out["members"], out["regime"], out["mean_vx"]):
+        print(f"seed {seed}, theta = {th:6.2f} deg: {reg:12s} <v_x> = {_number(v, '.4g')} d/tau")
+    rate = out["particle_steps_per_s"]
+    print(f"{'particle-steps/s not measured (one chunk)' if rate is None else f'{rate:.3g} particle-steps/s'}; "
+          f"wrote {out['out']}")
 
 
 def _plot(args):
+    _check_run_file(args.file, "")
+    if args.out_dir is not None and os.path.exists(args.out_dir) and not os.path.isdir(args.out_dir):
+        raise UsageError(f"--out-dir {args.out_dir} is not a directory")
     from .plot import plot_file
     paths = plot_file(args.file, args.out_dir)
     if args.json:
@@ -148,99 +474,29 @@ def _plot(args):
         print("\n".join(paths))
 
 
-def _material_arguments(c):
-    """The contact-law options every job shares."""
-    c.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke")
-    c.add_argument("--k-n", type=float, default=2e5, help="normal stiffness (mg/d), > 0")
-    c.add_argument("--gamma-n", type=float, default=50.0, help="normal damping (1/tau), >= 0")
-    c.add_argument("--k-t", type=float, default=None, help="tangential stiffness (default 2/7 k_n)")
-    c.add_argument("--gamma-t", type=float, default=0.0, help="tangential damping (1/tau), >= 0")
-    c.add_argument("--mu", type=float, default=0.5, help="friction coefficient, >= 0 (0: frictionless)")
-
-
-def _material(args):
-    """Keyword arguments of `chute.build` from the material options."""
-    return dict(k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t, mu=args.mu, dt=args.dt,
-                normal=args.model, integrator=args.integrator, limit_damping=args.limit_damping,
-                settle_steps=args.settle_steps)
-
-
-def _chute_arguments(c):
-    c.add_argument("--height", type=float, default=None, help="pile height h (d), > 0 (default 20)")
-    c.add_argument("--lx", type=float, default=None, help="box length along the flow (d), >= 3.5 (default 20)")
-    c.add_argument("--ly", type=float, default=None, help="box width (d), >= 3.5 (default 10)")
-    c.add_argument("--steps", type=int, default=None, help="time steps after settling (default 200000)")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="small: theta 24, h 10, 10 x 5, 50000 steps (minutes on 2 cores)")
-    c.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough")
-    c.add_argument("--polydispersity", type=float, default=0.0, help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
-    _material_arguments(c)
-    c.add_argument("--dt", type=float, default=1e-4, help="time step (tau)")
-    c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
-    c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0")
-    c.add_argument("--settle-steps", type=int, default=100_000, help="bound on the settling run before tilting")
-    c.add_argument("--sample-every", type=int, default=1000, help="steps per chunk and per sample")
-    c.add_argument("--dz", type=float, default=1.0, help="profile slab width (d)")
-    c.add_argument("--profile-every", type=int, default=50,
-                   help="steps between profile (density, velocity, stress) samples; divides --sample-every")
-    c.add_argument("--snapshot-every", type=int, default=None, help="steps between HDF5 snapshots")
-    c.add_argument("--out", default="chute.h5", help="HDF5 run file")
-    c.add_argument("--plot", action="store_true", help="also write the PNG figures (jaxdem plot)")
-    c.add_argument("--float64", action="store_true", help="double precision")
-    c.add_argument("--quiet", action="store_true", help="no progress bar")
-    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
-    c.add_argument("--resume", default=None, metavar="FILE",
-                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
-
-
-def build_parser():
-    p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable DEM for granular matter (JAX).")
-    sub = p.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("collide", help="one binary collision: e_n, t_c, e_t, rebound angle")
-    _material_arguments(c)
-    c.add_argument("--v-normal", type=float, default=1.0, help="approach speed (d/tau), > 0")
-    c.add_argument("--v-tangential", type=float, default=0.0, help="tangential speed (d/tau)")
-    c.add_argument("--omega", type=float, default=0.0, help="spin of the moving sphere (rad/tau)")
-    c.add_argument("--radius-ratio", type=float, default=1.0, help="R_1/R_0 of the target sphere")
-    c.add_argument("--dt", type=float, default=1e-4, help="time step (tau), <= t_c/5 unless --force")
-    c.add_argument("--wall", action="store_true", help="sphere on a flat wall instead of two spheres")
-    c.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
-    c.add_argument("--contact-edges", choices=["sampled", "window"], default="sampled",
-                   help="window: weight contact forces by their impulse window (smooth e_n)")
-    c.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0")
-    c.add_argument("--float64", action="store_true", help="double precision")
-    c.add_argument("--force", action="store_true", help="accept dt > t_c/5")
-    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
-    c.set_defaults(func=_collide)
-
-    c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
-    c.add_argument("--theta", type=float, default=None, help="tilt angle (degrees), 0 <= theta < 90 (default 24)")
-    _chute_arguments(c)
-    c.set_defaults(func=_chute)
-
-    c = sub.add_parser("sweep", help="ensemble of chutes over tilt angles in one compiled call")
-    c.add_argument("--theta", dest="theta_range", default="18:28:11",
-                   help="tilt angles: start:stop:count or a comma list (degrees)")
-    c.add_argument("--seeds", default=None, help="comma list of pile seeds; every seed runs at every theta")
-    _chute_arguments(c)
-    c.set_defaults(func=_sweep, theta=None)
-
-    c = sub.add_parser("plot", help="PNG figures of a chute or sweep HDF5 file")
-    c.add_argument("file")
-    c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
-    c.add_argument("--json", action="store_true")
-    c.set_defaults(func=_plot)
-    return p
-
-
-def main(argv=None):
-    args = build_parser().parse_args(argv)
+def main(argv=None) -> int:
+    """Runs the command in argv (default sys.argv[1:]); returns the exit status: 0, or 2
+    for bad input (with one line on stderr)."""
     try:
-        args.func(args)
-    except ValueError as err:
-        print(f"jaxdem {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # --help, --version and argument errors
+        return stop.code
+    seen = set()
+
+    def one_line(message, category, filename, lineno, file=None, line=None):
+        text = str(message)
+        if text not in seen:  # the same warning once per command
+            seen.add(text)
+            print(f"jaxdem {args.command}: warning: {text}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", UserWarning)
+        warnings.showwarning = one_line
+        try:
+            args.func(args)
+        except ValueError as err:  # UsageError, and the library's refusals of bad input
+            print(f"jaxdem {args.command}: error: {err}", file=sys.stderr)
+            return 2
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The spring-dashpot contact law of PHYSICS.md, on component arrays of any shape.
+"""The spring-dashpot contact law (LAMMPS gran/hooke/history, gran/hertz/history), on component arrays of any shape.
 
 One function serves grain-grain pairs (shape (N, K): row i, neighbour slot k) and
 grain-wall contacts (shape (N, W)). Vectors are tuples `(x, y, z)` of arrays: the pair
@@ -109,7 +109,7 @@ class ContactForce(NamedTuple):
 
 
 def normal_prefactor(scene: Scene, overlap, mask, r_eff):
-    """f(overlap) of PHYSICS.md: 1 (Hooke), sqrt(overlap/d) (Hertz),
+    """The normal and tangential forces' prefactor f(overlap): 1 (Hooke), sqrt(overlap/d) (Hertz),
     sqrt(overlap R_eff) (LAMMPS gran/hertz/history)."""
     if scene.normal == "hooke":
         return None

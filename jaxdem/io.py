@@ -60,6 +60,7 @@ UNITS = {  # default `units` attribute by dataset name
     "mean_vx": "d/tau", "kinetic_energy": "mgd", "flow_rate": "d^2/tau", "temperature": "gd",
     "sigma_xx": "mg/d^2", "sigma_yy": "mg/d^2", "sigma_zz": "mg/d^2", "sigma_xz": "mg/d^2", "stress_ratio": "1",
     "count": "1", "volume": "d^3", "momentum": "m d/tau", "momentum2": "m d^2/tau^2", "sigma_contact": "mgd",
+    "momentum_x": "m d/tau",
 }
 _RESERVED = ("jaxdem_version", "scene", "params")
 

@@ -1,7 +1,9 @@
 """PNG figures of a chute run or sweep file (matplotlib, Agg backend).
 
 Run: profiles of phi and v_x with the Bagnold fit, the stress ratio -sigma_xz/sigma_zz
-against depth (with tan theta), kinetic energy and mean velocity against time.
+against depth (with tan theta), titled with theta, h, the regime and the averaging
+window (slabs no grain visited are not drawn); kinetic energy and mean velocity
+against time.
 Sweep: steady mean velocity against theta with the regimes marked.
 """
 from __future__ import annotations
@@ -21,6 +23,15 @@ def _plt():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
+
+
+def _averaging_window(run):
+    """'t0-t1' (tau): the part of the run the profiles average (`chute.run_chute`)."""
+    meta = run["meta"]
+    n_samples = int(meta["steps"]) // int(meta["sample_every"])
+    first = int(np.floor(n_samples * (1.0 - float(meta.get("average_last", 0.5)))))
+    tau = int(meta["sample_every"]) * float(run["params"].dt)
+    return f"{first * tau:.4g}-{n_samples * tau:.4g}"
 
 
 def plot_file(path, out_dir=None):
@@ -60,10 +71,11 @@ def plot_file(path, out_dir=None):
         save(fig, "energy")
     if final is not None and not sweep:
         z = np.asarray(final["z"])
-        fig, ax = plt.subplots(1, 3, figsize=(11, 4), sharey=True)
+        filled = np.asarray(final["count"]) > 0  # slabs no grain visited have no velocity or stress
+        fig, ax = plt.subplots(1, 3, figsize=(11, 4.3), sharey=True)
         ax[0].plot(final["phi"], z, "k.-")
         ax[0].set(xlabel="phi", ylabel="z (d)")
-        ax[1].plot(final["vx"], z, "b.", label="simulation")
+        ax[1].plot(np.asarray(final["vx"])[filled], z[filled], "b.", label="simulation")
         h, a = summary.get("h"), summary.get("bagnold_A")
         if h and a is not None and np.isfinite(a):
             zz = np.linspace(0, h, 100)
@@ -72,13 +84,15 @@ def plot_file(path, out_dir=None):
         ax[1].set(xlabel="v_x (d/tau)")
         ax[1].legend(fontsize=7)
         ratio = np.asarray(final["stress_ratio"], float)
-        ax[2].plot(ratio, z, "g.", label="-sigma_xz / sigma_zz")
+        ax[2].plot(ratio[filled], z[filled], "g.", label="-sigma_xz / sigma_zz")
         ax[2].axvline(np.tan(np.deg2rad(summary["theta"])), color="k", ls="--", label="tan theta")
         ax[2].set(xlabel="stress ratio", xlim=(0, 1))
         ax[2].legend(fontsize=7)
         if h:
             for x in ax:
                 x.set_ylim(-1, h + 2)
+        fig.suptitle(f"theta = {summary['theta']:g} deg, h = {f'{h:.3g} d' if h else 'not found'}: {summary['regime']}; "
+                     f"profiles averaged over t = {_averaging_window(run)} tau", fontsize=10)
         save(fig, "profiles")
     if sweep:
         fig, ax = plt.subplots(figsize=(5, 4))

@@ -229,6 +229,18 @@ def test_trend_blocks_and_inertia_helpers():
     np.testing.assert_allclose(M.inertia_above(np.stack([start, end]), np.array([3.0, 5.0]), planes, 24.0), expected)
 
 
+def test_short_real_run_is_not_called_steady(chute):
+    """5 tau of flow after tilting the settled test pile to 24 deg: its last three window
+    means agree within 10% (a start-up plateau the window rule alone would call steady),
+    but a steady flow of this 8 d pile needs hundreds of tau: transient, and the reason
+    says how long to run."""
+    res = CH.run_chute(chute, 50_000, sample_every=1000)
+    v = res["series"]["mean_vx"]
+    assert M.flow_regime(v, len(v) // 5, rtol=0.10) == "steady", M.window_means(v, len(v) // 5)
+    assert res["regime"] == "transient" and "flow times h/<v_x>" in res["regime_reason"], res["regime_reason"]
+    assert "run at least" in res["regime_reason"] and res["flow_time"] == pytest.approx(5.0)
+
+
 def test_chute_config_errors():
     for kw, match in ((dict(theta=95.0), "theta"), (dict(height=0.0), "height"), (dict(lx=2.0), "lx"),
                       (dict(base="bumpy"), "base"), (dict(polydispersity=0.6), "polydispersity")):

@@ -45,6 +45,18 @@ def test_steady_flow_regime(steady_run):
     assert res["mean_vx"] > 0.5  # it flows
 
 
+def test_steady_flow_is_steady_by_the_run_criterion(steady_run):
+    """The regime the run itself reports (`measure.steady_flow`): steady, on its stated
+    evidence: 175 tau of flow (145 before the run, from the file), about 22 flow times
+    h/<v_x>; <v_x> drifted +8% +- 4% over the 30 tau (below the 10% tolerance); the
+    balance -sigma_xz/sigma_zz = tan(theta) - I held and I was zero within its error
+    (measured here; another machine's realisation differs)."""
+    chute, res = steady_run
+    assert chute.flow_time == pytest.approx(145.0, rel=1e-6)
+    assert res["regime"] == "steady", res["regime_reason"]
+    assert res["flow_time"] == pytest.approx(175.0, rel=1e-6)
+
+
 def _mass_above(prof, dz):
     """Mass per area above each slab centre (density of grain matter 6/pi: m = 1 for d = 1)."""
     mass = prof["phi"] * dz * (6.0 / np.pi)
