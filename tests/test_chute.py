@@ -229,6 +229,7 @@ def test_trend_blocks_and_inertia_helpers():
     np.testing.assert_allclose(M.inertia_above(np.stack([start, end]), np.array([3.0, 5.0]), planes, 24.0), expected)
 
 
+@pytest.mark.slow
 def test_short_real_run_is_not_called_steady(chute):
     """5 tau of flow after tilting the settled test pile to 24 deg: its last three window
     means agree within 10% (a start-up plateau the window rule alone would call steady),
@@ -248,6 +249,7 @@ def test_chute_config_errors():
             CH.ChuteConfig(**kw)
 
 
+@pytest.mark.slow
 def test_built_chute(chute):
     """Settled pile over a frozen base: N from h, nothing below the base, all at rest,
     gravity tilted to (sin theta, 0, -cos theta)."""
@@ -267,6 +269,7 @@ def test_built_chute(chute):
     assert 0.75 * SMALL.height < top < 1.25 * SMALL.height
 
 
+@pytest.mark.slow
 def test_ensemble_over_tilt_equals_sequential(chute):
     """A vmap sweep over theta in one call follows each member's own trajectory."""
     thetas = [20.0, 26.0]
@@ -279,6 +282,7 @@ def test_ensemble_over_tilt_equals_sequential(chute):
     assert res["series"]["mean_vx"][-1, 1] > res["series"]["mean_vx"][-1, 0]  # steeper flows faster
 
 
+@pytest.mark.slow
 def test_static_tilted_pile_force_balance(chute):
     """Below theta_r the pile only creeps. Momentum balance at every sample: the force
     per area across a plane z equals the weight of the grains above plus their net
@@ -329,6 +333,7 @@ def _cli_json(capsys, argv):
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_cli_chute_json_file_and_plot(tmp_path, capsys):
     """`jaxdem chute --json` keys, the HDF5 file's content, and `jaxdem plot`."""
     from jaxdem import io
@@ -348,6 +353,7 @@ def test_cli_chute_json_file_and_plot(tmp_path, capsys):
     assert _cli_json(capsys, ["plot", str(tmp_path / "run.h5"), "--json"])["figures"] == out["figures"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("job", [["chute"], ["sweep", "--theta", "20,26", "--seeds", "0,1"]], ids=["chute", "sweep"])
 def test_cli_resume_is_bit_exact(tmp_path, capsys, monkeypatch, job):
     """A run (single chute, or a 2-seed x 2-theta sweep) interrupted after 3 of 6 chunks
@@ -384,6 +390,7 @@ def test_cli_resume_is_bit_exact(tmp_path, capsys, monkeypatch, job):
             assert np.array_equal(fa["checkpoint"][key][()], fb["checkpoint"][key][()]), key
 
 
+@pytest.mark.slow
 def test_cli_sweep_and_bad_input(tmp_path, capsys):
     out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", "--seeds", "0,1", *TINY, "--out", str(tmp_path / "sweep.h5")])
     assert out["members"] == [[0, 20.0], [0, 26.0], [1, 20.0], [1, 26.0]]
@@ -423,6 +430,7 @@ print(json.dumps(dict(n=jax.device_count(), **x)))
 """
 
 
+@pytest.mark.slow
 def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
     """With two (forced host) devices the 3-member sweep is padded to 4 and split across
     them; the result equals the one-device run, and a run interrupted after one of three

@@ -173,6 +173,7 @@ def test_linear_momentum_periodic_with_friction():
     assert np.max(np.abs(p - p0)) <= 1e-12 * scale, (np.max(np.abs(p - p0)), scale)
 
 
+@pytest.mark.slow
 def test_angular_momentum_free_cluster():
     """Free boundary, all_pairs, friction and rotation, gamma_t = 0 so F_t = -k_t Delta s_t
     (the stored history, also when capped). The LAMMPS law applies the torque -R_i n x F_t

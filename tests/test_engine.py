@@ -31,6 +31,7 @@ def observe(s):
     return dict(x=s.position, ref=s.neighbor.reference_position, h=jnp.max(jnp.abs(s.history)))
 
 
+@pytest.mark.slow
 def test_history_survives_rebuilds():
     """Skin 0.1 (rebuild every ~50 steps) against rebuild-every-step (skin 0) over
     contacts that persist across many rebuilds: same trajectory to round-off."""
@@ -47,7 +48,8 @@ def test_history_survives_rebuilds():
     np.testing.assert_allclose(np.asarray(fa.velocity), np.asarray(fb.velocity), rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize("observe_every", [None, 1, 50])
+@pytest.mark.parametrize("observe_every", [None, pytest.param(1, marks=pytest.mark.slow),
+                                           pytest.param(50, marks=pytest.mark.slow)])
 def test_while_loop_steps_equal_the_scan(observe_every):
     """`run`'s while-loop steps (rollout scan=False) are the scan's steps bit for bit:
     same rebuilds, history and state, with and without observations; also as `run`
@@ -113,6 +115,7 @@ def falling_gas(extra_capacity):
     return scene, params, jd.init_state(scene, params, x, 0.5, extra_capacity=extra_capacity)
 
 
+@pytest.mark.slow
 def test_overflow_is_recovered_and_equals_a_big_enough_run():
     sc, p, s_small = falling_gas(extra_capacity=0)
     _, _, s_big = falling_gas(extra_capacity=24)
@@ -164,6 +167,7 @@ def test_frictionless_scene_has_no_tangential_state_or_code():
     assert p.tangential is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["extrapolated", "lammps"])
 def test_scene_without_tangential_dashpot_drops_its_code_not_its_physics(integrator):
     """tangential_damping=False: no gamma_t leaf, no extrapolated spin state, fewer ops,
@@ -208,6 +212,7 @@ def test_scene_without_walls_has_no_wall_code():
     assert n_0 < n_w
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("frozen_base", [True, False])
 def test_monodisperse_scene_drops_partner_gathers_not_physics(frozen_base):
     """Scene(monodisperse=True) (and frozen_grains=False without a frozen base): fewer
@@ -264,6 +269,7 @@ def test_scene_grain_promises_are_checked():
                   frozen=np.array([True, False]))  # a frozen grain's mass is not used
 
 
+@pytest.mark.slow
 def test_cell_list_forces_equal_all_pairs():
     rng = np.random.default_rng(3)
     g = np.arange(5) * 1.0 + 0.5
@@ -373,6 +379,7 @@ def test_padding_slots_carry_no_force_history_or_gradient():
     assert np.all(far == 0.0) or np.linalg.norm(far) < np.linalg.norm(np.asarray(g)).max()
 
 
+@pytest.mark.slow
 def test_ensemble_matches_sequential_runs():
     members = [bumpy_chute(0.1, theta=th) for th in (50.0, 55.0, 60.0)]
     sc = members[0][0]
@@ -393,6 +400,7 @@ def test_ensemble_matches_sequential_runs():
     assert float(jnp.max(jnp.abs(fin.position[0] - fin.position[2]))) > 1e-3
 
 
+@pytest.mark.slow
 def test_checkpointed_rollout_same_gradient():
     sc, p, s = bumpy_chute(0.1, n_mobile=2)
 

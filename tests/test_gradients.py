@@ -213,6 +213,7 @@ def test_gradients_finite_when_contact_starts_on_a_step():
 
 
 # ---------------------------------------------------------------- contact_edges="window"
+@pytest.mark.slow
 def test_window_restitution_gradient_closed_form_fixed_dt():
     """With contact forces weighted by their impulse window, e_n is smooth in the
     parameters at a FIXED dt = t_c/200 (same check that the sampled default fails)."""

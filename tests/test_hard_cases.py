@@ -255,6 +255,7 @@ def test_unresolved_dashpot_is_refused(gamma_n, dt):
         collision_setup(k_n=K_REF, gamma_n=gamma_n, mu=0.0, dt=dt, limit_damping=True)
 
 
+@pytest.mark.slow
 def test_dashpot_onset_in_packing_at_rest():
     """Why the bound is a third of the single-contact limit (0.5 for the default
     integrator): several contacts per grain add their rates, and a packing at rest
@@ -459,6 +460,7 @@ def test_exactly_touching_pair_at_start(contact_edges):
     assert float(jnp.abs(fin.force).max()) == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("contact_edges", ["sampled", "window"])
 def test_exactly_touching_column_under_gravity(contact_edges):
     """A vertical column of three grains exactly touching each other and the floor

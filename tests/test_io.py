@@ -103,8 +103,9 @@ def test_series_profiles_snapshots_round_trip(tmp_path):
             rf.append_series({"mystery": np.zeros(3)})
 
 
-@pytest.mark.parametrize("method,dtype", [("cell", jnp.float64), ("all_pairs", jnp.float64),
-                                          ("cell", jnp.float32)])
+@pytest.mark.parametrize("method,dtype", [pytest.param("cell", jnp.float64, marks=pytest.mark.slow),
+                                          ("all_pairs", jnp.float64),
+                                          pytest.param("cell", jnp.float32, marks=pytest.mark.slow)])
 def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype):
     scene, params, state = gas(method, dtype)
     n = 500

@@ -22,6 +22,8 @@ import pytest
 from jaxdem import chute as CH
 from jaxdem import measure as M
 
+pytestmark = pytest.mark.slow  # ~2 min: 30 tau of flow
+
 FIXTURE = os.path.join(os.path.dirname(__file__), "data", "steady_chute.h5")
 
 
