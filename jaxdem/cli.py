@@ -11,6 +11,7 @@ Errors are one line naming the option, exit status 2; warnings are one line each
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import math
 import os
@@ -251,6 +252,11 @@ def build_parser():
     c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     c.set_defaults(func=_plot)
+    # more commands from installed packages: entry points of group "jaxdem.commands",
+    # each a function(subparsers) that adds its parser and sets func; it must not
+    # import the engine (that is the command's own work), or --help gets slow
+    for entry in importlib.metadata.entry_points(group="jaxdem.commands"):
+        entry.load()(sub)
     return p
 
 

@@ -267,3 +267,27 @@ def test_profiles_plot_has_a_title_and_skips_empty_slabs(one_chunk_run, monkeypa
     vx, ratio = fig.axes[1].lines[0], fig.axes[2].lines[0]
     np.testing.assert_array_equal(vx.get_ydata(), run["final"]["z"][filled])
     np.testing.assert_array_equal(ratio.get_ydata(), run["final"]["z"][filled])
+
+
+def test_commands_from_entry_points(monkeypatch, capsys):
+    """Installed packages add commands through entry points of group "jaxdem.commands"
+    (a function of the subparsers); their ValueErrors are one-line errors too."""
+    import importlib.metadata
+
+    def hello(args):
+        if args.fail:
+            raise ValueError("--fail was given")
+        print("hello ran")
+
+    def register(subparsers):
+        c = subparsers.add_parser("hello", help="a command from another package")
+        c.add_argument("--fail", action="store_true")
+        c.set_defaults(func=hello)
+
+    class Entry:
+        def load(self):
+            return register
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda group: [Entry()] if group == "jaxdem.commands" else [])
+    assert main(["hello"]) == 0 and "hello ran" in capsys.readouterr().out
+    assert _error(capsys, ["hello", "--fail"]) == "jaxdem hello: error: --fail was given"
