@@ -226,12 +226,23 @@ HEAD = ["| h | theta | regime | <v_x> (d/tau, last window) | h measured | phi bu
         "tan theta | Bagnold A | R^2 |", "|---|---|---|---|---|---|---|---|---|---|"]
 
 
+def drift_text(vx_per_tau, average_last):
+    """'+7.7% +- 3.4% over the last 100 tau' for a per-tau <v_x> series averaged over its last fraction."""
+    v = np.asarray(vx_per_tau)
+    first = int(np.floor(len(v) * (1.0 - average_last)))
+    t = np.arange(1, len(v) + 1, dtype=float)
+    drift, error, _, _ = CH.M.relative_drift(t[first:], v[first:], len(v) - first)
+    return f"{100 * drift:+.2g}% +- {100 * error:.2g}% over the last {len(v) - first} tau"
+
+
 def write_table(parts, path, flag):
-    lines = ["# Silbert (2001) chute: rough base, reference grain (PHYSICS.md), dt = 1e-4 tau", "",
-             f"Made by `python experiments/silbert2001.py{flag}`. Regimes from the <v_x> series in windows of a "
-             "fifth of the run: no_flow = last window below 1e-3 d/tau or below a tenth of the largest window (flowed after "
-             "tilting, then came to rest: creep); steady = window means within 5%; "
-             "accelerating = rising more than 5% over each of the last two windows; transient = neither.", ""]
+    lines = ["# Silbert (2001) chute: rough base, reference grain (k_n = 2e5, gamma_n = 50, mu = 0.5), dt = 1e-4 tau", "",
+             f"Made by `python experiments/silbert2001.py{flag}`. Regimes as the runs reported them, from the <v_x> "
+             "series in windows of a fifth of the run: no_flow = last window below 1e-3 d/tau or below a tenth of the "
+             "largest window (flowed after tilting, then came to rest: creep); steady = the last three window means "
+             "within 5% (the criterion of that time; `measure.steady_flow` now also asks for 10 flow times, a drift "
+             "below 10% and the momentum balance); accelerating = rising more than 5% over each of the last two "
+             "windows; transient = neither.", ""]
     if "profiles" in parts:
         p = parts["profiles"]
         c = p["config"]
@@ -244,6 +255,10 @@ def write_table(parts, path, flag):
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
             f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in CH.M.window_means(m["vx_per_tau"], 10))
             for m in p["members"]), ""]
+        lines += ["Drift of <v_x> over the averaging window (`measure.relative_drift` of the per-tau series, the "
+                  "trend criterion of `measure.steady_flow`: at most 10%; the block stresses of its momentum criterion "
+                  "were not stored): " + "; ".join(
+                      f"{m['theta']:g} deg {drift_text(m['vx_per_tau'], c['average_last'])}" for m in p["members"]), ""]
     if "map" in parts:
         mp = parts["map"]
         c = mp["config"]

@@ -16,6 +16,7 @@ same law without the dashpot code; the stored run attribute `note` says so).
 
     python experiments/steady_chute.py [--theta 24 --height 10 --lx 10 --ly 5 --steps 1450000]
     python experiments/steady_chute.py --extend 1000000   # run the stored fixture further
+    python experiments/steady_chute.py --check            # the steady-flow test's run: its regime and why
 """
 from __future__ import annotations
 
@@ -42,11 +43,15 @@ def main():
     ap.add_argument("--out", default=FIXTURE)
     ap.add_argument("--extend", type=int, default=0,
                     help="continue the run stored in --out by this many steps instead of a new spin-up")
+    ap.add_argument("--check", action="store_true",
+                    help="run what tests/test_steady_chute.py runs from --out (30 tau) and print its regime and reason")
     args = ap.parse_args()
     from jaxdem import chute as CH
     from jaxdem import io
     if args.extend:
         return extend(args.out, args.extend, args.sample_every)
+    if args.check:
+        return check(args.out)
     config = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed,
                             polydispersity=args.polydispersity)
     t0 = time.perf_counter()
@@ -80,6 +85,20 @@ def extend(path, steps, sample_every):
     print(f"{chute.config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, {int(meta['steps']) + steps} in all")
     print("<v_x> every 10 samples, whole spin-up:", " ".join(f"{x:.3f}" for x in v[::10]))
     print(f"regime of the extension {res['regime']}, last-window <v_x> {res['mean_vx']:.4f}, wrote {path}")
+
+
+def check(path):
+    """The steady-flow test's run (float64, as the tests): 30 tau from the stored state,
+    100 samples, profiles over all of them; prints regime, reason and the stress ratio."""
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from jaxdem import chute as CH
+    import numpy as np
+    chute, _ = CH.load_chute(path)
+    res = CH.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
+    print(f"{chute.flow_time:.0f} tau of flow before the run; regime {res['regime']}: {res['regime_reason']}")
+    print(f"-sigma_xz/sigma_zz = {res['stress_ratio']:.4f}, tan(theta) = {np.tan(np.deg2rad(chute.config.theta)):.4f}, "
+          f"inertia {res['inertia']:.3g}")
 
 
 if __name__ == "__main__":
