@@ -243,7 +243,8 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     if not settled:
         top = float(np.sort(z[~frozen])[-max(per_layer, 1):].mean()) + 0.5 - z_base  # top layer's upper surface
         moving = "(no settling step ran)" if not settled_in else (
-            f"kinetic energy per grain {energy:.3g} mg d is {energy / SETTLE_KE:.3g} x the settled threshold {SETTLE_KE:g}")
+            f"kinetic energy per grain {energy:.3g} mg d is {energy / SETTLE_KE:.3g} x the settled threshold "
+            f"{SETTLE_KE:g}")
         warnings.warn(f"the pile did not settle in {settled_in} steps: {moving}, "
                       f"and its top is at {top:.3g} d for a nominal height of {config.height:g} d; "
                       "it is tilted as it is (raise settle_steps, CLI: --settle-steps)", stacklevel=2)

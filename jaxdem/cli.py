@@ -233,7 +233,8 @@ def build_parser():
     c.set_defaults(func=_collide)
 
     c = sub.add_parser("chute", help="chute flow down a rough incline: profiles, regime, Bagnold fit, HDF5")
-    c.add_argument("--theta", type=_real(0.0, 90.0, high_open=True), help="tilt angle (degrees), 0 <= theta < 90 (default: 24)")
+    c.add_argument("--theta", type=_real(0.0, 90.0, high_open=True),
+                   help="tilt angle (degrees), 0 <= theta < 90 (default: 24)")
     c.add_argument("--seed", type=_whole(0), default=0, help="pile seed")
     _chute_arguments(c)
     c.set_defaults(func=_chute)
@@ -289,6 +290,7 @@ def _check_run_file(path, option):
         raise UsageError(f"{what}: not a file")
     if not h5py.is_hdf5(path):
         raise UsageError(f"{what}: not an HDF5 file")
+
     def read(_, obj):  # every dataset a run or a resume reads
         if isinstance(obj, h5py.Dataset):
             obj[()]
@@ -443,13 +445,14 @@ def _chute(args):
         print(json.dumps(out))
         return
     rate = out["particle_steps_per_s"]
-    print(f"theta = {out['theta']:g} deg, h = {_number(out['h'], '.3g')} d: regime {out['regime']}"
-          f"{' (' + out['regime_reason'] + ')' if out.get('regime_reason') else ''}, "
+    rate = "particle-steps/s not measured (one chunk: it includes compilation)" if rate is None else \
+        f"{rate:.3g} particle-steps/s"
+    reason = f" ({out['regime_reason']})" if out.get("regime_reason") else ""
+    print(f"theta = {out['theta']:g} deg, h = {_number(out['h'], '.3g')} d: regime {out['regime']}{reason}, "
           f"<v_x> = {_number(out['mean_vx'], '.4g')} d/tau, phi_bulk = {_number(out['phi_bulk'], '.3f')}, "
-          f"stress ratio = {_number(out['stress_ratio'], '.4f')} (tan theta = {math.tan(math.radians(out['theta'])):.4f}), "
-          f"Bagnold A = {_number(out['bagnold_A'], '.4g')}; "
-          f"{'particle-steps/s not measured (one chunk: it includes compilation)' if rate is None else f'{rate:.3g} particle-steps/s'}; "
-          f"wrote {out['out']}")
+          f"stress ratio = {_number(out['stress_ratio'], '.4f')} "
+          f"(tan theta = {math.tan(math.radians(out['theta'])):.4f}), "
+          f"Bagnold A = {_number(out['bagnold_A'], '.4g')}; {rate}; wrote {out['out']}")
 
 
 def _sweep(args):

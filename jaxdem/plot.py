@@ -91,7 +91,8 @@ def plot_file(path, out_dir=None):
         if h:
             for x in ax:
                 x.set_ylim(-1, h + 2)
-        fig.suptitle(f"theta = {summary['theta']:g} deg, h = {f'{h:.3g} d' if h else 'not found'}: {summary['regime']}; "
+        height = f"{h:.3g} d" if h else "not found"
+        fig.suptitle(f"theta = {summary['theta']:g} deg, h = {height}: {summary['regime']}; "
                      f"profiles averaged over t = {_averaging_window(run)} tau", fontsize=10)
         save(fig, "profiles")
     if sweep:
