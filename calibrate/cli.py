@@ -220,9 +220,9 @@ def _run(args, targets, setup, start, fit):
     if args.out is not None:
         with open(args.out, "w") as f:
             json.dump(out, f)
-        summary["out"] = args.out
-    if args.plot:
-        stem = os.path.splitext(args.out)[0] if args.out else f"calibrate_{args.kind}"
+        summary["out"] = os.path.abspath(args.out)
+    if args.plot:  # paths absolute, as every path in jaxdem's JSON
+        stem = os.path.abspath(os.path.splitext(args.out)[0] if args.out else f"calibrate_{args.kind}")
         summary["figures"] = plot_result(out, stem)
     if args.json:
         print(json.dumps(summary))

@@ -94,5 +94,6 @@ def plot_result_file(path: str, out_dir=None):
         return None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
-    stem = os.path.join(out_dir or os.path.dirname(path), os.path.splitext(os.path.basename(path))[0])
+    folder = os.path.abspath(out_dir or os.path.dirname(os.path.abspath(path)))
+    stem = os.path.join(folder, os.path.splitext(os.path.basename(path))[0])
     return plot_result(result, stem)
