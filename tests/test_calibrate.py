@@ -278,8 +278,9 @@ def test_fit_starting_at_zero_friction_crosses_into_sliding():
 def test_friction_from_impacts_that_all_stick_is_not_identifiable():
     """mu = 0.9 and incidences up to 15 degrees: tan(15) (2/7) = 0.08 << mu, no row
     reaches the Coulomb cap except in the last steps of a damped contact; the result
-    says mu is not identifiable and returns no value."""
-    angles = [2.0, 5.0, 10.0, 15.0]
+    says mu is not identifiable and returns no value. (Seven rows, as the other impact
+    tables: the compiled fit is reused.)"""
+    angles = [1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 15.0]
     setup, data = _impact_table(0.9, angles)
     t = ObliqueImpacts(incidence_deg=angles, rebound_angle_deg=data["rebound_angle_deg"])
     start = dict(k_n=K_N, gamma_n=GAMMA_N, k_t_ratio=2.0 / 7.0, mu=0.5)
