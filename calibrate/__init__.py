@@ -8,7 +8,7 @@ imported on first use, so that loading it does not import jax).
 """
 import importlib
 
-_EXPORTS = {"CollisionModel": "collisions", "ImpactSetup": "collisions", "FitResult": "fitting", "fit": "fitting",
+_EXPORTS = {"CollisionModel": "collisions", "ImpactSetup": "setup", "FitResult": "fitting", "fit": "fitting",
             "ParameterSpace": "space", "ObliqueImpacts": "targets", "Restitution": "targets",
             "TargetError": "targets"}
 __all__ = sorted(_EXPORTS)

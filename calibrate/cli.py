@@ -137,7 +137,7 @@ def _per_speed(option, values, n):
 # ---------------------------------------------------------------- jobs
 def _restitution(args):
     _check_common(args)
-    from .collisions import ImpactSetup, material_names
+    from .setup import ImpactSetup, material_names
     if args.data is None:
         if args.target_e is None:
             raise ValueError("give --target-e (with --v-normal) or --data")
@@ -157,7 +157,6 @@ def _restitution(args):
                         steps_per_contact=args.steps_per_contact)
     names = material_names(setup)
     fit = _fit_names(args, names) if args.fit else None
-    _precision(args)
     from .targets import Restitution
     if args.data is not None:
         targets = Restitution.from_csv(args.data)
@@ -169,28 +168,30 @@ def _restitution(args):
                        for k in ("t_c", "max_overlap"))
         fit = ("k_n", "gamma_n") if has_time else ("gamma_n",)
     start = dict(k_n=args.k_n, gamma_n=args.gamma_n)
+    _precision(args)
     return _run(args, targets, setup, start, fit)
 
 
 def _impacts(args):
     _check_common(args)
     _check("--speed", args.speed, 0.0)
-    from .collisions import ImpactSetup, material_names
+    from .setup import ImpactSetup, material_names
     fit_raw = [n.strip() for n in args.fit.split(",")]
     damping = args.gamma_t > 0 or "gamma_t" in fit_raw
     setup = ImpactSetup(model=args.model, wall=args.wall, friction=True, tangential_damping=damping,
                         limit_damping=args.limit_damping, speed=args.speed, steps_per_contact=args.steps_per_contact)
     fit = _fit_names(args, material_names(setup))
-    _precision(args)
     from .targets import ObliqueImpacts
     targets = ObliqueImpacts.from_csv(args.data)
     start = dict(k_n=args.k_n, gamma_n=args.gamma_n, k_t_ratio=args.k_t_ratio, mu=args.mu)
     if damping:
         start["gamma_t"] = args.gamma_t
+    _precision(args)
     return _run(args, targets, setup, start, fit)
 
 
 def _precision(args):
+    """float64 unless --float32; set before the engine makes any array."""
     import jax
     jax.config.update("jax_enable_x64", not args.float32)
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -39,9 +38,8 @@ from jaxdem import validate as V
 from jaxdem.collide import Collision, collision_setup, impact_state, measure
 from jaxdem.params import NormalParams, TangentialParams
 
+from .setup import ImpactSetup
 from .targets import ObliqueImpacts, Restitution, observed, sigma_column
-
-STEPS_PER_CONTACT = 200
 
 # Assumed measurement errors (one standard deviation) where the table gives none: they
 # weight observables against each other and set the scale at which identifiability is
@@ -55,60 +53,6 @@ POSITIVE_OBSERVABLES = ("e_n", "t_c", "max_overlap")
 _MEASURED = {"e_n": "e_n", "t_c": "t_c", "max_overlap": "max_overlap", "rebound_angle_deg": "rebound_angle",
              "vt_ratio": "vt_ratio", "spin_out": "spin_out"}
 KIND_OBSERVABLES = {"restitution": Restitution.OBSERVABLES, "impacts": ObliqueImpacts.OBSERVABLES}
-
-
-@dataclasses.dataclass(frozen=True)
-class ImpactSetup:
-    """What collides, and how it is simulated (static).
-
-    Attributes:
-      model: normal law, "hooke", "hertz" or "hertz_lammps" (`jaxdem.Scene.normal`).
-      wall: sphere on the flat wall z = 0 (m_eff = m) instead of two equal spheres
-        (m_eff = m/2).
-      friction: tangential history spring with Coulomb cap and rotation (the scene's
-        switch, independent of the value of mu: a fit may start at mu = 0).
-      tangential_damping: the tangential dashpot gamma_t (friction only).
-      limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`).
-      speed: impact speed |v| (d/tau) of oblique rows without a `speed` value.
-      steps_per_contact: time steps per undamped contact time (dt tied to it).
-      integrator, contact_edges: the engine's (`jaxdem.Scene`); the defaults
-        ("extrapolated", "window") are the smooth second-order choice above; others
-        serve to generate independent data and to show the sawtooth ("sampled").
-      time_step: None (dt tied to t_0 as above) or a fixed dt in tau, as a LAMMPS run
-        would use (with "sampled" edges this shows the sawtooth the defaults remove).
-    """
-
-    model: Literal["hooke", "hertz", "hertz_lammps"] = "hooke"
-    wall: bool = False
-    friction: bool = False
-    tangential_damping: bool = False
-    limit_damping: bool = False
-    speed: float = 1.0
-    steps_per_contact: int = STEPS_PER_CONTACT
-    integrator: Literal["extrapolated", "lammps"] = "extrapolated"
-    contact_edges: Literal["window", "sampled"] = "window"
-    time_step: Optional[float] = None
-
-    def __post_init__(self):
-        if self.model not in ("hooke", "hertz", "hertz_lammps"):
-            raise ValueError(f"model must be 'hooke', 'hertz' or 'hertz_lammps', got {self.model!r}")
-        V.check_range("speed", self.speed, 0.0, low_open=True)
-        if int(self.steps_per_contact) != self.steps_per_contact or self.steps_per_contact < 20:
-            raise ValueError(f"steps_per_contact must be a whole number >= 20, got {self.steps_per_contact}")
-        if self.tangential_damping and not self.friction:
-            raise ValueError("tangential_damping needs friction")
-        if self.time_step is not None:
-            V.check_range("time_step", self.time_step, 0.0, low_open=True)
-
-
-def material_names(setup: ImpactSetup) -> tuple:
-    """The material parameters of a setup: k_n (mg/d; Hertz: per sqrt-strain factor),
-    gamma_n (1/tau), and with friction k_t_ratio (k_t/k_n), mu, and gamma_t (1/tau)
-    with the tangential dashpot."""
-    names = ("k_n", "gamma_n")
-    if setup.friction:
-        names += ("k_t_ratio", "mu") + (("gamma_t",) if setup.tangential_damping else ())
-    return names
 
 
 @jax.tree_util.register_dataclass

@@ -43,6 +43,7 @@ import optax
 
 from . import collisions as C
 from .collisions import CollisionModel
+from .setup import material_names
 from .space import ParameterSpace, material
 
 IDENTIFIABLE_LOG_STD = 1.0
@@ -132,7 +133,7 @@ def check_problem(model: CollisionModel, space: ParameterSpace):
     if n_obs < n_fit:
         raise ValueError(f"{model.targets.source}: {n_obs} measured value(s) for {n_fit} fitted parameters "
                          f"({', '.join(space.fit)}): a fit needs at least as many measured values as parameters")
-    names, expected = set(space.values), set(C.material_names(model.setup))
+    names, expected = set(space.values), set(material_names(model.setup))
     if names != expected:
         raise ValueError(f"parameters {sorted(names)} do not match the setup's {sorted(expected)}")
 

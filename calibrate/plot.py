@@ -1,15 +1,12 @@
 """PNG figures of a fit result (matplotlib, Agg): the loss per iteration, the fitted
 curve against the data, and the loss with its gradient along each fitted parameter.
 `plot_result_file` is what `jaxdem plot` calls for a saved result (`jaxdem.plotters`
-entry point); it returns None for files that are not fit results."""
+entry point); it returns None for files that are not fit results, having imported
+nothing heavy (numpy, matplotlib and the engine only when it draws)."""
 from __future__ import annotations
 
 import json
 import os
-
-import numpy as np
-
-from jaxdem.plot import _plt
 
 FORMAT = "jaxdem-calibration"  # the "format" key of a saved result
 
@@ -20,6 +17,9 @@ LABELS = {"e_n": "e_n", "t_c": "t_c (tau)", "max_overlap": "max overlap (d)",
 def plot_result(result: dict, stem: str) -> list:
     """Writes stem_loss.png, stem_fit.png and (when the result holds loss profiles)
     stem_profile.png. Returns their paths."""
+    import numpy as np
+
+    from jaxdem.plot import _plt
     plt = _plt()
     written = []
 

@@ -1,7 +1,7 @@
 """The parameter space of a fit: which material parameters move, in which coordinates.
 
 The optimiser sees one pytree with a leaf per material parameter of the setup
-(`collisions.material_names`). Fitted leaves hold ln p: every material parameter is
+(`setup.material_names`). Fitted leaves hold ln p: every material parameter is
 positive (or non-negative), and a log map keeps it so without clipping and makes steps
 relative (a factor, whatever the unit). Frozen leaves hold p itself and the optimiser's
 updates for them are zeroed by `optax.freeze` (the mask of `ParameterSpace.frozen`), so

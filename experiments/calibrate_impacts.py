@@ -45,7 +45,8 @@ import scipy.optimize  # noqa: E402
 from bench_step import machine_info  # noqa: E402
 from calibrate import diagnostics as D  # noqa: E402
 from calibrate import fitting as F  # noqa: E402
-from calibrate.collisions import CollisionModel, ImpactSetup  # noqa: E402
+from calibrate.collisions import CollisionModel  # noqa: E402
+from calibrate.setup import ImpactSetup  # noqa: E402
 from calibrate.plot import plot_result  # noqa: E402
 from calibrate.space import ParameterSpace  # noqa: E402
 from calibrate.targets import ObliqueImpacts, Restitution  # noqa: E402

@@ -17,7 +17,8 @@ import pytest
 
 from calibrate import collisions as C
 from calibrate import fitting as F
-from calibrate.collisions import CollisionModel, ImpactSetup
+from calibrate.collisions import CollisionModel
+from calibrate.setup import ImpactSetup
 from calibrate.space import ParameterSpace
 from calibrate.targets import ObliqueImpacts, Restitution, TargetError
 from jaxdem.cli import main

@@ -124,7 +124,10 @@ from jaxdem.cli import main
 t0 = time.perf_counter()
 codes = [main(argv) for argv in (["--help"], ["chute", "--help"], ["--version"], ["chute", "--mu", "-1"],
                                  ["sweep", "--theta", "20,95"], ["chute", "--steps", "1500"],
-                                 ["chute", "--out", "/no/such/dir/x.h5"], ["collide", "--frictionless", "--mu", "1"])]
+                                 ["chute", "--out", "/no/such/dir/x.h5"], ["collide", "--frictionless", "--mu", "1"],
+                                 ["calibrate", "--help"], ["calibrate", "restitution", "--target-e", "1.5"],
+                                 ["calibrate", "impacts", "--data", "/no/such/t.csv", "--fit", "mu"],
+                                 ["plot", "/no/such/run.h5"])]
 seconds = time.perf_counter() - t0
 engine = sorted(m for m in ("jax", "jax_md", "jaxdem.chute", "jaxdem.simulate") if m in sys.modules)
 import jaxdem
@@ -138,7 +141,7 @@ def test_help_and_argument_errors_do_not_import_the_engine():
     p = subprocess.run([sys.executable, "-c", FAST], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads(p.stderr.strip().splitlines()[-1])
-    assert got["codes"] == [0, 0, 0, 2, 2, 2, 2, 2] and got["engine"] == [] and got["dir"], got
+    assert got["codes"] == [0, 0, 0, 2, 2, 2, 2, 2, 0, 2, 2, 2] and got["engine"] == [] and got["dir"], got
     import jaxdem as jd
     from jaxdem import chute, collide, io, measure  # noqa: F401  (submodules import as before)
     from jaxdem import params, scene, simulate, state, integrate

@@ -1,0 +1,65 @@
+"""What collides and how it is simulated (`ImpactSetup`), and the material parameters
+of a setup. Plain Python (no jax): the command line checks a fit against it before the
+engine is imported."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal, Optional
+
+STEPS_PER_CONTACT = 200
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpactSetup:
+    """What collides, and how it is simulated (static).
+
+    Attributes:
+      model: normal law, "hooke", "hertz" or "hertz_lammps" (`jaxdem.Scene.normal`).
+      wall: sphere on the flat wall z = 0 (m_eff = m) instead of two equal spheres
+        (m_eff = m/2).
+      friction: tangential history spring with Coulomb cap and rotation (the scene's
+        switch, independent of the value of mu: a fit may start at mu = 0).
+      tangential_damping: the tangential dashpot gamma_t (friction only).
+      limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`).
+      speed: impact speed |v| (d/tau) of oblique rows without a `speed` value.
+      steps_per_contact: time steps per undamped contact time (dt tied to it).
+      integrator, contact_edges: the engine's (`jaxdem.Scene`); the defaults
+        ("extrapolated", "window") are the smooth second-order choice above; others
+        serve to generate independent data and to show the sawtooth ("sampled").
+      time_step: None (dt tied to t_0 as above) or a fixed dt in tau, as a LAMMPS run
+        would use (with "sampled" edges this shows the sawtooth the defaults remove).
+    """
+
+    model: Literal["hooke", "hertz", "hertz_lammps"] = "hooke"
+    wall: bool = False
+    friction: bool = False
+    tangential_damping: bool = False
+    limit_damping: bool = False
+    speed: float = 1.0
+    steps_per_contact: int = STEPS_PER_CONTACT
+    integrator: Literal["extrapolated", "lammps"] = "extrapolated"
+    contact_edges: Literal["window", "sampled"] = "window"
+    time_step: Optional[float] = None
+
+    def __post_init__(self):
+        if self.model not in ("hooke", "hertz", "hertz_lammps"):
+            raise ValueError(f"model must be 'hooke', 'hertz' or 'hertz_lammps', got {self.model!r}")
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"speed must be > 0 (d/tau), got {self.speed}")
+        if int(self.steps_per_contact) != self.steps_per_contact or self.steps_per_contact < 20:
+            raise ValueError(f"steps_per_contact must be a whole number >= 20, got {self.steps_per_contact}")
+        if self.tangential_damping and not self.friction:
+            raise ValueError("tangential_damping needs friction")
+        if self.time_step is not None and not (math.isfinite(self.time_step) and self.time_step > 0):
+            raise ValueError(f"time_step must be > 0 (tau), got {self.time_step}")
+
+
+def material_names(setup: ImpactSetup) -> tuple:
+    """The material parameters of a setup: k_n (mg/d; Hertz: per sqrt-strain factor),
+    gamma_n (1/tau), and with friction k_t_ratio (k_t/k_n), mu, and gamma_t (1/tau)
+    with the tangential dashpot."""
+    names = ("k_n", "gamma_n")
+    if setup.friction:
+        names += ("k_t_ratio", "mu") + (("gamma_t",) if setup.tangential_damping else ())
+    return names
