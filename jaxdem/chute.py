@@ -179,18 +179,20 @@ def ordered_base(lx, ly):
     return np.stack([x.ravel(), y.ravel(), np.full(x.size, -0.5)], axis=1)
 
 
-def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator, limit_damping, box_z):
+def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator, limit_damping, box_z,
+           rolling=None, twisting=None):
     walls = (PlaneWall(),) if config.base == "smooth" else ()
     return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
                  friction=friction, tangential_damping=tangential_damping, rotation=friction,
                  limit_damping=limit_damping, walls=walls, max_diameter=config.max_diameter,
                  integrator=integrator, monodisperse=config.polydispersity == 0,
-                 frozen_grains=config.base != "smooth")
+                 frozen_grains=config.base != "smooth", rolling=rolling, twisting=twisting)
 
 
 def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
           dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
-          settle_steps=100_000, force_dt=False, dtype=None, progress=False) -> Chute:
+          settle_steps=100_000, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
+          resistance=None) -> Chute:
     """Builds a chute: base, random fill, settling under normal gravity, tilt.
 
     Material defaults are the Silbert reference grain (k_n = 2e5 mg/d, gamma_n = 50/tau,
@@ -198,7 +200,8 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     frictionless scene (no history, no rotation; mu, k_t, gamma_t unused); gamma_t = 0
     (the default) one without the tangential dashpot (`Scene.tangential_damping`).
     Parameters and time step are checked before any work (`force_dt`: accept a time
-    step `validate.check_time_step` refuses). `settle_steps` bounds the
+    step `validate.check_time_step` refuses). `rolling`, `twisting`, `resistance`: the
+    resistance sub-models and their parameters (`collide.collision_setup`). `settle_steps` bounds the
     settling run (it stops earlier once the translational kinetic energy per grain is
     below SETTLE_KE); a pile still moving then is built with a warning that says how far
     it is from settled, and `Chute.settled` False. `progress`: a bar for the settling.
@@ -210,9 +213,10 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     # z extent laying out the cell list (from the config alone, so every seed has the same scene)
     per_layer = int(config.lx // spacing) * int(config.ly // spacing)
     box_z = float(np.ceil(max(2.0 + spacing * (1 + -(-n_flow // per_layer)), 4.0 * (config.max_diameter + 0.2))))
-    scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z)
+    scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
+                   rolling, twisting)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
-                         gravity=(0.0, 0.0, -1.0), dtype=dtype)  # checks the material
+                         gravity=(0.0, 0.0, -1.0), dtype=dtype, **(resistance or {}))  # checks the material
     if settle_steps < 0:
         raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
     extremes = np.array([1.0 - p, 1.0 + p])  # the diameters' bounds: the check is conservative

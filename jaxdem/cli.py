@@ -138,6 +138,9 @@ class UsageError(ValueError):
 
 MATERIAL = dict(k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5)  # Silbert's reference grain
 TANGENTIAL = ("mu", "k_t", "gamma_t")
+# resistance sub-models (Scene.rolling / Scene.twisting) and the options of their parameters
+RESISTANCE = {"rolling": {"sds": ("k_roll", "gamma_roll", "mu_roll")},
+              "twisting": {"sds": ("k_twist", "gamma_twist", "mu_twist"), "marshall": ()}}
 
 
 def _material_arguments(c, dt_default):
@@ -152,6 +155,17 @@ def _material_arguments(c, dt_default):
                         "without sliding resistance, as LAMMPS's xmu = 0)")
     c.add_argument("--frictionless", action="store_true",
                    help="no tangential force at all: no history, no rotation (mu, k_t, gamma_t must not be given)")
+    c.add_argument("--rolling", choices=sorted(RESISTANCE["rolling"]), default=None,
+                   help="rolling resistance (LAMMPS rolling sds: give --k-roll, --gamma-roll, --mu-roll)")
+    c.add_argument("--k-roll", type=_real(0.0), help="rolling spring (mg/d), >= 0")
+    c.add_argument("--gamma-roll", type=_real(0.0), help="rolling dashpot (m/tau), >= 0")
+    c.add_argument("--mu-roll", type=_real(0.0), help="rolling cap coefficient, >= 0")
+    c.add_argument("--twisting", choices=sorted(RESISTANCE["twisting"]), default=None,
+                   help="twisting resistance (sds: give --k-twist, --gamma-twist, --mu-twist; marshall: "
+                        "from the tangential coefficients)")
+    c.add_argument("--k-twist", type=_real(0.0), help="twisting spring (mg d per rad), >= 0")
+    c.add_argument("--gamma-twist", type=_real(0.0), help="twisting dashpot (m d^2/tau), >= 0")
+    c.add_argument("--mu-twist", type=_real(0.0), help="twisting cap (d), >= 0")
     c.add_argument("--dt", type=_real(0.0, low_open=True), default=dt_default,
                    help="time step (tau), > 0; refused above t_c/5 unless --force, warned above t_c/20"
                         + ("" if dt_default else " (default: 1e-4)"))
@@ -170,8 +184,24 @@ def _material(args) -> dict:
         raise UsageError(f"--{given[0].replace('_', '-')} has no effect with --frictionless "
                          "(a frictionless scene has no tangential force)")
     out = {k: default if getattr(args, k) is None else getattr(args, k) for k, default in MATERIAL.items()}
+    models, resistance = {}, {}
+    for slot, choices in RESISTANCE.items():
+        model = getattr(args, slot)
+        names = choices.get(model, ())
+        for name in (n for options in choices.values() for n in options):
+            value = getattr(args, name)
+            if value is not None and name not in names:
+                raise UsageError(f"--{name.replace('_', '-')} needs --{slot} "
+                                 f"{' or '.join(m for m, o in choices.items() if name in o)}")
+        missing = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is None]
+        if missing:
+            raise UsageError(f"--{slot} {model} needs {', '.join(missing)} (no defaults)")
+        if model is not None and args.frictionless:
+            raise UsageError(f"--{slot} needs friction (it acts on rotating grains): drop --frictionless")
+        models[slot] = model
+        resistance.update({n: getattr(args, n) for n in names})
     return dict(out, dt=args.dt, friction=not args.frictionless, limit_damping=args.limit_damping,
-                integrator=args.integrator)
+                integrator=args.integrator, resistance=resistance, **models)
 
 
 # small: a pile that reaches steady flow within minutes on 2 cores (README, Quickstart:
@@ -350,8 +380,10 @@ def _check_time_step(args, material):
     from . import validate as V
     from .params import make_params
     from .scene import Scene
-    scene = Scene(normal=args.model, integrator=material["integrator"], friction=material["friction"])
-    params = make_params(scene, **{k: material[k] for k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")})
+    scene = Scene(normal=args.model, integrator=material["integrator"], friction=material["friction"],
+                  rolling=material["rolling"], twisting=material["twisting"])
+    params = make_params(scene, **{k: material[k] for k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")},
+                         **material["resistance"])
     d = np.array([1.0 - args.polydispersity, 1.0 + args.polydispersity])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the run warns once, when it builds the pile

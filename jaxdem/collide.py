@@ -49,7 +49,8 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
                     v_normal=1.0, v_tangential=0.0, omega=0.0, radius_ratio=1.0, dt=1e-4,
                     wall=False, friction=True, tangential_damping=True, limit_damping=False,
                     integrator="extrapolated",
-                    contact_edges="sampled", force_dt=False, entry_phase=0.5) -> Collision:
+                    contact_edges="sampled", force_dt=False, entry_phase=0.5, rolling=None, twisting=None,
+                    resistance=None) -> Collision:
     """Builds a collision of sphere 0 (d = 1, m = 1) with sphere 1 (radius ratio
     R_1/R_0, same density, at rest) or with the wall z = 0.
 
@@ -63,6 +64,8 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
       xmu = 0).  tangential_damping: the gamma_t dashpot exists
       (`Scene.tangential_damping`; False needs gamma_t = 0).  entry_phase: fraction of a
       step at which the contact starts (the gap is entry_phase * dt * v_normal).
+      rolling, twisting: the scene's resistance sub-models (`Scene`); resistance: their
+      parameters (k_roll, ...; `make_params`).
     """
     V.check_range("v_normal", v_normal, 0.0, low_open=True)
     V.check_finite("v_tangential", v_tangential)
@@ -75,9 +78,10 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
     d_max = 1.0 if wall else 2 * max(r0, r1)
     scene = Scene(box=(1e3, 1e3, 1e3), boundary="free", normal=model, friction=friction,
                   tangential_damping=tangential_damping, limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
-                  neighbor_method="all_pairs", integrator=integrator, contact_edges=contact_edges)
+                  neighbor_method="all_pairs", integrator=integrator, contact_edges=contact_edges,
+                  rolling=rolling, twisting=twisting)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
-                         gravity=(0.0, 0.0, 0.0))
+                         gravity=(0.0, 0.0, 0.0), **(resistance or {}))
     gap = entry_phase * dt * v_normal
     if wall:
         position = [[0.0, 0.0, r0 + gap]]

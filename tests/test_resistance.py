@@ -207,3 +207,25 @@ def test_resistance_parameters_and_history_survive_a_run_file(tmp_path):
     assert scene2 == scene and scene2.contact == scene.contact
     np.testing.assert_array_equal(np.asarray(state2.history), np.asarray(state.history))
     np.testing.assert_array_equal(np.asarray(state2.wall_history), np.asarray(state.wall_history))
+
+
+def test_cli_resistance_options(capsys):
+    """--rolling/--twisting with their parameters reach the scene; a parameter without
+    its sub-model, a sub-model without its parameters, or one with --frictionless is a
+    one-line error (exit 2) before any work."""
+    import json
+
+    from jaxdem.cli import main
+    for argv, message in ((["collide", "--rolling", "sds"], "--rolling sds needs --k-roll, --gamma-roll, --mu-roll"),
+                          (["collide", "--k-roll", "1"], "--k-roll needs --rolling sds"),
+                          (["collide", "--twisting", "marshall", "--k-twist", "1"], "--k-twist needs --twisting sds"),
+                          (["collide", "--frictionless", "--twisting", "marshall"], "--twisting needs friction")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    common = ["collide", "--wall", "--v-tangential", "0.3", "--omega", "-2", "--json"]
+    spins = []
+    for extra in ([], ["--rolling", "sds", "--k-roll", "1e4", "--gamma-roll", "0", "--mu-roll", "0.5"]):
+        assert main(common + extra) == 0
+        spins.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["spin_out"])
+    assert spins[0] != spins[1], spins  # rolling resistance acted on the impact's spin
