@@ -28,7 +28,6 @@ import jax
 if args.x64:
     jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
-import numpy as np
 
 import jaxdem
 from jaxdem import forces as F

@@ -13,7 +13,6 @@ weighted by their impulse window (`contact.impulse_window`).
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import lax
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import warnings
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 WARN_DT_FRACTION = 1.0 / 20.0   # warn when dt > t_c / 20

@@ -15,7 +15,7 @@ import pytest
 
 from jaxdem import chute as CH
 from jaxdem import measure as M
-from jaxdem import PlaneWall, Scene, init_state, make_params, rollout
+from jaxdem import Scene, init_state, make_params
 from jaxdem.forces import kinematics, pair_contacts
 
 SMALL = CH.ChuteConfig(theta=24.0, height=8.0, lx=5.25, ly=5.25, seed=3)

@@ -18,7 +18,6 @@ from .damping import ViscoelasticDamping
 from .edges import impulse_window
 from .normal import HertzNormal, HookeNormal
 from .rolling import SDSRolling
-from .tangential import LinearHistoryTangential
 from .twisting import MarshallTwisting, SDSTwisting
 
 NORMAL = {"hooke": HookeNormal(), "hertz": HertzNormal(), "hertz_lammps": HertzNormal(lammps=True)}
