@@ -54,9 +54,11 @@ def _interleave(c):
     (a (10k, 14, 3) history write: 1.09 ms stacked, 0.55 ms so, one core, in a throwaway
     micro-benchmark)."""
     lane = jnp.arange(len(c))
-    out = c[-1][..., None]
+    columns = [a[..., None] for a in c]
+    masks = [lane == h for h in range(len(c) - 1)]
+    out = columns[-1]
     for h in range(len(c) - 2, -1, -1):
-        out = jnp.where(lane == h, c[h][..., None], out)
+        out = jnp.where(masks[h], columns[h], out)
     return out
 
 
@@ -203,8 +205,9 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
     rel = C.Relative(C.dot(dv_damp, n_full))
     if scene.friction:
         wi = lambda w: None if w is None else tuple(col(c) for c in w)
+        v_step = tuple(col(c) for c in kin.v_step)
         w_i = (wi(kin.w_step), wi(kin.w_damp))
-        slip_step, slip_damp = _slips(scene, tuple(col(c) for c in kin.v_step), dv_damp, n_full, r_i, w_i)
+        slip_step, slip_damp = _slips(scene, v_step, dv_damp, n_full, r_i, w_i)
         spin_step, spin_damp = _spins(scene, w_i, None)
         rel = rel._replace(slip_step=slip_step, slip_damp=slip_damp, spin_step=spin_step, spin_damp=spin_damp)
     out = C.evaluate(scene.contact, params, geom, rel, _components(wall_history, scene.contact))
