@@ -1,7 +1,7 @@
 """The forward model of collision targets: the engine's own binary collision, one per
 table row, as a differentiable function of the material parameters.
 
-Each row is simulated by `jaxdem.collide.measure` (sphere 0, d = 1, m = 1, against an
+Each row is simulated by `jaxdem.scenes.collision.measure` (sphere 0, d = 1, m = 1, against an
 equal sphere at rest or a flat wall), vmapped over the rows. Two choices make the
 observables smooth in the parameters and accurate enough to calibrate the contact law
 itself (not one discretisation of it):
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdem import validate as V
-from jaxdem.collide import Collision, collision_setup, impact_state, measure
+from jaxdem.scenes.collision import Collision, collision_setup, impact_state, measure
 from jaxdem.params import NormalParams, TangentialParams
 
 from .setup import ImpactSetup
@@ -49,7 +49,7 @@ DEFAULT_SIGMA = {"e_n": ("absolute", 1e-3), "t_c": ("relative", 1e-3), "max_over
                  "rebound_angle_deg": ("absolute", 0.1), "vt_ratio": ("absolute", 1e-3),
                  "spin_out": ("rolling", 1e-3)}
 POSITIVE_OBSERVABLES = ("e_n", "t_c", "max_overlap")
-# The `collide.measure` key of each observable, and the observables of each kind.
+# The `collision.measure` key of each observable, and the observables of each kind.
 _MEASURED = {"e_n": "e_n", "t_c": "t_c", "max_overlap": "max_overlap", "rebound_angle_deg": "rebound_angle",
              "vt_ratio": "vt_ratio", "spin_out": "spin_out"}
 KIND_OBSERVABLES = {"restitution": Restitution.OBSERVABLES, "impacts": ObliqueImpacts.OBSERVABLES}
@@ -109,7 +109,7 @@ def row_params(rows: Rows, material: dict, v_n):
 
 
 def simulate(rows: Rows, material: dict) -> dict:
-    """All `collide.measure` outputs per row, (n_rows,) arrays (incl. `separated`)."""
+    """All `collision.measure` outputs per row, (n_rows,) arrays (incl. `separated`)."""
     col = rows.collision
 
     def one(v_n, v_t):

@@ -19,8 +19,8 @@ def plot_result(result: dict, stem: str) -> list:
     stem_profile.png. Returns their paths."""
     import numpy as np
 
-    from jaxdem.plot import _plt
-    plt = _plt()
+    from jaxdem.app.plot import pyplot
+    plt = pyplot()
     written = []
 
     def save(fig, name):

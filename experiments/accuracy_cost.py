@@ -3,7 +3,7 @@ simulated tau for each of jaxdem's accuracy knobs, measured on one machine in on
 
 Knobs (reference in brackets):
 - dt = t_c/10 ... t_c/200 [closed form where there is one, else the finest dt]:
-  e_n and t_c of a head-on Hooke binary collision (`jaxdem.collide.collide`, float64;
+  e_n and t_c of a head-on Hooke binary collision (`jaxdem.scenes.collision.collide`, float64;
   closed forms t_c = pi/sqrt(k_n/m_eff - gamma_n^2/4), e_n = exp(-gamma_n t_c/2),
   m_eff = 1/2), both at dt = t_c/n (t_c/dt an integer: the favourable case of the
   sampled contact edges) and dt = t_c/(n + 1/2); relative total-energy drift of an
@@ -171,7 +171,7 @@ def time_run(ctx, scene, params, state, chunk, n_chunks, observe=None, on_chunk=
 
 
 def collisions(ctx):
-    from jaxdem.collide import collide
+    from jaxdem.scenes.collision import collide
     tc, en = tc_closed(K_N, GAMMA_N), en_closed(K_N, GAMMA_N)
     rows = []
     for n in ctx.cfg["dt_divs"]:
@@ -218,36 +218,13 @@ def gas_config(n, phi, seed, min_sep=1.02):
     return np.asarray(pos), vel, L
 
 
-def gas_energy_fn(scene):
-    """Total energy: translational + rotational kinetic, normal spring 1/2 k_n delta^2 and
-    tangential spring 1/2 k_t |s|^2 per contact (each pair is listed from both sides)."""
-    import jax
-    import jax.numpy as jnp
-    from jaxdem.space import make_space
-    disp, _ = make_space(scene.box, scene.periodic)
-
-    @jax.jit
-    def energy(params, s):
-        n = s.position.shape[0]
-        ke = 0.5 * jnp.sum(s.mass[:, None] * s.velocity ** 2)
-        if s.angular_velocity is not None:
-            ke += 0.5 * jnp.sum(0.4 * s.mass[:, None] * s.radius[:, None] ** 2 * s.angular_velocity ** 2)
-        idx = s.neighbor.idx
-        j = jnp.minimum(idx, n - 1)
-        d = disp(s.position[:, None, :], s.position[j])
-        r = jnp.sqrt(jnp.sum(d * d, axis=-1))
-        delta = jnp.where(idx < n, s.radius[:, None] + s.radius[j] - r, 0.0)
-        touch = delta > 0
-        pe = 0.5 * jnp.sum(jnp.where(touch, 0.5 * params.normal.k_n * delta ** 2, 0.0))
-        if s.history is not None:
-            pe += 0.5 * jnp.sum(jnp.where(touch, 0.5 * params.tangential.k_t * jnp.sum(s.history ** 2, -1), 0.0))
-        return ke + pe
-    return energy
-
-
 def energy_drift(ctx):
+    import functools
+
+    import jax
     import numpy as np
     import jaxdem as jd
+    from jaxdem import analysis as A
     g = ctx.cfg["gas"]
     pos, vel, L = gas_config(g["n"], g["phi"], seed=1)
     tc0 = math.pi / math.sqrt(K_N / 0.5)  # undamped
@@ -255,7 +232,7 @@ def energy_drift(ctx):
     variants = [("frictionless", False, 0.0), ("frictional mu=1e3", True, 1e3)]
     for name, friction, mu in variants:
         scene = jd.Scene(box=(L, L, L), boundary="periodic", friction=friction)
-        energy = gas_energy_fn(scene)
+        energy = jax.jit(functools.partial(A.total_energy, scene))
         for n in ctx.cfg["dt_divs"]:
             # a fixed chunk length for every dt (one compilation per scene): dt = T / (a multiple of it)
             n_steps = g["chunk"] * max(2, round(g["T"] / (tc0 / n) / g["chunk"]))
@@ -285,7 +262,7 @@ def energy_drift(ctx):
 def build_chute(ctx):
     """Builds the chute (float64, dt = 1e-4) and pickles what the other runs start from."""
     import numpy as np
-    from jaxdem import chute as CH
+    from jaxdem.scenes import chute as CH
     c = ctx.cfg["chute"]
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -315,9 +292,9 @@ def load_chute(ctx, variant="full", dt=1e-4, perturb=0.0):
     import jax.numpy as jnp
     import numpy as np
     import jaxdem as jd
-    from jaxdem import chute as CH
-    from jaxdem import neighbors as nb
-    from jaxdem.simulate import initial_forces
+    from jaxdem.scenes import chute as CH
+    from jaxdem.engine import neighbors as nb
+    from jaxdem.engine.rollout import initial_forces
     with open(os.path.join(ctx.tmp, "chute.pkl"), "rb") as f:
         sv = pickle.load(f)
     scene = sv["scene"]
@@ -347,10 +324,10 @@ def load_chute(ctx, variant="full", dt=1e-4, perturb=0.0):
 def chute_run(ctx, chute, dt, label):
     """The chute for chute_T tau at about dt: n_steps is a multiple of the fixed chunk
     length (one compilation per scene for every dt), dt = chute_T / n_steps. <v_x> of
-    the mobile grains after every chunk (`jaxdem.measure.bulk_series`, as `run_chute`
+    the mobile grains after every chunk (`jaxdem.analysis.bulk_series`, as `run_chute`
     samples it) and at the end; wall time per tau without the first chunk."""
     import jax.numpy as jnp
-    from jaxdem import measure as M
+    from jaxdem import analysis as M
     T, c = ctx.cfg["chute_T"], ctx.cfg["chute_chunk"]
     n_steps = c * max(2, round(T / dt / c))
     dt_eff = T / n_steps
@@ -448,7 +425,7 @@ def contact_check_fn(scene, n):
     """observe(state) -> (touching pairs missing from the list, sum of the list's
     reference positions over mobile grains: changes exactly when the list is rebuilt)."""
     import jax.numpy as jnp
-    from jaxdem.space import make_space
+    from jaxdem.engine.space import make_space
     disp, _ = make_space(scene.box, scene.periodic)
 
     def observe(s):
@@ -470,7 +447,7 @@ def contact_check_fn(scene, n):
 
 def with_list(scene, state, extra_capacity=2):
     """state with a fresh neighbour list for `scene` (history carried by partner id)."""
-    from jaxdem import neighbors as nb
+    from jaxdem.engine import neighbors as nb
     new = nb.allocate(scene, state.position, extra_capacity=extra_capacity)
     hist = None if state.history is None else nb.remap_history(state.neighbor.idx, new.idx, state.history)
     return state.replace(neighbor=new, history=hist)
@@ -480,8 +457,8 @@ def all_pairs_force_diff(scene, params, state):
     """max |F_list - F_all_pairs| / max |F_all_pairs| at the state (same kinematics, dt = 0)."""
     import jax.numpy as jnp
     import numpy as np
-    from jaxdem import neighbors as nb
-    from jaxdem.forces import kinematics, total_forces
+    from jaxdem.engine import neighbors as nb
+    from jaxdem.engine.forces import kinematics, total_forces
     ap_scene = scene.replace(neighbor_method="all_pairs", skin=0.0)
     ap = nb.allocate(ap_scene, state.position, extra_capacity=0)
     hist_ap = None if state.history is None else nb.remap_history(state.neighbor.idx, ap.idx, state.history)
@@ -968,7 +945,7 @@ def make_report(R, machine, run, total_s, cli, notes):
              f"{cb['settle_steps']} settling steps, KE/grain at the end {cb['ke_per_grain']:.1e}, "
              f"{cb['build_s']:.0f} s), tilted, then run for T = {R['cfg']['chute_T']:g} tau from that state (tangential "
              f"history carried over) with `jaxdem.run` in chunks of {R['cfg']['chute_chunk']} steps; observable <v_x>(T) = "
-             "mean x-velocity of the mobile grains at the end (`jaxdem.measure.bulk_series`, what `run_chute` samples)")
+             "mean x-velocity of the mobile grains at the end (`jaxdem.analysis.bulk_series`, what `run_chute` samples)")
     L.append("")
 
     # ---- dt

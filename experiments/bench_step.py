@@ -152,8 +152,8 @@ def child_main(args):
     import numpy as np
 
     import jaxdem
-    from jaxdem import neighbors as nb
-    from jaxdem import simulate
+    from jaxdem.engine import neighbors as nb
+    from jaxdem.engine import rollout as simulate
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     wait_budget = [args.max_wait]

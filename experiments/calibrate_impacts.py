@@ -192,8 +192,8 @@ def smoothness():
 
 
 def smoothness_figure(smooth, path):
-    from jaxdem.plot import _plt
-    plt = _plt()
+    from jaxdem.app.plot import pyplot
+    plt = pyplot()
     fig, ax = plt.subplots(2, 2, figsize=(9, 5.5), sharex=True)
     for b, (label, prof) in enumerate(smooth.items()):
         v = np.asarray(prof["value"])

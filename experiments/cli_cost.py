@@ -3,7 +3,7 @@
 Times (wall, best of --reps fresh processes) `jaxdem --help`, an argument error, a range
 error, a missing --out directory (none imports jax), the time-step refusal (imports jax,
 not the engine), and the import of the engine a real command pays (`import
-jaxdem.chute`: jax, jax-md, the package); with --quickstart also the README's quickstart
+jaxdem.scenes.chute`: jax, jax-md, the package); with --quickstart also the README's quickstart
 command in a temporary directory (its wall time, regime and regime_reason). Writes
 experiments/results/cli_cost.md and .json.
 
@@ -30,7 +30,7 @@ CASES = [  # (label, command line, expected exit status)
     ("range error (jaxdem chute --mu -1)", [JAXDEM, "chute", "--mu", "-1"], 2),
     ("missing --out directory", [JAXDEM, "chute", "--out", "/no/such/dir/x.h5"], 2),
     ("time-step refusal (jaxdem chute --dt 1)", [JAXDEM, "chute", "--dt", "1", "--out", "/tmp/x.h5"], 2),
-    ("engine import (python -c 'import jaxdem.chute')", [sys.executable, "-c", "import jaxdem.chute"], 0),
+    ("engine import (python -c 'import jaxdem.scenes.chute')", [sys.executable, "-c", "import jaxdem.scenes.chute"], 0),
 ]
 
 

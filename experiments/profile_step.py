@@ -30,10 +30,10 @@ if args.x64:
 import jax.numpy as jnp
 
 import jaxdem
-from jaxdem import forces as F
-from jaxdem import integrate as I
-from jaxdem import neighbors as nb
-from jaxdem import simulate
+from jaxdem.engine import forces as F
+from jaxdem.engine import integrate as I
+from jaxdem.engine import neighbors as nb
+from jaxdem.engine import rollout as simulate
 from bench_config import cached_pack
 from cpu_load import LoadMeter, wait_for_quiet
 import shutil

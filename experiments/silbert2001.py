@@ -34,8 +34,11 @@ import time
 
 import numpy as np
 
-from jaxdem import chute as CH
+from jaxdem.scenes import chute as CH
+
+from jaxdem.app import chute_run as CR
 from jaxdem import io
+from jaxdem.io import jsonable
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -77,7 +80,7 @@ def members(res, thetas, sample_every):
 
 def per_tau(series, sample_every):
     """A series sampled every `sample_every` steps as one mean per tau."""
-    return CH.M.window_means(series, max(1, TAU_STEPS // sample_every))
+    return M.window_means(series, max(1, TAU_STEPS // sample_every))
 
 
 def pile(c, h, theta, settle):
@@ -89,13 +92,13 @@ def flowing_pile(c, h, settle, sample_every):
     """A settled pile of height h that has flowed at c["flow_theta"] for c["flow_steps"]
     (the start of every map angle), and the <v_x> per tau of that flow."""
     chute = pile(c, h, c["flow_theta"], settle)
-    res = CH.run_chute(chute, c["flow_steps"], sample_every=sample_every, progress=True)
+    res = CR.run_chute(chute, c["flow_steps"], sample_every=sample_every, progress=True)
     return dataclasses.replace(chute, state=res["state"]), per_tau(res["series"]["mean_vx"], sample_every)
 
 
 def run_ensemble(chute, thetas, steps, sample_every, average_last=0.5):
     t0 = time.perf_counter()
-    res = CH.run_chute(chute, steps, sample_every=sample_every, thetas=list(thetas), average_last=average_last,
+    res = CR.run_chute(chute, steps, sample_every=sample_every, thetas=list(thetas), average_last=average_last,
                        progress=True)
     return res, time.perf_counter() - t0
 
@@ -112,16 +115,16 @@ def run_profiles(cfg, settle, sample_every):
             raise SystemExit(f"{path} holds a finished run (its results are in the .json); delete it to rerun")
         sample_every = int(run_file["meta"]["sample_every"])
         print(f"continuing {path} from step {len(run_file['series']['time']) * sample_every}", flush=True)
-        res, resumed = CH.resume_chute(path, progress=True), True
+        res, resumed = CR.resume_chute(path, progress=True), True
     else:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         chute = pile(c, c["height"], c["thetas"][0], settle)
-        meta = CH.run_meta(chute, c["steps"], sample_every=sample_every, thetas=c["thetas"],
+        meta = CR.run_meta(chute, c["steps"], sample_every=sample_every, thetas=c["thetas"],
                            average_last=c["average_last"])
         with io.RunFile(path, chute.scene, chute.params, meta=meta) as writer:
-            res = CH.run_chute(chute, c["steps"], sample_every=sample_every, thetas=list(c["thetas"]),
+            res = CR.run_chute(chute, c["steps"], sample_every=sample_every, thetas=list(c["thetas"]),
                                average_last=c["average_last"], writer=writer, progress=True)
-            writer.write_final(res["profiles"], CH.summary_of(res))
+            writer.write_final(res["profiles"], CR.summary_of(res))
         resumed = False
     return dict(config=c, n_grains=res["n_mobile"], z=res["profiles"]["z"].tolist(),
                 members=members(res, c["thetas"], sample_every), particle_steps_per_s=res["particle_steps_per_s"],
@@ -186,11 +189,11 @@ def run_map(cfg, settle, sample_every):
 
 
 def reclassify(ms):
-    """Regimes of stored members by the current `measure.flow_regime` (windows of a fifth
+    """Regimes of stored members by the current `analysis.flow_regime` (windows of a fifth
     of the run, as `run_chute`), from their per-tau <v_x> series."""
     for m in ms:
         v = m["vx_per_tau"]
-        m["regime"] = CH.M.flow_regime(v, max(1, len(v) // 5))
+        m["regime"] = M.flow_regime(v, max(1, len(v) // 5))
     return ms
 
 
@@ -231,7 +234,7 @@ def drift_text(vx_per_tau, average_last):
     v = np.asarray(vx_per_tau)
     first = int(np.floor(len(v) * (1.0 - average_last)))
     t = np.arange(1, len(v) + 1, dtype=float)
-    drift, error, _, _ = CH.M.relative_drift(t[first:], v[first:], len(v) - first)
+    drift, error, _, _ = M.relative_drift(t[first:], v[first:], len(v) - first)
     return f"{100 * drift:+.2g}% +- {100 * error:.2g}% over the last {len(v) - first} tau"
 
 
@@ -240,7 +243,7 @@ def write_table(parts, path, flag):
              f"Made by `python experiments/silbert2001.py{flag}`. Regimes as the runs reported them, from the <v_x> "
              "series in windows of a fifth of the run: no_flow = last window below 1e-3 d/tau or below a tenth of the "
              "largest window (flowed after tilting, then came to rest: creep); steady = the last three window means "
-             "within 5% (the criterion of that time; `measure.steady_flow` now also asks for 10 flow times, a drift "
+             "within 5% (the criterion of that time; `analysis.steady_flow` now also asks for 10 flow times, a drift "
              "below 10% and the momentum balance); accelerating = rising more than 5% over each of the last two "
              "windows; transient = neither.", ""]
     if "profiles" in parts:
@@ -253,10 +256,10 @@ def write_table(parts, path, flag):
                   f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""] + HEAD
         lines += [row(c["height"], m) for m in p["members"]]
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
-            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in CH.M.window_means(m["vx_per_tau"], 10))
+            f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in M.window_means(m["vx_per_tau"], 10))
             for m in p["members"]), ""]
-        lines += ["Drift of <v_x> over the averaging window (`measure.relative_drift` of the per-tau series, the "
-                  "trend criterion of `measure.steady_flow`: at most 10%; the block stresses of its momentum criterion "
+        lines += ["Drift of <v_x> over the averaging window (`analysis.relative_drift` of the per-tau series, the "
+                  "trend criterion of `analysis.steady_flow`: at most 10%; the block stresses of its momentum criterion "
                   "were not stored): " + "; ".join(
                       f"{m['theta']:g} deg {drift_text(m['vx_per_tau'], c['average_last'])}" for m in p["members"]), ""]
     if "map" in parts:
@@ -271,7 +274,7 @@ def write_table(parts, path, flag):
             lines += [row(float(h), m) for m in r["members"]]
         lines += [""] + [f"h = {float(h):g}: <v_x> per tau at the end of the {c['flow_theta']:g} deg flow "
                          + " ".join(f"{v:.2f}" for v in r["flow_vx_per_tau"][-5:]) + "; per 5 tau after the tilt: "
-                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in CH.M.window_means(m["vx_per_tau"], 5))
+                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in M.window_means(m["vx_per_tau"], 5))
                                      for m in r["members"]) for h, r in mp["heights"].items()]
         lines += ["", "theta_r(h) (midpoint between the steepest stopped angle and the next flowing one, deg): " +
                   ", ".join(f"h = {float(h):g}: {fmt(r['theta_r'], 1)}" for h, r in mp["heights"].items()), ""]
@@ -351,7 +354,7 @@ def main():
             continue
         out = fn(cfg, cfg["settle"], args.sample_every)
         with open(path, "w") as f:
-            json.dump(CH._jsonable(out), f, indent=1)
+            json.dump(jsonable(out), f, indent=1)
     parts = {}
     for part in ("profiles", "map"):
         path = os.path.join(RESULTS, f"{name}_{part}.json")

@@ -46,7 +46,8 @@ def main():
     ap.add_argument("--check", action="store_true",
                     help="run what tests/test_steady_chute.py runs from --out (30 tau) and print its regime and reason")
     args = ap.parse_args()
-    from jaxdem import chute as CH
+    from jaxdem.scenes import chute as CH
+    from jaxdem.app import chute_run as CR
     from jaxdem import io
     if args.extend:
         return extend(args.out, args.extend, args.sample_every)
@@ -59,7 +60,7 @@ def main():
     meta = dict(job="steady_chute", config=json.dumps(dataclasses.asdict(config)), steps=args.steps,
                 sample_every=args.sample_every, z_base=chute.z_base, settle_steps=chute.settle_steps)
     with io.RunFile(args.out, chute.scene, chute.params, meta=meta) as writer:
-        res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, progress=True)
+        res = CR.run_chute(chute, args.steps, sample_every=args.sample_every, progress=True)
         writer.append_series({k: v for k, v in res["series"].items()})
         writer.write_checkpoint(res["state"])
     v = res["series"]["mean_vx"]
@@ -71,13 +72,14 @@ def main():
 def extend(path, steps, sample_every):
     """Runs the stored fixture `steps` further; appends the series (time continuing
     the stored series), replaces the checkpoint, adds the steps to the spin-up count."""
-    from jaxdem import chute as CH
+    from jaxdem.scenes import chute as CH
+    from jaxdem.app import chute_run as CR
     from jaxdem import io
     import numpy as np
     t0 = time.perf_counter()
-    chute, stored = CH.load_chute(path)
+    chute, stored = CR.load_chute(path)
     meta, t_end = stored["meta"], float(stored["series"]["time"][-1])
-    res = CH.run_chute(chute, steps, sample_every=sample_every, progress=True)
+    res = CR.run_chute(chute, steps, sample_every=sample_every, progress=True)
     with io.RunFile(path, mode="a", meta=dict(steps=int(meta["steps"]) + steps)) as writer:
         writer.append_series({k: v + t_end if k == "time" else v for k, v in res["series"].items()})
         writer.write_checkpoint(res["state"])
@@ -92,10 +94,11 @@ def check(path):
     100 samples, profiles over all of them; prints regime, reason and the stress ratio."""
     import jax
     jax.config.update("jax_enable_x64", True)
-    from jaxdem import chute as CH
+    from jaxdem.scenes import chute as CH
+    from jaxdem.app import chute_run as CR
     import numpy as np
-    chute, _ = CH.load_chute(path)
-    res = CH.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
+    chute, _ = CR.load_chute(path)
+    res = CR.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
     print(f"{chute.flow_time:.0f} tau of flow before the run; regime {res['regime']}: {res['regime_reason']}")
     print(f"-sigma_xz/sigma_zz = {res['stress_ratio']:.4f}, tan(theta) = {np.tan(np.deg2rad(chute.config.theta)):.4f}, "
           f"inertia {res['inertia']:.3g}")

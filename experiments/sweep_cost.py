@@ -15,7 +15,9 @@ import time
 
 import numpy as np
 
-from jaxdem import chute as CH
+from jaxdem.scenes import chute as CH
+
+from jaxdem.app import chute_run as CR
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -39,10 +41,10 @@ def main():
     thetas = list(np.linspace(20.0, 28.0, args.members))
     n = int(np.sum(~np.asarray(chute.state.frozen)))
     load0 = os.getloadavg()
-    t_ens, res = timed(lambda: CH.run_chute(chute, args.steps, sample_every=1000, thetas=thetas))
+    t_ens, res = timed(lambda: CR.run_chute(chute, args.steps, sample_every=1000, thetas=thetas))
     t_seq = 0.0
     for th in thetas:
-        t, single = timed(lambda th=th: CH.run_chute(CH.tilt(chute, th), args.steps, sample_every=1000))
+        t, single = timed(lambda th=th: CR.run_chute(CH.tilt(chute, th), args.steps, sample_every=1000))
         t_seq += t
     load1 = os.getloadavg()
     rows = [("ensemble (one compiled call)", t_ens), ("sequential (one call per theta)", t_seq)]

@@ -65,7 +65,9 @@ def short_trajectory(lmp, steps=2000, every=500):
     agree to round-off if their physics is the same."""
     import jax
     import jax.numpy as jnp
-    from jaxdem import chute as CH, io, simulate
+    from jaxdem import io
+    from jaxdem.engine import rollout as simulate
+    from jaxdem.scenes import chute as CH
     jax.config.update("jax_enable_x64", True)
     c = CH.build(CH.ChuteConfig(lx=5.25, ly=5.25, height=4, theta=24), settle_steps=20_000, integrator="lammps")
     st = c.state.replace(history=jnp.zeros_like(c.state.history), velocity=jnp.zeros_like(c.state.velocity),
@@ -103,7 +105,7 @@ def read_dump(path):
 
 
 def binned(z, vx, radius, z0, dz, n_bins, area):
-    """phi(z) and mass-weighted v_x(z) (mass = d^3), centre binning as jaxdem.measure."""
+    """phi(z) and mass-weighted v_x(z) (mass = d^3), centre binning as jaxdem.analysis."""
     b = np.floor((z - z0) / dz).astype(int)
     ok = (b >= 0) & (b < n_bins)
     vol = 4.0 / 3.0 * np.pi * radius ** 3
@@ -134,8 +136,10 @@ def main():
         print("vs_lammps: `lmp` not found (apt-get install -y lammps); skipped")
         return
     n_base_short, n_short, traj = short_trajectory(lmp)
-    from jaxdem import chute as CH
+    from jaxdem.scenes import chute as CH
+    from jaxdem.app import chute_run as CR
     from jaxdem import io
+    from jaxdem.io import jsonable
     k_n, gamma_n, mu, dt = 2e5, 50.0, 0.5, 1e-4
     cfg = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed)
     chute = CH.build(cfg, k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt, integrator="lammps")
@@ -144,7 +148,7 @@ def main():
     n_flow = int(np.sum(~np.asarray(chute.state.frozen)))
 
     t0 = time.perf_counter()
-    res = CH.run_chute(chute, args.steps, sample_every=args.sample_every, dz=dz)
+    res = CR.run_chute(chute, args.steps, sample_every=args.sample_every, dz=dz)
     jax_wall = time.perf_counter() - t0
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -170,21 +174,21 @@ def main():
     prof = res["profiles"]
     window = res["window"]
     lmp_mean = float(np.mean(lmp_series[-window:]))
-    top, surface = CH.M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
-    bulk = CH.M.bulk_slice(prof, 0.0, surface)
+    top, surface = M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
+    bulk = M.bulk_slice(prof, 0.0, surface)
     out = dict(short_trajectory=traj, short_base=n_base_short, short_grains=n_short, window=window,
                sample_every=args.sample_every, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
                jaxdem=dict(mean_vx=res["mean_vx"], regime=res["regime"], phi_bulk=res["phi_bulk"],
                            particle_steps_per_s=n_flow * args.steps / jax_wall, wall_s=jax_wall,
                            series=res["series"]["mean_vx"].tolist(), vx=prof["vx"].tolist(), phi=prof["phi"].tolist()),
-               lammps=dict(mean_vx=lmp_mean, regime=CH.M.flow_regime(lmp_series, window),
+               lammps=dict(mean_vx=lmp_mean, regime=M.flow_regime(lmp_series, window),
                            phi_bulk=float(np.mean(lmp_phi[bulk])), particle_steps_per_s=n_flow * args.steps / lmp_wall,
                            wall_s=lmp_wall, loop=loop, series=lmp_series.tolist(), vx=lmp_vx.tolist(),
                            phi=lmp_phi.tolist()),
                z=prof["z"].tolist(), machine=f"{platform.machine()}, {os.cpu_count()} cores; {proc.args[0]}")
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, "vs_lammps.json"), "w") as f:
-        json.dump(CH._jsonable(out), f, indent=1)
+        json.dump(jsonable(out), f, indent=1)
     print(report(out))
 
 
@@ -192,7 +196,7 @@ def report(out):
     """Writes experiments/results/vs_lammps.md from a run's results (also from a saved
     .json with --report) and returns its text. The steady mean velocity is the mean of
     the <v_x> series over the second half of the run (the span the profiles average)."""
-    from jaxdem import measure as M
+    from jaxdem import analysis as M
     j, l = out["jaxdem"], out["lammps"]
     half = {}
     for name, r in (("jaxdem", j), ("lammps", l)):

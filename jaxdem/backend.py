@@ -2,7 +2,7 @@
 
 - `materialize`: a fusion boundary the physics calls where XLA CPU would otherwise
   recompute an expression in each of its consumers.
-- `CHUNK_COMPILER_OPTIONS`: compiler options of `simulate.run`'s chunks, by whether the
+- `CHUNK_COMPILER_OPTIONS`: compiler options of `engine.rollout.run`'s chunks, by whether the
   scene has friction.
 Other backends ignore both (a `lax.cond` on a true predicate costs nothing there; the
 options are XLA-CPU flags).
@@ -37,3 +37,18 @@ def materialize(tree, always_true):
 CHUNK_COMPILER_OPTIONS = {False: None,
                           True: {"xla_cpu_experimental_ynn_fusion_type": "",
                                  "xla_cpu_copy_insertion_use_region_analysis": True}}
+
+
+def shard_batch(tree, n_members):
+    """Places a batched pytree with its leading axis split over all JAX devices (the
+    batch is padded by repeating the last member to a multiple of the device count).
+    Returns (tree, padded batch size)."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return tree, n_members
+    pad = -n_members % len(devices)
+    if pad:
+        tree = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), tree)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, sharding), n_members + pad

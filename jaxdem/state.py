@@ -24,9 +24,10 @@ class State:
       torque: (N, 3), or None.
       force_prev: (2, N, 3) forces one and two steps earlier (extrapolated integrator), or None.
       torque_prev: (2, N, 3), or None.
-      history: (N, K, 3) elastic tangential displacement per neighbour slot, aligned
+      history: (N, K, H) contact history per neighbour slot (H components: the contact
+        model's `history_slices`, e.g. the elastic tangential displacement), aligned
         with `neighbor.idx`, or None.
-      wall_history: (N, W, 3), or None.
+      wall_history: (N, W, H), or None.
       radius: (N,) d.  mass: (N,) m.  frozen: (N,) bool (not integrated, infinite mass).
       neighbor: jax-md Dense `NeighborList` (idx (N, K), padding index N), or None (N = 1).
       step: int32 steps taken.

@@ -21,7 +21,7 @@ from calibrate.collisions import CollisionModel
 from calibrate.setup import ImpactSetup
 from calibrate.space import ParameterSpace
 from calibrate.targets import ObliqueImpacts, Restitution, TargetError
-from jaxdem.cli import main
+from jaxdem.app.cli import main
 
 K_N, GAMMA_N = 2e5, 50.0
 

@@ -13,10 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem import chute as CH
-from jaxdem import measure as M
+from jaxdem.scenes import chute as CH
+
+from jaxdem.app import chute_run as CR
+from jaxdem import analysis as M
 from jaxdem import Scene, init_state, make_params
-from jaxdem.forces import kinematics, pair_contacts
+from jaxdem.engine.forces import kinematics, pair_contacts
 
 SMALL = CH.ChuteConfig(theta=24.0, height=8.0, lx=5.25, ly=5.25, seed=3)
 
@@ -147,7 +149,7 @@ TAN24 = float(np.tan(np.deg2rad(24.0)))
 
 
 def _steady_flow(v, tau=200.0, h=10.0, flow_time=0.0, ratio=TAN24, inertia=0.0, scatter=0.002, seed=1):
-    """`measure.steady_flow` of a constructed series v over `tau`, averaged over its last
+    """`analysis.steady_flow` of a constructed series v over `tau`, averaged over its last
     half, with block stress ratios and inertia terms scattered by `scatter` about the
     given window values."""
     v = np.asarray(v, float)
@@ -159,7 +161,7 @@ def _steady_flow(v, tau=200.0, h=10.0, flow_time=0.0, ratio=TAN24, inertia=0.0, 
 
 
 def test_steady_flow_criterion_on_constructed_series():
-    """`measure.steady_flow` calls a flow steady only on its stated evidence; each
+    """`analysis.steady_flow` calls a flow steady only on its stated evidence; each
     series below fails one of its criteria (the reason says which)."""
     rng = np.random.default_rng(0)
     t = np.linspace(0.1, 200.0, 2000)
@@ -235,7 +237,7 @@ def test_short_real_run_is_not_called_steady(chute):
     means agree within 10% (a start-up plateau the window rule alone would call steady),
     but a steady flow of this 8 d pile needs hundreds of tau: transient, and the reason
     says how long to run."""
-    res = CH.run_chute(chute, 50_000, sample_every=1000)
+    res = CR.run_chute(chute, 50_000, sample_every=1000)
     v = res["series"]["mean_vx"]
     assert M.flow_regime(v, len(v) // 5, rtol=0.10) == "steady", M.window_means(v, len(v) // 5)
     assert res["regime"] == "transient" and "flow times h/<v_x>" in res["regime_reason"], res["regime_reason"]
@@ -273,9 +275,9 @@ def test_built_chute(chute):
 def test_ensemble_over_tilt_equals_sequential(chute):
     """A vmap sweep over theta in one call follows each member's own trajectory."""
     thetas = [20.0, 26.0]
-    res = CH.run_chute(chute, 2000, sample_every=500, thetas=thetas)
+    res = CR.run_chute(chute, 2000, sample_every=500, thetas=thetas)
     for b, th in enumerate(thetas):
-        single = CH.run_chute(CH.tilt(chute, th), 2000, sample_every=500)
+        single = CR.run_chute(CH.tilt(chute, th), 2000, sample_every=500)
         np.testing.assert_allclose(np.asarray(res["state"].position[b]), np.asarray(single["state"].position),
                                    rtol=0, atol=1e-9)
         np.testing.assert_allclose(res["series"]["mean_vx"][:, b], single["series"]["mean_vx"], rtol=1e-9, atol=1e-12)
@@ -328,7 +330,7 @@ TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000", "--
 
 
 def _cli_json(capsys, argv):
-    from jaxdem.cli import main
+    from jaxdem.app.cli import main
     assert main(argv) == 0
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
@@ -396,7 +398,7 @@ def test_cli_sweep_and_bad_input(tmp_path, capsys):
     assert out["members"] == [[0, 20.0], [0, 26.0], [1, 20.0], [1, 26.0]]
     assert out["theta"] == [20.0, 26.0, 20.0, 26.0] and len(out["regime"]) == 4 and len(out["vx"]) == 4
     assert out["vx"][0] != out["vx"][2]  # different piles
-    from jaxdem.cli import main
+    from jaxdem.app.cli import main
     assert main(["chute", *TINY, "--theta", "95", "--out", str(tmp_path / "x.h5")]) == 2
     assert "theta must be in [0, 90)" in capsys.readouterr().err
 
@@ -404,7 +406,7 @@ def test_cli_sweep_and_bad_input(tmp_path, capsys):
 SHARDED_SWEEP = """
 import json, sys, h5py, jax, numpy as np
 from jaxdem import io
-from jaxdem.cli import main
+from jaxdem.app.cli import main
 out = sys.argv[1]
 job = ["sweep", "--theta", "20,24,28", "--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000",
        "--steps", "1500", "--sample-every", "500", "--float64", "--quiet"]
@@ -455,7 +457,7 @@ def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
 def test_chute_above_theta_max_accelerates_and_stays_finite(chute):
     """Hard case (#4): at 35 deg (above theta_max) the flow accelerates; nothing breaks:
     finite state, no grain lost through the base, no contact dropped (list error clean)."""
-    res = CH.run_chute(CH.tilt(chute, 35.0), 40_000, sample_every=2000)
+    res = CR.run_chute(CH.tilt(chute, 35.0), 40_000, sample_every=2000)
     s = res["state"]
     assert res["regime"] == "accelerating"
     v, t = res["series"]["mean_vx"], res["series"]["time"]

@@ -3,7 +3,7 @@ before the engine is imported or any work starts; files are never lost or overwr
 short runs report what they have.
 
 Through `jaxdem.cli.main(argv)` with capsys. The checks that must not start the
-engine run with `chute.build`, `chute.run_chute` and `collide.collide` replaced by
+engine run with `chute.build`, `chute_run.run_chute` and `collision.collide` replaced by
 functions that fail the test. One tiny chute run (module fixture, ~20 s) serves the
 file tests.
 """
@@ -15,9 +15,10 @@ import sys
 import numpy as np
 import pytest
 
-from jaxdem import chute as CH
-from jaxdem import collide as C
-from jaxdem.cli import build_parser, main
+from jaxdem.app import chute_run as CR
+from jaxdem.app.cli import build_parser, main
+from jaxdem.scenes import chute as CH
+from jaxdem.scenes import collision as C
 
 TINY = ["--lx", "4", "--ly", "4", "--height", "3", "--sample-every", "500"]
 FIXTURE = os.path.join(os.path.dirname(__file__), "data", "steady_chute.h5")
@@ -28,7 +29,7 @@ def no_engine(monkeypatch):
     """The engine's entry points fail the test if a check lets a job start."""
     def ran(*args, **kwargs):
         raise AssertionError("the job started")
-    for module, name in ((CH, "build"), (CH, "run_chute"), (CH, "resume_chute"), (C, "collide")):
+    for module, name in ((CH, "build"), (CR, "run_chute"), (CR, "resume_chute"), (C, "collide")):
         monkeypatch.setattr(module, name, ran)
 
 
@@ -120,7 +121,7 @@ def test_help_version_and_defaults(capsys):
 
 FAST = """
 import json, sys, time
-from jaxdem.cli import main
+from jaxdem.app.cli import main
 t0 = time.perf_counter()
 codes = [main(argv) for argv in (["--help"], ["chute", "--help"], ["--version"], ["chute", "--mu", "-1"],
                                  ["sweep", "--theta", "20,95"], ["chute", "--steps", "1500"],
@@ -129,7 +130,7 @@ codes = [main(argv) for argv in (["--help"], ["chute", "--help"], ["--version"],
                                  ["calibrate", "impacts", "--data", "/no/such/t.csv", "--fit", "mu"],
                                  ["plot", "/no/such/run.h5"])]
 seconds = time.perf_counter() - t0
-engine = sorted(m for m in ("jax", "jax_md", "jaxdem.chute", "jaxdem.simulate") if m in sys.modules)
+engine = sorted(m for m in ("jax", "jax_md", "jaxdem.scenes.chute", "jaxdem.engine.rollout") if m in sys.modules)
 import jaxdem
 print(json.dumps(dict(codes=codes, engine=engine, seconds=seconds, dir="Scene" in dir(jaxdem))), file=sys.stderr)
 """
@@ -143,8 +144,9 @@ def test_help_and_argument_errors_do_not_import_the_engine():
     got = json.loads(p.stderr.strip().splitlines()[-1])
     assert got["codes"] == [0, 0, 0, 2, 2, 2, 2, 2, 0, 2, 2, 2] and got["engine"] == [] and got["dir"], got
     import jaxdem as jd
-    from jaxdem import chute, collide, io, measure  # noqa: F401  (submodules import as before)
-    from jaxdem import params, scene, simulate, state, integrate
+    from jaxdem import analysis, io, params, scene, state  # noqa: F401  (sub-packages import as before)
+    from jaxdem.engine import integrate, rollout as simulate
+    from jaxdem.scenes import chute, collision  # noqa: F401
     for name, module in (("Scene", scene), ("PlaneWall", scene), ("make_params", params), ("Params", params),
                          ("NormalParams", params), ("TangentialParams", params), ("State", state),
                          ("init_state", simulate), ("initial_forces", simulate), ("run", simulate),
@@ -253,7 +255,7 @@ def test_profiles_plot_has_a_title_and_skips_empty_slabs(one_chunk_run, monkeypa
     the stress ratio drawn only for slabs grains visited (not as 0 above the pile)."""
     import matplotlib.figure
     from jaxdem import io
-    from jaxdem.plot import plot_file
+    from jaxdem.app.plot import plot_file
     out, *_ = one_chunk_run
     saved = {}
     original = matplotlib.figure.Figure.savefig

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxdem.collide import collide, collision_setup
+from jaxdem.scenes.collision import collide, collision_setup
 
 HOOKE_CASES = [(2e5, 50.0), (2e5, 272.5), (2e5, 498.5), (2e7, 500.0)]
 

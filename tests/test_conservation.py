@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
+from jaxdem import analysis as A
 
 N_GAS = 40
 BOX = 6.0  # every side >= 3 (max_diameter + skin) = 3.3 for the cell list
@@ -64,20 +65,17 @@ def _pair_geometry(s, box):
     return idx, d, r, contact, jnp.where(contact, rsum - r, 0.0)
 
 
-def energy_observer(box, k_n, k_t):
+def energy_observer(scene, params, k_t):
+    """Total energy (`analysis.total_energy`) and, per neighbour slot, the partner index,
+    the tangential spring's energy (each pair listed twice, half each) and the positions."""
+    box = jnp.asarray(scene.box)
+
     def observe(s):
-        ke = 0.5 * jnp.sum(s.mass[:, None] * s.velocity ** 2)
-        if s.angular_velocity is not None:
-            inertia = 0.4 * s.mass * s.radius ** 2
-            ke = ke + 0.5 * jnp.sum(inertia[:, None] * s.angular_velocity ** 2)
-        idx, _, _, contact, overlap = _pair_geometry(s, box)
-        # full list: every pair appears twice -> factor 1/2 on 0.5 k delta^2
-        pe = 0.25 * k_n * jnp.sum(overlap ** 2)
+        idx, _, _, contact, _ = _pair_geometry(s, box)
         spring = jnp.zeros(idx.shape, s.position.dtype)
         if s.history is not None:
             spring = jnp.where(contact, 0.25 * k_t * jnp.sum(s.history ** 2, -1), 0.0)
-            pe = pe + jnp.sum(spring)
-        return ke + pe, idx, spring, s.position
+        return A.total_energy(scene, params, s), idx, spring, s.position
     return observe
 
 
@@ -101,7 +99,7 @@ def run_gas(friction, div, t_end=3.0, seed=0):
     params = jd.make_params(scene, k_n=K_N, gamma_n=0.0, gamma_t=0.0, mu=1e6, dt=dt, gravity=(0.0, 0.0, 0.0))
     x, v, w = random_gas(N_GAS, BOX, seed)
     state = jd.init_state(scene, params, x, 0.5, velocity=v, angular_velocity=w if friction else None)
-    observe = energy_observer(BOX, K_N, K_T)
+    observe = energy_observer(scene, params, K_T)
     e0 = float(observe(state)[0])
     n = int(round(t_end / dt))
     _, (energy, idx, spring, pos), _ = jd.run(scene, params, state, n, observe=observe, chunk=n)

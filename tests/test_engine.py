@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import integrate, neighbors as nb
-from jaxdem.simulate import stack_states
+from jaxdem.engine import integrate, neighbors as nb
+from jaxdem.engine.rollout import stack_states
 
 
 def bumpy_chute(skin, n_mobile=4, theta=55.0, g=20.0):
@@ -53,7 +53,7 @@ def test_history_survives_rebuilds():
 def test_while_loop_steps_equal_the_scan(observe_every):
     """`run`'s while-loop steps (rollout scan=False) are the scan's steps bit for bit:
     same rebuilds, history and state, with and without observations; also as `run`
-    compiles them (its chunk compiler options, `simulate._CHUNK_JIT`). Parameters are
+    compiles them (its chunk compiler options, `rollout._CHUNK_JIT`). Parameters are
     jit arguments, as in `run` (closed over as constants, XLA folds them differently)."""
     sc, p, s = bumpy_chute(0.1)
     kw = dict(observe=None if observe_every is None else observe, observe_every=observe_every or 1)

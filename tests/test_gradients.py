@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem.collide import collision_setup, measure
+from jaxdem.scenes.collision import collision_setup, measure
 
 K_N, GAMMA_N = 2e5, 50.0
 

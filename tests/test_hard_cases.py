@@ -13,7 +13,7 @@ Hookean closed form (m_eff = m_i m_j/(m_i + m_j), 1/2 for two unit grains, m for
     w = sqrt(k_n/m_eff - gamma_n^2/4),  t_c = pi/w,  e_n = exp(-gamma_n t_c/2).
 gamma_n proportional to sqrt(k_n) keeps e_n fixed (50 at k_n = 2e5: e_n = 0.883).
 
-The chute above theta_max belongs to the chute scene (jaxdem/chute.py, tests/test_chute.py).
+The chute above theta_max belongs to the chute scene (jaxdem/scenes/chute.py, tests/test_chute.py).
 """
 import functools
 import math
@@ -25,8 +25,9 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
+from jaxdem import analysis as A
 from jaxdem import validate as V
-from jaxdem.collide import Collision, collision_setup, measure
+from jaxdem.scenes.collision import Collision, collision_setup, measure
 
 K_REF, GAMMA_REF = 2e5, 50.0  # Silbert (2001) reference grain, e_n = 0.883
 GAMMA_026 = 498.5             # e_n = 0.26 at k_n = 2e5 (the talk's most dissipative grain)
@@ -122,36 +123,6 @@ def ke_per_grain(s):
     return jnp.mean(0.5 * s.mass * jnp.sum(s.velocity ** 2, -1))
 
 
-def total_energy_fn(scene, params):
-    """E = translational + rotational KE + gravitational + normal and tangential spring
-    energy (Hooke; full neighbour list: each pair twice; one floor wall at z = 0).
-    Non-increasing in a damped system (broken contacts only drop spring energy); a rise
-    is energy creep."""
-    k_n, k_t = params.normal.k_n, params.tangential.k_t
-    box = jnp.asarray(scene.box)
-    periodic = jnp.asarray(scene.periodic)
-
-    def energy(s):
-        n = s.position.shape[0]
-        idx = s.neighbor.idx
-        j = jnp.where(idx < n, idx, 0)
-        d = s.position[:, None, :] - s.position[j]
-        d = jnp.where(periodic, d - box * jnp.round(d / box), d)
-        r = jnp.sqrt(jnp.sum(d * d, -1))
-        rsum = s.radius[:, None] + s.radius[j]
-        contact = (idx < n) & (r < rsum)
-        e_pair = 0.25 * k_n * jnp.sum(jnp.where(contact, rsum - r, 0.0) ** 2)
-        e_pair += 0.25 * k_t * jnp.sum(jnp.where(contact[..., None], s.history, 0.0) ** 2)
-        overlap_w = jnp.maximum(s.radius - s.position[:, 2], 0.0)
-        e_wall = 0.5 * k_n * jnp.sum(overlap_w ** 2) + 0.5 * k_t * jnp.sum(
-            jnp.where((overlap_w > 0)[:, None], s.wall_history[:, 0], 0.0) ** 2)
-        kin = 0.5 * jnp.sum(s.mass * jnp.sum(s.velocity ** 2, -1))
-        kin += 0.5 * jnp.sum(0.4 * s.mass * s.radius ** 2 * jnp.sum(s.angular_velocity ** 2, -1))
-        grav = -jnp.sum(s.mass * (s.position @ params.gravity))
-        return kin + grav + e_pair + e_wall
-    return energy
-
-
 # ==================================================================== binary collisions
 # Module-level jitted runners with static scenes: cases with the same scene and step
 # count share one compilation (compiles dominate the binary-collision cases).
@@ -171,7 +142,7 @@ def rollout_collision(col, observe=None):
 
 
 def measure_collision(col):
-    """`collide.measure` of `col` as plain floats."""
+    """`collision.measure` of `col` as plain floats."""
     return {k: float(v) for k, v in _measure(col.scene, col.n_steps, col.wall, col.params, col.state).items()}
 
 
@@ -553,7 +524,7 @@ def stiff_chain():
         k_n = target
         t_c, e_n = hooke_closed_form(k_n, scaled_gamma(k_n))
         p = jd.make_params(scene, k_n=k_n, gamma_n=scaled_gamma(k_n), dt=t_c / 50)
-        energy = total_energy_fn(scene, p)
+        energy = functools.partial(A.total_energy, scene, p)
         start = state
         state, (ke, e_tot), grown = jd.run(scene, p, state, HOLD_STEPS, chunk=HOLD_STEPS,
                                            observe=lambda s: (ke_per_grain(s), energy(s)))

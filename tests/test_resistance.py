@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import integrate, io
+from jaxdem import io
+from jaxdem.engine import integrate
 
 from test_engine import count_eqns
 
@@ -215,7 +216,7 @@ def test_cli_resistance_options(capsys):
     one-line error (exit 2) before any work."""
     import json
 
-    from jaxdem.cli import main
+    from jaxdem.app.cli import main
     for argv, message in ((["collide", "--rolling", "sds"], "--rolling sds needs --k-roll, --gamma-roll, --mu-roll"),
                           (["collide", "--k-roll", "1"], "--k-roll needs --rolling sds"),
                           (["collide", "--twisting", "marshall", "--k-twist", "1"], "--k-twist needs --twisting sds"),

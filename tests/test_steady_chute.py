@@ -19,8 +19,10 @@ import os
 import numpy as np
 import pytest
 
-from jaxdem import chute as CH
-from jaxdem import measure as M
+from jaxdem.scenes import chute as CH
+
+from jaxdem.app import chute_run as CR
+from jaxdem import analysis as M
 
 pytestmark = pytest.mark.slow  # ~2 min: 30 tau of flow
 
@@ -29,13 +31,13 @@ FIXTURE = os.path.join(os.path.dirname(__file__), "data", "steady_chute.h5")
 
 @pytest.fixture(scope="module")
 def steady_run():
-    chute, _ = CH.load_chute(FIXTURE)
+    chute, _ = CR.load_chute(FIXTURE)
     # 30 tau in 100 samples; profiles averaged over all of them; 5 windows of 6 tau
-    return chute, CH.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
+    return chute, CR.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
 
 
 def test_steady_flow_regime(steady_run):
-    """Steady by `measure.flow_regime` with rtol = 10% over three 10 tau windows: in
+    """Steady by `analysis.flow_regime` with rtol = 10% over three 10 tau windows: in
     steady flow this pile's window means fluctuate by up to ~7% (a throwaway LAMMPS run
     of the same pile size over 200 tau: every set of three consecutive 4-10 tau windows
     was within 10%; 5% held for 80-90% of them), so the default 5% would flag noise as
@@ -48,7 +50,7 @@ def test_steady_flow_regime(steady_run):
 
 
 def test_steady_flow_is_steady_by_the_run_criterion(steady_run):
-    """The regime the run itself reports (`measure.steady_flow`): steady, on its stated
+    """The regime the run itself reports (`analysis.steady_flow`): steady, on its stated
     evidence: 175 tau of flow (145 before the run, from the file), about 22 flow times
     h/<v_x>; <v_x> drifted +8% +- 4% over the 30 tau (below the 10% tolerance); the
     balance -sigma_xz/sigma_zz = tan(theta) - I held and I was zero within its error

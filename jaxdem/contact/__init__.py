@@ -4,6 +4,6 @@ geometry they share (`geometry`), the treatment of contact edges between steps
 (`edges`) and 3-vector helpers (`vectors`)."""
 from .edges import impulse_window, slip_time
 from .geometry import Geometry, Relative
-from .model import NORMAL, ROLLING, TWISTING, ContactModel, ContactOut, evaluate
+from .model import NORMAL, ROLLING, TWISTING, ContactModel, ContactOut, evaluate, stored_energy
 from .parameters import Parameter
 from .vectors import add, cross, dot, project, safe_sqrt, scale, sub

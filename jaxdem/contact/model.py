@@ -118,3 +118,20 @@ def evaluate(model: ContactModel, params, geom, rel, history) -> ContactOut:
             torque = t if torque is None else tuple(a + b for a, b in zip(torque, t))
             new.extend(h)
     return ContactOut(phi * f_n, f_t, torque, tuple(new))
+
+
+def stored_energy(model: ContactModel, params, geom, history):
+    """Elastic energy stored in each contact (mg d): the normal spring's plus the
+    tangential, rolling and twisting springs' (`energy` of each filled slot), zero where
+    there is no contact. Same arguments as `evaluate` (no relative velocities)."""
+    overlap = jnp.where(geom.contact, geom.overlap, 0.0)
+    e = model.normal.energy(params.normal.k_n, overlap, geom.r_eff)
+    if model.tangential is not None:
+        parts = {s: history[sl] for s, sl in model.history_slices().items()}
+        e = e + model.tangential.energy(params, model.normal.prefactor(overlap, geom.contact, geom.r_eff),
+                                        parts["tangential"])
+        for slot in ("rolling", "twisting"):
+            sub = getattr(model, slot)
+            if sub is not None:
+                e = e + sub.energy(params, geom, parts[slot])
+    return jnp.where(geom.contact, e, 0.0)

@@ -29,6 +29,10 @@ class HookeNormal:
     def prefactor(self, overlap, mask, r_eff):
         return None
 
+    def energy(self, k_n, overlap, r_eff):
+        """Elastic energy k_n overlap^2 / 2 (mg d)."""
+        return 0.5 * k_n * overlap * overlap
+
     def contact_time(self, k_n, gamma_n, m_eff, r_eff, impact_speed):
         """pi / sqrt(k_n/m_eff - gamma_n^2/4) (tau); the undamped value when overdamped."""
         w2 = k_n / m_eff - 0.25 * gamma_n ** 2
@@ -55,6 +59,10 @@ class HertzNormal:
 
     def prefactor(self, overlap, mask, r_eff):
         return safe_sqrt(overlap * r_eff if self.lammps else overlap, mask & (overlap > 0))
+
+    def energy(self, k_n, overlap, r_eff):
+        """Elastic energy (2/5) k overlap^(5/2) (mg d), k = `stiffness`."""
+        return 0.4 * self.stiffness(k_n, r_eff) * overlap * overlap * safe_sqrt(overlap, overlap > 0)
 
     def stiffness(self, k_n, r_eff):
         """k of F = k overlap^(3/2)."""

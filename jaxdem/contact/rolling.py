@@ -32,6 +32,10 @@ class SDSRolling:
     history_size = 3
     parameters = (K_ROLL, GAMMA_ROLL, MU_ROLL)
 
+    def energy(self, params, geom, history):
+        """Energy of the rolling spring, k_roll |xi|^2 / 2 (mg d)."""
+        return 0.5 * params.rolling.k_roll * dot(history, history)
+
     def torque(self, params, geom, spin_step, spin_damp, history, f_n, phi, dt, edges, v_n):
         """Torque (vector, mg d) on grain i and the new rolling spring xi (vector, d);
         zero outside `geom.contact`. spin_*: w_i - w_j (rad/tau)."""

@@ -36,6 +36,11 @@ class LinearHistoryTangential:
     def parameters(self):
         return (K_T, GAMMA_T, MU) if self.dashpot else (K_T, MU)
 
+    def energy(self, params, pref, history):
+        """Energy of the spring, f k_t |s|^2 / 2 (mg d) at the current prefactor f."""
+        e = 0.5 * params.tangential.k_t * dot(history, history)
+        return e if pref is None else pref * e
+
     def force(self, params, geom, slip_step, slip_damp, history, f_n, pref, phi, dt, edges, v_n):
         """Tangential force (vector, mg) on grain i, the new spring s (vector, d), and
         f_n as used (written once: `backend.materialize`). Zero outside `geom.contact`."""

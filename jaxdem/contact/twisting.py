@@ -41,6 +41,10 @@ class SDSTwisting:
     history_size = 1
     parameters = (K_TWIST, GAMMA_TWIST, MU_TWIST)
 
+    def energy(self, params, geom, history):
+        """Energy of the twisting spring, k_twist theta^2 / 2 (mg d)."""
+        return 0.5 * params.twisting.k_twist * history[0] * history[0]
+
     def torque(self, params, geom, spin_step, spin_damp, history, f_n, phi, dt, edges, v_n):
         tw = params.twisting
         return _twist(tw.k_twist, tw.gamma_twist, tw.mu_twist, geom, spin_step, spin_damp, history, f_n, phi,
@@ -56,6 +60,11 @@ class MarshallTwisting:
     name = "marshall"
     history_size = 1
     parameters = ()
+
+    def energy(self, params, geom, history):
+        """Energy of the twisting spring, (k_t a^2 / 2) theta^2 / 2 (mg d)."""
+        a2 = jnp.where(geom.contact, geom.overlap * geom.r_eff, 0.0)
+        return 0.25 * params.tangential.k_t * a2 * history[0] * history[0]
 
     def torque(self, params, geom, spin_step, spin_damp, history, f_n, phi, dt, edges, v_n):
         tp = params.tangential

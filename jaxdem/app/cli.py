@@ -19,7 +19,7 @@ import re
 import sys
 import warnings
 
-from . import __version__
+from .. import __version__
 
 # ---------------------------------------------------------------- option values
 
@@ -377,9 +377,9 @@ def _check_time_step(args, material):
     (validate, params), not the engine."""
     import numpy as np
 
-    from . import validate as V
-    from .params import make_params
-    from .scene import Scene
+    from .. import validate as V
+    from ..params import make_params
+    from ..scene import Scene
     scene = Scene(normal=args.model, integrator=material["integrator"], friction=material["friction"],
                   rolling=material["rolling"], twisting=material["twisting"])
     params = make_params(scene, **{k: material[k] for k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")},
@@ -402,7 +402,7 @@ def _x64(args):
 def _collide(args):
     material = _material(args)
     _x64(args)
-    from .collide import collide
+    from ..scenes.collision import collide
     res = collide(model=args.model, **material, v_normal=args.v_normal, v_tangential=args.v_tangential,
                   omega=args.omega, radius_ratio=args.radius_ratio, wall=args.wall, force_dt=args.force,
                   contact_edges=args.contact_edges)
@@ -419,7 +419,7 @@ def _collide(args):
 
 def _build(args, material, theta, seed):
     """The settled, tilted chute of the options."""
-    from . import chute as CH
+    from ..scenes import chute as CH
     config = CH.ChuteConfig(theta=theta, height=args.height, lx=args.lx, ly=args.ly, base=args.base,
                             polydispersity=args.polydispersity, seed=seed)
     if not args.quiet:
@@ -430,8 +430,8 @@ def _build(args, material, theta, seed):
 
 
 def _run_chute_job(args, material, thetas=None, seeds=(0,)):
-    from . import chute as CH
-    from . import io
+    from .. import io
+    from . import chute_run as CH
     first, *others = [_build(args, material, args.theta if thetas is None else thetas[0], s) for s in seeds]
     meta = CH.run_meta(first, args.steps, sample_every=args.sample_every, dz=args.dz,
                        snapshot_every=args.snapshot_every, profile_every=args.profile_every, thetas=thetas,
@@ -467,7 +467,7 @@ def _resume(args):
     with h5py.File(args.resume, "r") as f:
         args.float64 = bool(f.attrs.get("float64", False))  # the run's precision
     _x64(args)
-    from . import chute as CH
+    from . import chute_run as CH
     res = CH.resume_chute(args.resume, progress=not args.quiet)
     return _finish(args, CH.summary_of(res), args.resume)
 

@@ -12,13 +12,14 @@ import os
 
 import numpy as np
 
-from . import io
+from .. import io
 
 REGIME_STYLE = {"no_flow": ("s", "tab:gray"), "steady": ("o", "tab:blue"),
                 "accelerating": ("^", "tab:red"), "transient": ("d", "tab:orange")}
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (imported on first plot)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -26,7 +27,7 @@ def _plt():
 
 
 def _averaging_window(run):
-    """'t0-t1' (tau): the part of the run the profiles average (`chute.run_chute`)."""
+    """'t0-t1' (tau): the part of the run the profiles average (`chute_run.run_chute`)."""
     meta = run["meta"]
     n_samples = int(meta["steps"]) // int(meta["sample_every"])
     first = int(np.floor(n_samples * (1.0 - float(meta.get("average_last", 0.5)))))
@@ -43,7 +44,7 @@ def plot_file(path, out_dir=None):
     stem = os.path.join(out_dir or os.path.dirname(os.path.abspath(path)), os.path.splitext(os.path.basename(path))[0])
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
-    plt = _plt()
+    plt = pyplot()
     written = []
     sweep = isinstance(summary.get("theta"), list)
 

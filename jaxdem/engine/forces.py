@@ -14,10 +14,10 @@ from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 
-from . import contact as C
-from .backend import materialize
-from .params import Params
-from .scene import PRECONTACT_MARGIN, Scene
+from .. import contact as C
+from ..backend import materialize
+from ..params import Params
+from ..scene import PRECONTACT_MARGIN, Scene
 from .space import minimum_image
 
 
@@ -62,7 +62,8 @@ def _interleave(c):
     return out
 
 
-def _components(history, model):
+def components(history, model):
+    """The (..., H) contact history as a tuple of its H component arrays (None without history)."""
     return None if history is None else tuple(history[..., h] for h in range(model.history_size))
 
 
@@ -121,14 +122,10 @@ def _row_sums(out, n, r_i):
     return force, jnp.stack([jnp.sum(c, axis=1) for c in tau], axis=-1)
 
 
-def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
-    """Per-slot grain-grain contacts over a Dense neighbour list idx (N, K), padding N.
-
-    Returns:
-      (branch vector x_i - x_j (minimum image) as an (N, K) component tuple, d;
-       unit normal tuple; `contact.ContactOut` on grain i from slot k, zero on
-       padding and non-contacts).
-    """
+def pair_geometry(scene: Scene, params: Params, kin: Kinematics, idx):
+    """Grain-grain contact geometry per slot of a Dense neighbour list idx (N, K),
+    padding N. Returns (branch vector x_i - x_j (minimum image) as an (N, K) component
+    tuple, d; `contact.Geometry`; `contact.Relative`)."""
     n_part = idx.shape[0]
     valid = idx < n_part
     # Per-grain inputs written once: XLA CPU otherwise fuses their producers (e.g. the
@@ -174,7 +171,19 @@ def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
         if scene.contact.spins:
             spin_step, spin_damp = _spins(scene, w_i, w_j)
             rel = rel._replace(spin_step=spin_step, spin_damp=spin_damp)
-    return d, n, C.evaluate(scene.contact, params, geom, rel, _components(history, scene.contact))
+    return d, geom, rel
+
+
+def pair_contacts(scene: Scene, params: Params, kin: Kinematics, idx, history):
+    """Per-slot grain-grain contacts over a Dense neighbour list idx (N, K), padding N.
+
+    Returns:
+      (branch vector x_i - x_j (minimum image) as an (N, K) component tuple, d;
+       unit normal tuple; `contact.ContactOut` on grain i from slot k, zero on
+       padding and non-contacts).
+    """
+    d, geom, rel = pair_geometry(scene, params, kin, idx)
+    return d, geom.normal, C.evaluate(scene.contact, params, geom, rel, components(history, scene.contact))
 
 
 def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> Forces:
@@ -185,8 +194,9 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     return Forces(force, torque, new_hist, None)
 
 
-def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> Forces:
-    """Grain-wall contacts on (N, W): same law, R_wall -> infinity, m_eff = m_i."""
+def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
+    """Grain-wall contact geometry on (N, W) (R_wall -> infinity, m_eff = m_i):
+    (`contact.Geometry`, `contact.Relative`)."""
     normals = [w.normal for w in scene.walls]
     n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
     col = lambda a: a[:, None]
@@ -210,8 +220,14 @@ def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> 
         slip_step, slip_damp = _slips(scene, v_step, dv_damp, n_full, r_i, w_i)
         spin_step, spin_damp = _spins(scene, w_i, None)
         rel = rel._replace(slip_step=slip_step, slip_damp=slip_damp, spin_step=spin_step, spin_damp=spin_damp)
-    out = C.evaluate(scene.contact, params, geom, rel, _components(wall_history, scene.contact))
-    force, torque = _row_sums(out, n_full, r_i if scene.rotation else None)
+    return geom, rel
+
+
+def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> Forces:
+    """Grain-wall contacts on (N, W): same law, R_wall -> infinity, m_eff = m_i."""
+    geom, rel = wall_geometry(scene, params, kin)
+    out = C.evaluate(scene.contact, params, geom, rel, components(wall_history, scene.contact))
+    force, torque = _row_sums(out, geom.normal, kin.radius[:, None] if scene.rotation else None)
     new_hist = None if out.history is None else _interleave(out.history)
     return Forces(force, torque, None, new_hist)
 

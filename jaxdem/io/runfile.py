@@ -1,4 +1,4 @@
-"""Run files (HDF5), bit-exact restarts, and LAMMPS / extended-XYZ export.
+"""Run files (HDF5) and bit-exact restarts.
 
 HDF5 run file schema (units in d, m, tau = sqrt(d/g), mg; every dataset has a `units`
 attribute, "1" for dimensionless and index data):
@@ -37,7 +37,6 @@ crash-consistency guarantee outside SWMR mode, which cannot create groups).
 from __future__ import annotations
 
 import dataclasses
-import importlib.metadata
 import json
 from typing import Optional
 
@@ -47,10 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
 
-from . import neighbors as nb
-from .params import GROUPS, NormalParams, Params, TangentialParams
-from .scene import PlaneWall, Scene
-from .state import State
+from .. import __version__
+from ..engine import neighbors as nb
+from ..params import GROUPS, NormalParams, Params, TangentialParams
+from ..scene import PlaneWall, Scene
+from ..state import State
 
 UNITS = {  # default `units` attribute by dataset name
     "time": "tau", "step": "1", "position": "d", "velocity": "d/tau", "angular_velocity": "rad/tau",
@@ -71,13 +71,6 @@ def _units(name: str, units: Optional[dict]) -> str:
     if name not in UNITS:
         raise ValueError(f"no units known for {name!r}: pass units={{{name!r}: ...}}")
     return UNITS[name]
-
-
-def _version() -> str:
-    try:
-        return importlib.metadata.version("jaxdem")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def scene_to_json(scene: Scene) -> str:
@@ -170,7 +163,7 @@ class RunFile:
             else:
                 if scene is None or params is None:
                     raise ValueError("a new run file needs scene and params")
-                attrs.update(jaxdem_version=_version(), scene=scene_to_json(scene), params=params_to_json(params))
+                attrs.update(jaxdem_version=__version__, scene=scene_to_json(scene), params=params_to_json(params))
             attrs.update(meta or {})
             self._file.flush()
         except BaseException:
@@ -384,82 +377,3 @@ def read_run(path) -> dict:
                 out["snapshots"][int(g.attrs["step"])] = {"time": float(g.attrs["time"]),
                                                           **{k: ds[()] for k, ds in g.items()}}
     return out
-
-
-def _bounds(state: State, scene: Scene) -> np.ndarray:
-    """(3, 2) box bounds (d): [0, L] along periodic axes; along free axes the scene
-    extent widened to hold every grain (centre +- radius)."""
-    x, r = np.asarray(state.position, float), np.asarray(state.radius, float)[:, None]
-    lo = np.where(scene.periodic, 0.0, np.minimum(0.0, (x - r).min(0)))
-    hi = np.where(scene.periodic, scene.box, np.maximum(scene.box, (x + r).max(0)))
-    return np.stack([lo, hi], axis=1)
-
-
-def _columns(*arrays) -> np.ndarray:
-    return np.concatenate([np.asarray(a, float).reshape(len(arrays[0]), -1) for a in arrays], axis=1)
-
-
-def _write_rows(f, first_columns, values):
-    """Integer leading columns, then floats with round-trip precision."""
-    for ints, row in zip(first_columns, values):
-        f.write(" ".join([*map(str, ints), *(repr(float(v)) for v in row)]) + "\n")
-
-
-def write_lammps_dump(path, state: State, scene: Scene, step: Optional[int] = None, append: bool = False):
-    """Writes one LAMMPS text dump frame (`ITEM: ATOMS id type radius x y z vx vy vz`
-    [omegax omegay omegaz]; type 2 = frozen, 1 = mobile). `step` defaults to state.step."""
-    n = state.n_particles
-    ids = np.arange(1, n + 1)
-    types = np.where(np.asarray(state.frozen), 2, 1)
-    cols = [state.radius, state.position, state.velocity]
-    names = "id type radius x y z vx vy vz"
-    if state.angular_velocity is not None:
-        cols.append(state.angular_velocity)
-        names += " omegax omegay omegaz"
-    flags = " ".join("pp" if p else "ff" for p in scene.periodic)
-    with open(path, "a" if append else "w") as f:
-        f.write(f"ITEM: TIMESTEP\n{int(state.step) if step is None else step}\nITEM: NUMBER OF ATOMS\n{n}\n"
-                f"ITEM: BOX BOUNDS {flags}\n")
-        for lo, hi in _bounds(state, scene):
-            f.write(f"{float(lo)!r} {float(hi)!r}\n")
-        f.write(f"ITEM: ATOMS {names}\n")
-        _write_rows(f, zip(ids, types), _columns(*cols))
-
-
-def write_extxyz(path, state: State, scene: Scene, append: bool = False):
-    """Writes one extended-XYZ frame: species H (mobile) or He (frozen), symbols chosen
-    so that ASE reads the file; pos (d), velo (d/tau), radius (d), omega (rad/tau) when
-    rotating; Lattice = scene.box."""
-    lx, ly, lz = scene.box
-    props = "species:S:1:pos:R:3:velo:R:3:radius:R:1"
-    cols = [state.position, state.velocity, state.radius]
-    if state.angular_velocity is not None:
-        props += ":omega:R:3"
-        cols.append(state.angular_velocity)
-    pbc = " ".join("T" if p else "F" for p in scene.periodic)
-    species = np.where(np.asarray(state.frozen), "He", "H")
-    with open(path, "a" if append else "w") as f:
-        f.write(f'{state.n_particles}\nLattice="{lx!r} 0 0 0 {ly!r} 0 0 0 {lz!r}" Properties={props} '
-                f'pbc="{pbc}" step={int(state.step)}\n')
-        _write_rows(f, ((s,) for s in species), _columns(*cols))
-
-
-def write_lammps_data(path, state: State, scene: Scene):
-    """Writes a LAMMPS `atom_style sphere` data file (units lj, d = m = 1 in this
-    package's units): Atoms `id type diameter density x y z` with density =
-    mass / (pi/6 diameter^3), and Velocities `id vx vy vz wx wy wz` (zero spin when not
-    rotating). Types: 1 mobile, 2 frozen. Box bounds as in `write_lammps_dump`."""
-    n = state.n_particles
-    ids = np.arange(1, n + 1)
-    types = np.where(np.asarray(state.frozen), 2, 1)
-    diameter = 2.0 * np.asarray(state.radius, float)
-    density = np.asarray(state.mass, float) / (np.pi / 6.0 * diameter ** 3)
-    omega = np.zeros((n, 3)) if state.angular_velocity is None else state.angular_velocity
-    with open(path, "w") as f:
-        f.write(f"LAMMPS data file written by jaxdem {_version()}\n\n{n} atoms\n2 atom types\n\n")
-        for (lo, hi), axis in zip(_bounds(state, scene), "xyz"):
-            f.write(f"{float(lo)!r} {float(hi)!r} {axis}lo {axis}hi\n")
-        f.write("\nAtoms # sphere\n\n")
-        _write_rows(f, zip(ids, types), _columns(diameter, density, state.position))
-        f.write("\nVelocities\n\n")
-        _write_rows(f, ((i,) for i in ids), _columns(state.velocity, omega))

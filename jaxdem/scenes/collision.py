@@ -29,12 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import validate as V
-from .integrate import step
-from .params import Params, make_params
-from .scene import PlaneWall, Scene
-from .simulate import init_state
-from .state import State
+from .. import validate as V
+from ..engine.integrate import step
+from ..params import Params, make_params
+from ..scene import PlaneWall, Scene
+from ..engine.rollout import init_state
+from ..state import State
 
 
 class Collision(NamedTuple):

@@ -18,8 +18,8 @@ from jax import lax
 
 from . import neighbors as nb
 from .forces import kinematics, total_forces
-from .params import Params
-from .scene import Scene
+from ..params import Params
+from ..scene import Scene
 from .space import make_space
 
 INERTIA = 0.4  # solid sphere: I = 2/5 m R^2

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
 
-from .scene import Scene
+from ..scene import Scene
 from .space import make_space
 
 OVERFLOW_BITS = int(partition.PEC.NEIGHBOR_LIST_OVERFLOW | partition.PEC.CELL_LIST_OVERFLOW)

@@ -21,13 +21,13 @@ from jax import lax
 
 from . import integrate
 from . import neighbors as nb
-from . import validate as V
-from .backend import CHUNK_COMPILER_OPTIONS
+from .. import validate as V
+from ..backend import CHUNK_COMPILER_OPTIONS
 from .forces import kinematics, total_forces
-from .params import Params
-from .scene import Scene
+from ..params import Params
+from ..scene import Scene
 from .space import make_space
-from .state import State
+from ..state import State
 
 OVERLAP_TOLERANCE = 0.05  # initial overlap allowed, as a fraction of R_i + R_j
 

@@ -1,0 +1,10 @@
+"""Measurements: slab profiles and stresses (`profiles`), the flow regime, the
+steady-flow criterion and the Bagnold fit (`flow`), statistics of correlated series
+(`statistics`), energies (`energy`)."""
+from .energy import contact_energy, gravitational_energy, kinetic_energy, pair_energies, total_energy
+from .flow import (STEADY_BALANCE, STEADY_BLOCKS, STEADY_DRIFT, STEADY_FLOW_TIMES, STEADY_MIN_BLOCKS, Regime,
+                   bagnold_fit, block_bounds, bulk_series, flow_regime, inertia_above, steady_flow, steady_state,
+                   window_means)
+from .profiles import (add_sums, branch_fractions, bulk_slice, contact_branch_z, contact_stress_terms, grain_volume,
+                       pile_extent, profiles, slab_mass_momentum, slab_sums)
+from .statistics import linear_trend, mean_and_error, relative_drift, statistical_inefficiency, t95
