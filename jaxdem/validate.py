@@ -36,7 +36,8 @@ def _concrete(x):
 def check_finite(name, value):
     v = _concrete(value)
     if v is not None and not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite (no NaN/inf), got {value if v.size < 8 else 'an array with non-finite entries'}")
+        got = value if v.size < 8 else "an array with non-finite entries"
+        raise ValueError(f"{name} must be finite (no NaN/inf), got {got}")
     return v
 
 
@@ -47,7 +48,8 @@ def check_range(name, value, low=None, high=None, low_open=False):
         return
     if low is not None and (np.any(v <= low) if low_open else np.any(v < low)):
         op = ">" if low_open else ">="
-        raise ValueError(f"{name} must be {op} {low}{'' if high is None else f' and <= {high}'}, got {value if v.size < 8 else v.min()}")
+        upper = "" if high is None else f" and <= {high}"
+        raise ValueError(f"{name} must be {op} {low}{upper}, got {value if v.size < 8 else v.min()}")
     if high is not None and np.any(v > high):
         raise ValueError(f"{name} must be <= {high}, got {value if v.size < 8 else v.max()}")
 

@@ -107,8 +107,8 @@ def test_contact_stress_gradient_matches_finite_differences():
     k, g = params.normal.k_n, params.normal.gamma_n
     grad = jax.grad(szz, argnums=(0, 1))(k, g)
     for i, (h, a) in enumerate(((1e-2 * k, (k, g)), (1e-3 * g, (k, g)))):
-        plus = list(a); minus = list(a)
-        plus[i] = a[i] + h; minus[i] = a[i] - h
+        plus, minus = list(a), list(a)
+        plus[i], minus[i] = a[i] + h, a[i] - h
         fd = (szz(*plus) - szz(*minus)) / (2 * h)
         np.testing.assert_allclose(grad[i], fd, rtol=1e-6)  # linear in both: FD exact to round-off
         assert abs(float(grad[i])) > 0
@@ -394,7 +394,8 @@ def test_cli_resume_is_bit_exact(tmp_path, capsys, monkeypatch, job):
 
 @pytest.mark.slow
 def test_cli_sweep_and_bad_input(tmp_path, capsys):
-    out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", "--seeds", "0,1", *TINY, "--out", str(tmp_path / "sweep.h5")])
+    out = _cli_json(capsys, ["sweep", "--theta", "20:26:2", "--seeds", "0,1", *TINY,
+                             "--out", str(tmp_path / "sweep.h5")])
     assert out["members"] == [[0, 20.0], [0, 26.0], [1, 20.0], [1, 26.0]]
     assert out["theta"] == [20.0, 26.0, 20.0, 26.0] and len(out["regime"]) == 4 and len(out["vx"]) == 4
     assert out["vx"][0] != out["vx"][2]  # different piles

@@ -71,13 +71,15 @@ def test_bad_option_values_fail_first_naming_the_option(capsys, no_engine, argv,
 
 def test_bad_option_combinations_and_files_fail_before_any_work(tmp_path, capsys, no_engine):
     out = ["--out", str(tmp_path / "x.h5")]
-    assert "--steps (1500) must be a multiple of --sample-every (1000)" in _error(capsys, ["chute", "--steps", "1500", *out])
-    assert "--steps (500) must be a multiple of --sample-every (1000)" in _error(capsys, ["chute", "--steps", "500", *out])
+    for steps in ("1500", "500"):
+        assert f"--steps ({steps}) must be a multiple of --sample-every (1000)" in _error(
+            capsys, ["chute", "--steps", steps, *out])
     assert "--sample-every (1000) must be a multiple of --profile-every (300)" in _error(
         capsys, ["chute", "--profile-every", "300", *out])
     assert "--snapshot-every (1500)" in _error(capsys, ["chute", "--snapshot-every", "1500", *out])
     for option in ("--mu", "--k-t", "--gamma-t"):
-        assert f"{option} has no effect with --frictionless" in _error(capsys, ["collide", "--frictionless", option, "1"])
+        assert f"{option} has no effect with --frictionless" in _error(
+            capsys, ["collide", "--frictionless", option, "1"])
     missing = tmp_path / "no" / "such" / "dir"
     assert f"directory {missing} does not exist" in _error(capsys, ["chute", "--out", str(missing / "x.h5")])
     (tmp_path / "taken.h5").write_bytes(b"keep me")
@@ -153,7 +155,7 @@ def test_help_and_argument_errors_do_not_import_the_engine():
                          ("rollout", simulate), ("stack_states", simulate), ("step", integrate)):
         assert getattr(jd, name) is getattr(module, name), name
     with pytest.raises(AttributeError, match="no attribute 'Sceen'"):
-        jd.Sceen
+        _ = jd.Sceen
 
 
 def test_dt_warning_is_one_line(capsys):
@@ -259,8 +261,10 @@ def test_profiles_plot_has_a_title_and_skips_empty_slabs(one_chunk_run, monkeypa
     out, *_ = one_chunk_run
     saved = {}
     original = matplotlib.figure.Figure.savefig
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
-                        lambda self, path, **kw: (saved.update({os.path.basename(path): self}), original(self, path, **kw)))
+    def savefig(self, path, **kw):
+        saved[os.path.basename(path)] = self
+        return original(self, path, **kw)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
     plot_file(str(out / "run.h5"), str(out / "figs"))
     run = io.read_run(out / "run.h5")
     fig = saved["run_profiles.png"]

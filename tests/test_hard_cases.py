@@ -540,7 +540,7 @@ def test_stiff_grains_packing_held_at_rest(stiff_chain, k_n):
     """k_n = 2e7 and 2e9 (delta/d ~ 1e-7 and 1e-9), gamma_n = 50 sqrt(k_n/2e5) (e_n =
     0.883), dt = t_c/50 (1e-5 and 1e-6 tau), HOLD_STEPS steps held under gravity."""
     r = stiff_chain[k_n]
-    scene, p, final = r["scene"], r["params"], r["final"]
+    scene, final = r["scene"], r["final"]
     assert abs(r["e_n"] - 0.883) < 1e-3
     # precondition: the soft pile settled (max KE per grain over the last settling chunk)
     assert stiff_chain["settle_ke"][-1] < 1e-7, stiff_chain["settle_ke"]

@@ -233,14 +233,14 @@ def test_lammps_dump_and_extxyz(tmp_path):
     assert lines[0] == str(n) and len(lines) == 2 * (n + 2)
     assert 'Lattice="6.0 0 0 0 6.0 0 0 0 6.0"' in lines[1] and 'pbc="T T T"' in lines[1]
     assert "Properties=species:S:1:pos:R:3:velo:R:3:radius:R:1:omega:R:3" in lines[1]
-    table = np.array([l.split() for l in lines[2:n + 2]])
+    table = np.array([line.split() for line in lines[2:n + 2]])
     np.testing.assert_array_equal(table[:, 0], np.where(state.frozen, "He", "H"))
     values = table[:, 1:].astype(float)
     np.testing.assert_array_equal(values[:, 0:3], state.position)
     np.testing.assert_array_equal(values[:, 3:6], state.velocity)
     np.testing.assert_array_equal(values[:, 6], state.radius)
     np.testing.assert_array_equal(values[:, 7:10], state.angular_velocity)
-    second = np.array([l.split()[1:4] for l in lines[n + 4:]], float)
+    second = np.array([line.split()[1:4] for line in lines[n + 4:]], float)
     np.testing.assert_array_equal(second, state.position * 0.5)
 
 
@@ -261,7 +261,7 @@ def _read_lammps_data(path):
     text = open(path).read()
     atoms = np.loadtxt(text.split("Atoms # sphere")[1].split("Velocities")[0].strip().splitlines())
     velocities = np.loadtxt(text.split("Velocities")[1].strip().splitlines())
-    bounds = np.array([[float(v) for v in l.split()[:2]] for l in text.splitlines() if l.endswith("hi")])
+    bounds = np.array([[float(v) for v in line.split()[:2]] for line in text.splitlines() if line.endswith("hi")])
     return atoms, velocities, bounds
 
 

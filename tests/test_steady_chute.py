@@ -19,7 +19,6 @@ import os
 import numpy as np
 import pytest
 
-from jaxdem.scenes import chute as CH
 
 from jaxdem.app import chute_run as CR
 from jaxdem import analysis as M

@@ -8,3 +8,10 @@ from .flow import (STEADY_BALANCE, STEADY_BLOCKS, STEADY_DRIFT, STEADY_FLOW_TIME
 from .profiles import (add_sums, branch_fractions, bulk_slice, contact_branch_z, contact_stress_terms, grain_volume,
                        pile_extent, profiles, slab_mass_momentum, slab_sums)
 from .statistics import linear_trend, mean_and_error, relative_drift, statistical_inefficiency, t95
+
+__all__ = ["Regime", "STEADY_BALANCE", "STEADY_BLOCKS", "STEADY_DRIFT", "STEADY_FLOW_TIMES", "STEADY_MIN_BLOCKS",
+           "add_sums", "bagnold_fit", "block_bounds", "branch_fractions", "bulk_series", "bulk_slice",
+           "contact_branch_z", "contact_energy", "contact_stress_terms", "flow_regime", "grain_volume",
+           "gravitational_energy", "inertia_above", "kinetic_energy", "linear_trend", "mean_and_error",
+           "pair_energies", "pile_extent", "profiles", "relative_drift", "slab_mass_momentum", "slab_sums",
+           "statistical_inefficiency", "steady_flow", "steady_state", "t95", "total_energy", "window_means"]

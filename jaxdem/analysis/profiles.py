@@ -97,7 +97,8 @@ def slab_sums(scene: Scene, params: Params, state, z0, dz, n_bins: int):
     m = jnp.where(mobile, state.mass, 0.0)
     v = state.velocity
     sums = dict(count=seg(mobile.astype(v.dtype)), volume=seg(jnp.where(mobile, grain_volume(state.radius), 0.0)),
-                mass=seg(m), momentum=seg(m[:, None] * v), momentum2=seg(m[:, None, None] * v[:, :, None] * v[:, None, :]))
+                mass=seg(m), momentum=seg(m[:, None] * v),
+                momentum2=seg(m[:, None, None] * v[:, :, None] * v[:, None, :]))
     if state.neighbor is not None:
         w = contact_stress_terms(scene, params, state)
         frac = branch_fractions(z, contact_branch_z(scene, state), z0, dz, n_bins)

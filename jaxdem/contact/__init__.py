@@ -7,3 +7,7 @@ from .geometry import Geometry, Relative
 from .model import NORMAL, ROLLING, TWISTING, ContactModel, ContactOut, evaluate, stored_energy
 from .parameters import Parameter
 from .vectors import add, cross, dot, project, safe_sqrt, scale, sub
+
+__all__ = ["ContactModel", "ContactOut", "Geometry", "NORMAL", "Parameter", "ROLLING", "Relative", "TWISTING", "add",
+           "cross", "dot", "evaluate", "impulse_window", "project", "safe_sqrt", "scale", "slip_time",
+           "stored_energy", "sub"]

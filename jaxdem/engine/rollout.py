@@ -276,7 +276,7 @@ def _grow(scene, state, ensemble):
     """Reallocates the neighbour list(s) with more room."""
     if not ensemble:
         return _with_neighbor(state, nb.grow(scene, state.position, state.neighbor))
-    members = [jax.tree.map(lambda a: a[b], state) for b in range(state.position.shape[0])]
+    members = [jax.tree.map(lambda a, b=b: a[b], state) for b in range(state.position.shape[0])]
     return stack_states(scene, [_grow(scene, m, False) for m in members])
 
 

@@ -316,7 +316,7 @@ def load_checkpoint(path, scene: Optional[Scene] = None):
         return scene, params, _checkpoint_state(path, scene, a, nbr)
     members = []
     for b in range(int(batch)):
-        member = lambda d: {k: v[b] for k, v in d.items() if k not in ("cap", "cell_cap")}
+        member = lambda d, b=b: {k: v[b] for k, v in d.items() if k not in ("cap", "cell_cap")}
         members.append(_checkpoint_state(path, scene, member(a), None if nbr is None else {**nbr, **member(nbr)}))
     return scene, params, jax.tree.map(lambda *x: jnp.stack(x), *members)
 
@@ -330,7 +330,8 @@ def _checkpoint_state(path, scene: Scene, a: dict, nbr: Optional[dict]) -> State
                                min_cell_capacity=cell_cap or 0, reference=jnp.asarray(nbr["ref"]))
         if (neighbor.max_occupancy, neighbor.cell_list_capacity) != (cap, cell_cap):
             raise ValueError(f"{path}: the checkpoint's neighbour capacities do not fit its scene")
-        neighbor = dataclasses.replace(neighbor, idx=jnp.asarray(nbr["idx"]), reference_position=jnp.asarray(nbr["ref"]),
+        neighbor = dataclasses.replace(neighbor, idx=jnp.asarray(nbr["idx"]),
+                                       reference_position=jnp.asarray(nbr["ref"]),
                                        error=partition.PartitionError(jnp.asarray(nbr["error"])))
     fields = {f.name: None if a.get(f.name) is None else jnp.asarray(a[f.name])
               for f in dataclasses.fields(State) if f.name != "neighbor"}

@@ -77,7 +77,8 @@ def collision_setup(model="hooke", k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
     walls = (PlaneWall((0.0, 0.0, 1.0)),) if wall else ()
     d_max = 1.0 if wall else 2 * max(r0, r1)
     scene = Scene(box=(1e3, 1e3, 1e3), boundary="free", normal=model, friction=friction,
-                  tangential_damping=tangential_damping, limit_damping=limit_damping, walls=walls, max_diameter=d_max, skin=0.1 * d_max,
+                  tangential_damping=tangential_damping, limit_damping=limit_damping, walls=walls, max_diameter=d_max,
+                  skin=0.1 * d_max,
                   neighbor_method="all_pairs", integrator=integrator, contact_edges=contact_edges,
                   rolling=rolling, twisting=twisting)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
