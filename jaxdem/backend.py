@@ -21,8 +21,7 @@ def materialize(tree, always_true):
     XLA's CPU backend fuses the whole tangential expression (slip, projection, Coulomb
     cap) into each of its consumers and recomputes it there (five copies measured in the
     pair kernel), and it drops `optimization_barrier`. A `lax.cond` on a runtime
-    predicate is a fusion boundary (README's bench section: 1.13 -> 1.78 M
-    particle-steps/s at N = 10k when it was introduced). `always_true` must be a traced
+    predicate is a fusion boundary (docs/performance.md). `always_true` must be a traced
     boolean that is true (callers pass dt == dt: dt is validated finite, and 0 in
     `initial_forces`); under vmap it becomes a select, which is still correct.
     """
@@ -30,11 +29,9 @@ def materialize(tree, always_true):
 
 
 # XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized:
-# with friction, compiling without them is faster (6.10 -> 5.20 ms/step at N = 10k,
-# float32, 2 cores: the reductions fuse with the pair kernel); frictionless, slower
-# (1.58 -> 1.94). Copy insertion with region analysis inserts fewer buffer copies around
-# the loops and conds: with friction 3.7 -> 3.0-3.2 ms/step (no tangential dashpot),
-# 4.9 -> 4.25 (with it); frictionless unchanged (1.48 / 1.46).
+# with friction, compiling without them is faster (the reductions fuse with the pair
+# kernel); frictionless, slower. Copy insertion with region analysis inserts fewer buffer
+# copies around the loops and conds. Measurements: docs/performance.md.
 CHUNK_COMPILER_OPTIONS = {False: None,
                           True: {"xla_cpu_experimental_ynn_fusion_type": "",
                                  "xla_cpu_copy_insertion_use_region_analysis": True}}

@@ -1,7 +1,7 @@
 """3-vectors as tuples (x, y, z) of arrays of any shape, and guarded square roots.
 
-The pair kernel is memory-bound: separate component arrays measured ~1.5x faster than
-(..., 3) arrays. Every sqrt and division in the contact law is double-`where` guarded,
+The pair kernel is memory-bound: separate component arrays are faster than (..., 3)
+arrays (docs/performance.md). Every sqrt and division in the contact law is double-`where` guarded,
 so gradients are finite at zero overlap, zero slip and zero force.
 """
 from __future__ import annotations

@@ -51,8 +51,7 @@ def _split(a):
 def _interleave(c):
     """H component arrays of shape S -> one array (*S, H). Written as a select on the last
     index, not `jnp.stack`: XLA CPU does not vectorize the concatenate a stack becomes
-    (a (10k, 14, 3) history write: 1.09 ms stacked, 0.55 ms so, one core, in a throwaway
-    micro-benchmark)."""
+    (docs/performance.md)."""
     lane = jnp.arange(len(c))
     columns = [a[..., None] for a in c]
     masks = [lane == h for h in range(len(c) - 1)]
@@ -130,15 +129,14 @@ def pair_geometry(scene: Scene, params: Params, kin: Kinematics, idx):
     valid = idx < n_part
     # Per-grain inputs written once: XLA CPU otherwise fuses their producers (e.g. the
     # extrapolated damping velocity) into every gather and computes them K times per
-    # grain (measured 0.25 against 0.09 ms per gathered component at N = 10k).
+    # grain (docs/performance.md).
     kin = Kinematics(*materialize(tuple(kin), params.dt == params.dt))
     g = lambda a: a[idx]  # padding gathers particle N-1; masked by `valid` below
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
     # a monodisperse scene's partners have the grain's own radius (and, without frozen
-    # grains, its mass): the same numbers without the gathers (both: +9% on one core at
-    # N = 10k, README's bench section)
+    # grains, its mass): the same numbers without the gathers (docs/performance.md)
     r_i = col(kin.radius)
     r_j = r_i if scene.monodisperse else g(kin.radius)
     rsum = r_i + r_j

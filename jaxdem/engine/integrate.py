@@ -76,8 +76,7 @@ def maybe_rebuild(scene: Scene, state, need):
 
 def _extrapolate(scene, current, previous):
     """Force one step ahead: linear 2 F_k - F_k-1, or with contact_edges="window"
-    quadratic 3 F_k - 3 F_k-1 + F_k-2 (measured 15% below the issue's e_n tolerance at
-    gamma_n = 498.5, dt = t_c/50, where linear is at it)."""
+    quadratic 3 F_k - 3 F_k-1 + F_k-2 (more accurate there: docs/performance.md)."""
     if scene.contact_edges == "window":
         return 3.0 * current - 3.0 * previous[0] + previous[1]
     return 2.0 * current - previous[0]

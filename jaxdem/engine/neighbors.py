@@ -97,9 +97,9 @@ def update(scene: Scene, nbrs, position):
     With a cell list: jax-md's cell list, then the candidates of the 27 cells around each
     grain kept where the scene's metric puts them within the cutoff, compacted in
     candidate order (the list jax-md's `update` gives, slot order included;
-    tests/test_engine.py). At N = 10k float32 (experiments/profile_step.py): 25.7 ms against
-    82.6 ms for jax-md's `update`, which computes every candidate distance twice. Overflow of either
-    capacity sets the same error bits as jax-md (sticky).
+    tests/test_engine.py), without jax-md's second distance pass over every candidate
+    (docs/performance.md). Overflow of either capacity sets the same error bits as jax-md
+    (sticky).
     """
     if nbrs.cell_list_fn is None:
         return nbrs.update(position)

@@ -158,9 +158,8 @@ def _while_steps(scene: Scene, params: Params, state: State, n_steps: int):
     drift-kick steps until some grain has moved skin/2, the outer one rebuilds.
 
     Bit-identical to the scan of `integrate.step`, without its per-step rebuild
-    `lax.cond`, whose branches copy the state (history included) on XLA CPU: measured
-    (N = 10k, float32, median of 6 calls) 6.68 -> 5.93 ms/step with history and
-    1.65 -> 1.31 frictionless. Not reverse-differentiable (`lax.while_loop`).
+    `lax.cond`, whose branches copy the state (history included) on XLA CPU
+    (docs/performance.md). Not reverse-differentiable (`lax.while_loop`).
     """
     def plain(c):  # kick the drifted state, drift the next step, ask for a rebuild
         i, _, drifted, _ = c

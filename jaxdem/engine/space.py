@@ -2,8 +2,8 @@
 
 jax-md's `space.periodic` wraps every axis; the chute needs mixed periodicity, so these
 follow jax-md's `(displacement_fn, shift_fn)` convention with a per-axis choice. The
-minimum image is `d - L round(d / L)` (measured faster than `mod` on CPU, and exactly
-antisymmetric, which keeps pair forces equal and opposite to the last bit).
+minimum image is `d - L round(d / L)` (exactly antisymmetric, which keeps pair forces
+equal and opposite to the last bit; faster than `mod` on CPU: docs/performance.md).
 """
 from __future__ import annotations
 
