@@ -204,27 +204,25 @@ def test_sigkill_after_flush_keeps_chunks(tmp_path):
     np.testing.assert_array_equal(io.read_run(path)["series"]["time"], np.arange(8.0))
 
 
-def _parse_lammps_dump(path):
-    lines = open(path).read().splitlines()
-    return (int(lines[1]), int(lines[3]), lines[4].split()[3:], np.loadtxt(lines[5:8]),
-            lines[8].split()[2:], np.loadtxt(lines[9:]))
-
-
 def test_lammps_dump_and_extxyz(tmp_path):
     scene, params, state = gas()
     state = state.replace(step=state.step + 12)
     dump = tmp_path / "a.dump"
     io.write_lammps_dump(dump, state, scene)
-    step, n, flags, bounds, names, rows = _parse_lammps_dump(dump)
-    assert (step, n, flags) == (12, state.n_particles, ["pp", "pp", "pp"])
-    np.testing.assert_array_equal(bounds, [[0, 6], [0, 6], [0, 6]])
-    assert names == "id type radius x y z vx vy vz omegax omegay omegaz".split()
-    np.testing.assert_array_equal(rows[:, 0], np.arange(1, n + 1))
-    np.testing.assert_array_equal(rows[:, 1], np.where(state.frozen, 2, 1))
-    np.testing.assert_array_equal(rows[:, 2], state.radius)  # repr() floats: exact
-    np.testing.assert_array_equal(rows[:, 3:6], state.position)
-    np.testing.assert_array_equal(rows[:, 6:9], state.velocity)
-    np.testing.assert_array_equal(rows[:, 9:12], state.angular_velocity)
+    io.write_lammps_dump(dump, state.replace(position=state.position * 0.5), scene, step=20, append=True)
+    frames = io.read_lammps_dump(dump)  # the round trip is exact: repr() floats
+    assert [f["step"] for f in frames] == [12, 20]
+    frame = frames[0]
+    assert frame["boundary"] == ["pp", "pp", "pp"]
+    np.testing.assert_array_equal(frame["box"], [[0, 6], [0, 6], [0, 6]])
+    n = state.n_particles
+    np.testing.assert_array_equal(frame["id"], np.arange(1, n + 1))
+    np.testing.assert_array_equal(frame["type"], np.where(state.frozen, 2, 1))
+    np.testing.assert_array_equal(frame["radius"], state.radius)
+    for names, value in (("x y z", state.position), ("vx vy vz", state.velocity),
+                         ("omegax omegay omegaz", state.angular_velocity)):
+        np.testing.assert_array_equal(np.stack([frame[k] for k in names.split()], -1), value)
+    np.testing.assert_array_equal(frames[1]["x"], np.asarray(state.position)[:, 0] * 0.5)
 
     xyz = tmp_path / "a.xyz"
     io.write_extxyz(xyz, state, scene)
@@ -257,30 +255,25 @@ def chute_state():
     return scene, state
 
 
-def _read_lammps_data(path):
-    text = open(path).read()
-    atoms = np.loadtxt(text.split("Atoms # sphere")[1].split("Velocities")[0].strip().splitlines())
-    velocities = np.loadtxt(text.split("Velocities")[1].strip().splitlines())
-    bounds = np.array([[float(v) for v in line.split()[:2]] for line in text.splitlines() if line.endswith("hi")])
-    return atoms, velocities, bounds
-
-
-def test_lammps_data_file(tmp_path):
+def test_lammps_data_file_round_trip_and_lammps(tmp_path):
+    """write_lammps_data -> read_lammps_data gives the state back (positions, velocities,
+    radii exactly; masses through the density to round-off); LAMMPS reads the file to the
+    same numbers, and a data file LAMMPS writes (`write_data`) reads back to them."""
     scene, state = chute_state()
     x, r = np.asarray(state.position), np.asarray(state.radius)
     assert x[:, 2].min() - r.min() < 0 and x[:, 2].max() > scene.box[2]  # outside the z extent
     path = tmp_path / "in.data"
     io.write_lammps_data(path, state, scene)
-    atoms, velocities, bounds = _read_lammps_data(path)
-    np.testing.assert_array_equal(bounds[:2], [[0, 5], [0, 5]])
-    assert np.all(x[:, 2] - r >= bounds[2, 0]) and np.all(x[:, 2] + r <= bounds[2, 1])
-    np.testing.assert_array_equal(atoms[:, 0], np.arange(1, len(x) + 1))
-    np.testing.assert_array_equal(atoms[:, 1], np.where(state.frozen, 2, 1))
-    np.testing.assert_array_equal(atoms[:, 2], 2 * r)
-    np.testing.assert_allclose(np.pi / 6 * atoms[:, 2] ** 3 * atoms[:, 3], state.mass, rtol=1e-15)  # f64 round-off
-    np.testing.assert_array_equal(atoms[:, 4:7], x)
-    np.testing.assert_array_equal(velocities[:, 1:4], state.velocity)
-    np.testing.assert_array_equal(velocities[:, 4:7], 0.0)  # frictionless: no spin
+    data = io.read_lammps_data(path)
+    np.testing.assert_array_equal(data["box"][:2], [[0, 5], [0, 5]])
+    assert np.all(x[:, 2] - r >= data["box"][2, 0]) and np.all(x[:, 2] + r <= data["box"][2, 1])
+    np.testing.assert_array_equal(data["id"], np.arange(1, len(x) + 1))
+    np.testing.assert_array_equal(data["type"], np.where(state.frozen, 2, 1))
+    np.testing.assert_array_equal(data["radius"], r)
+    np.testing.assert_allclose(data["mass"], state.mass, rtol=1e-15)  # through the density: f64 round-off
+    np.testing.assert_array_equal(data["position"], x)
+    np.testing.assert_array_equal(data["velocity"], state.velocity)
+    np.testing.assert_array_equal(data["angular_velocity"], 0.0)  # frictionless: no spin
 
     if not shutil.which("lmp"):
         pytest.skip("LAMMPS (lmp) not installed")
@@ -289,14 +282,56 @@ def test_lammps_data_file(tmp_path):
         atom_style sphere
         boundary p p f
         read_data in.data
-        write_dump all custom out.dump id x y z vx vy vz mass radius modify sort id format float %.17g
+        write_dump all custom out.dump id type x y z vx vy vz mass radius modify sort id format float %.17g
+        write_data out.data
         run 0
         """))
     subprocess.run(["lmp", "-in", "in.lmp", "-log", "none", "-screen", "none"], cwd=tmp_path, check=True,
                    timeout=60)
-    rows = np.loadtxt(tmp_path / "out.dump", skiprows=9)
-    np.testing.assert_array_equal(rows[:, 0], np.arange(1, len(x) + 1))
-    np.testing.assert_array_equal(rows[:, 1:4], x)  # %.17g: exact
-    np.testing.assert_array_equal(rows[:, 4:7], state.velocity)
-    np.testing.assert_allclose(rows[:, 7], state.mass, rtol=1e-15)  # LAMMPS recomputes it from density
-    np.testing.assert_array_equal(rows[:, 8], r)
+    (frame,) = io.read_lammps_dump(tmp_path / "out.dump")
+    np.testing.assert_array_equal(frame["id"], np.arange(1, len(x) + 1))
+    np.testing.assert_array_equal(np.stack([frame[k] for k in "xyz"], -1), x)  # %.17g: exact
+    np.testing.assert_array_equal(np.stack([frame[k] for k in ("vx", "vy", "vz")], -1), state.velocity)
+    np.testing.assert_allclose(frame["mass"], state.mass, rtol=1e-15)  # LAMMPS recomputes it from density
+    np.testing.assert_array_equal(frame["radius"], r)
+    written = io.read_lammps_data(tmp_path / "out.data")  # LAMMPS's own writer (image flags, its precision)
+    np.testing.assert_array_equal(written["id"], data["id"])
+    np.testing.assert_array_equal(written["type"], data["type"])
+    np.testing.assert_array_equal(written["image"][:, 2], 0)
+    np.testing.assert_allclose(written["position"], x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(written["velocity"], state.velocity, rtol=1e-12)
+    np.testing.assert_allclose(written["mass"], state.mass, rtol=1e-12)
+    np.testing.assert_allclose(written["radius"], r, rtol=1e-12)
+
+
+HEADER = "t\n\n1 atoms\n0 1 xlo xhi\n0 1 ylo yhi\n0 1 zlo zhi\n"
+
+
+@pytest.mark.parametrize("text, line, message", [
+    (HEADER.replace("1 atoms", "2 atoms") + "\nAtoms # sphere\n\n1 1 1 1 0.5 0.5 0.5\n", 10, "promises 2 atoms"),
+    (HEADER + "\nAtoms # atomic\n\n1 1 0.5 0.5 0.5\n", 8, "only atom_style sphere"),
+    (HEADER + "\nAtoms # sphere\n\n1 1 1 x 0.5 0.5 0.5\n", 10, "not a number"),
+    (HEADER + "0 0 0 xy xz yz\n", 7, "triclinic"),
+    (HEADER + "\nAtoms\n\n1 1 1 1 0.5 0.5\n", 10, "7 or 10 columns"),
+    (HEADER + "\nAtoms\n\n1 1 0 1 0.5 0.5 0.5\n", 1, "diameter"),
+])
+def test_bad_lammps_data_files_are_refused_with_the_line(tmp_path, text, line, message):
+    path = tmp_path / "bad.data"
+    path.write_text(text)
+    with pytest.raises(io.LammpsFormatError, match=f"bad.data:{line}: .*{message}"):
+        io.read_lammps_data(path)
+
+
+def test_bad_lammps_dump_is_refused_with_the_line(tmp_path):
+    scene, params, state = gas()
+    good = tmp_path / "a.dump"
+    io.write_lammps_dump(good, state, scene)
+    lines = good.read_text().splitlines()
+    n = state.n_particles
+    for edit, line, message in ((lambda ls: ls[:9 + n - 1], 9 + n - 1, "promises"),
+                                (lambda ls: ls[:9] + ["1 2 x"] + ls[10:], 10, "not"),
+                                (lambda ls: ["ITEM: NONSENSE"] + ls[1:], 1, "expected 'ITEM: TIMESTEP'")):
+        bad = tmp_path / "bad.dump"
+        bad.write_text("\n".join(edit(lines)) + "\n")
+        with pytest.raises(io.LammpsFormatError, match=f"bad.dump:{line}: .*{message}"):
+            io.read_lammps_dump(bad)
