@@ -1,4 +1,4 @@
-"""Chute flow down an inclined plane (Silbert et al. 2001): building, running, sweeping.
+"""Chute flow down an inclined plane (Silbert et al. 2001): base, fill, settling, tilt, ensembles.
 
 A chute is a box periodic in x (flow) and y, free in z, over a base at z = 0:
 - "rough": frozen grains cut from a random packing (a slab of thickness
