@@ -247,3 +247,16 @@ def test_window_edges_integrate_a_new_contact_slip_from_its_start():
     coarse = collide(dt=t0 / 200, **kw)["rebound_angle"]
     # tolerance: 0.02 degrees at t_0/200 (a sixth of the first-order error it replaces)
     assert abs(coarse - ref) <= 0.02, (coarse, ref)
+
+
+def test_head_on_impacts_rebound_along_the_normal():
+    """A head-on impact rebounds at 0 deg with no tangential observables, whatever
+    round-off the normal leaves (here |v_t|^2 ~ 1e-30 of |v|^2 from n = d/|d|, which gave
+    -45 deg before); a tangential speed of 1e-6 v_n is still measured (rebound angle
+    atan(vt_ratio 1e-6 / e_n) of ~6e-5 deg)."""
+    res = collide(model="hertz_lammps", v_normal=10.0, dt=1.54351e-5)
+    assert res["rebound_angle"] == 0.0 and res["vt_ratio"] is None and res["e_t"] is None, res
+    res = collide(model="hooke", v_normal=1.0, v_tangential=1e-6, dt=1e-4)
+    assert res["vt_ratio"] is not None and res["rebound_angle"] > 0
+    want = math.degrees(math.atan2(res["vt_ratio"] * 1e-6, res["e_n"]))
+    assert res["rebound_angle"] == pytest.approx(want, rel=1e-6)

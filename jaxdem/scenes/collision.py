@@ -1,9 +1,10 @@
 """Binary collisions: two spheres, or a sphere on a flat wall, and what they measure.
 
 `collision_setup` builds the scene; `measure` is jittable and differentiable in every
-parameter (with the default integrator the contact forces are weighted by their
-impulse window, so e_n and t_c are smooth in k_n, gamma_n, ...); `collide` is the
-host-level call that the CLI uses. Definitions (n: unit normal from partner to sphere 0 at entry/exit;
+parameter (with `contact_edges="window"` the contact forces are weighted by their
+impulse window, so e_n and t_c are smooth in k_n, gamma_n, ...; the default "sampled"
+edges leave a sawtooth of period dt in them: README, "Known limitations"); `collide` is
+the host-level call that the CLI uses. Definitions (n: unit normal from partner to sphere 0 at entry/exit;
 v: relative velocity of the centres; c: contact-point velocity
 v - (R_0 w_0 + R_1 w_1) x n; subscript t: tangential part, t-hat its incoming direction):
   e_n = -(v_after . n_exit) / (v_before . n_entry)
@@ -18,7 +19,9 @@ v - (R_0 w_0 + R_1 w_1) x n; subscript t: tangential part, t-hat its incoming di
              two neighbours (third order in dt, smooth in the parameters)
 e_t, vt_ratio, spin_out and rebound_angle's sign need an incoming tangential velocity
 (t-hat is along it, or along the contact-point slip if the centres have none): they are
-None (NaN in `measure`) for a head-on impact without spin.
+None (NaN in `measure`) for a head-on impact without spin, and rebound_angle is 0 there.
+A tangential part within round-off of the velocity (|v_t| <= 64 eps |v|, eps of the
+dtype: what the normal's own rounding leaves) counts as none.
 """
 from __future__ import annotations
 
@@ -206,18 +209,19 @@ def measure(col: Collision, params: Params = None, state: State = None):
     _, n_in, v_in, c_in = _frame(col, state)
     _, n_out, v_out, c_out = _frame(col, final)
     e_n = -jnp.dot(v_out, n_out) / jnp.dot(v_in, n_in)
+    round_off = (64.0 * jnp.finfo(v_in.dtype).eps) ** 2  # relative |v_t|^2 the normal's rounding leaves
     c_t_in = c_in - jnp.dot(c_in, n_in) * n_in
     c_t_mag2 = jnp.sum(c_t_in ** 2)
-    has_t = c_t_mag2 > 0
+    has_t = c_t_mag2 > round_off * jnp.sum(c_in ** 2)
     c_t_mag = jnp.sqrt(jnp.where(has_t, c_t_mag2, 1.0))
     t_hat = jnp.where(has_t, c_t_in / c_t_mag, 0.0)
     v_t_in = v_in - jnp.dot(v_in, n_in) * n_in
     v_t_mag2 = jnp.sum(v_t_in ** 2)
+    has_v_t = v_t_mag2 > round_off * jnp.sum(v_in ** 2)
     # the rebound angle is signed along the incoming centre velocity (contact-point slip if none)
-    t_ref = jnp.where(v_t_mag2 > 0, v_t_in / jnp.sqrt(jnp.where(v_t_mag2 > 0, v_t_mag2, 1.0)), t_hat)
+    t_ref = jnp.where(has_v_t, v_t_in / jnp.sqrt(jnp.where(has_v_t, v_t_mag2, 1.0)), t_hat)
     e_t = jnp.where(has_t, -jnp.dot(c_out, t_hat) / c_t_mag, jnp.nan)
     rebound = jnp.degrees(jnp.arctan2(jnp.dot(v_out, t_ref), jnp.dot(v_out, n_out)))
-    has_v_t = v_t_mag2 > 0
     vt_ratio = jnp.where(has_v_t, jnp.dot(v_out, t_ref) / jnp.sqrt(jnp.where(has_v_t, v_t_mag2, 1.0)), jnp.nan)
     w_out = final.angular_velocity
     spin_out = (jnp.where(has_t | has_v_t, jnp.dot(w_out[0], jnp.cross(n_in, t_ref)), jnp.nan)
