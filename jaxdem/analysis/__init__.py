@@ -1,17 +1,22 @@
 """Measurements: slab profiles and stresses (`profiles`), the flow regime, the
 steady-flow criterion and the Bagnold fit (`flow`), statistics of correlated series
-(`statistics`), energies (`energy`)."""
+(`statistics`), energies (`energy`), packing geometry and contact statistics
+(`packing`)."""
 from .energy import contact_energy, gravitational_energy, kinetic_energy, pair_energies, total_energy
 from .flow import (STEADY_BALANCE, STEADY_BLOCKS, STEADY_DRIFT, STEADY_FLOW_TIMES, STEADY_MIN_BLOCKS, Regime,
                    bagnold_fit, block_bounds, bulk_series, flow_regime, inertia_above, steady_flow, steady_state,
                    window_means)
+from .packing import (ISOSTATIC_Z, PLASTIC_TOL, contact_network, coordination, force_distribution, isostaticity,
+                      mobilisation, radial_distribution, slab_packing_fraction)
 from .profiles import (add_sums, branch_fractions, bulk_slice, contact_branch_z, contact_stress_terms, grain_volume,
                        pile_extent, profiles, slab_mass_momentum, slab_sums)
 from .statistics import linear_trend, mean_and_error, relative_drift, statistical_inefficiency, t95
 
-__all__ = ["Regime", "STEADY_BALANCE", "STEADY_BLOCKS", "STEADY_DRIFT", "STEADY_FLOW_TIMES", "STEADY_MIN_BLOCKS",
-           "add_sums", "bagnold_fit", "block_bounds", "branch_fractions", "bulk_series", "bulk_slice",
-           "contact_branch_z", "contact_energy", "contact_stress_terms", "flow_regime", "grain_volume",
-           "gravitational_energy", "inertia_above", "kinetic_energy", "linear_trend", "mean_and_error",
-           "pair_energies", "pile_extent", "profiles", "relative_drift", "slab_mass_momentum", "slab_sums",
-           "statistical_inefficiency", "steady_flow", "steady_state", "t95", "total_energy", "window_means"]
+__all__ = ["ISOSTATIC_Z", "PLASTIC_TOL", "Regime", "STEADY_BALANCE", "STEADY_BLOCKS", "STEADY_DRIFT",
+           "STEADY_FLOW_TIMES", "STEADY_MIN_BLOCKS", "add_sums", "bagnold_fit", "block_bounds", "branch_fractions",
+           "bulk_series", "bulk_slice", "contact_branch_z", "contact_energy", "contact_network",
+           "contact_stress_terms", "coordination", "flow_regime", "force_distribution", "grain_volume",
+           "gravitational_energy", "inertia_above", "isostaticity", "kinetic_energy", "linear_trend",
+           "mean_and_error", "mobilisation", "pair_energies", "pile_extent", "profiles", "radial_distribution",
+           "relative_drift", "slab_mass_momentum", "slab_packing_fraction", "slab_sums", "statistical_inefficiency",
+           "steady_flow", "steady_state", "t95", "total_energy", "window_means"]
