@@ -9,7 +9,8 @@ __version__ = "0.1.0"
 
 _EXPORTS = {  # name -> submodule defining it
     "NormalParams": "params", "Params": "params", "TangentialParams": "params", "make_params": "params",
-    "PlaneWall": "scene", "Scene": "scene", "State": "state", "step": "engine.integrate",
+    "CylinderWall": "walls", "ConeWall": "walls", "PlaneWall": "walls", "Scene": "scene", "State": "state",
+    "step": "engine.integrate",
     "init_state": "engine.rollout", "initial_forces": "engine.rollout", "rollout": "engine.rollout",
     "run": "engine.rollout", "stack_states": "engine.rollout",
 }

@@ -72,7 +72,8 @@ class Params:
       tangential: `TangentialParams`, or None in a frictionless scene.
       dt: time step (tau), scalar.
       gravity: (3,) acceleration (g).
-      wall_offset: (n_walls,) plane offsets (d), wall i is {x : n_i . x = offset_i}.
+      wall_offset: (n_walls,) each wall's parameter (d, `walls`): a plane's offset
+        {x : n . x = offset}, a cylinder's radius, a cone's orifice radius.
       rolling, twisting: `RollingParams`, `TwistingParams`, or None where the scene has
         no such sub-model (Marshall twisting has no parameters of its own: None).
     """
@@ -109,10 +110,14 @@ def make_params(scene: Scene, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, m
         k_t = 2.0 / 7.0 * np.asarray(k_n)
     n_walls = len(scene.walls)
     if wall_offset is None:
+        curved = [w.kind for w in scene.walls if w.kind != "plane"]
+        if curved:
+            raise ValueError(f"wall_offset is required with {' and '.join(curved)} walls (their radii, d)")
         wall_offset = np.zeros(n_walls)
     wall_offset = np.asarray(wall_offset, dtype=float).reshape(-1)
     if wall_offset.shape != (n_walls,):
         raise ValueError(f"wall_offset must have one entry per wall ({n_walls}), got {wall_offset.shape[0]}")
+    V.check_wall_offset(scene, wall_offset)
     if scene.friction and not scene.tangential_damping and np.any(np.asarray(gamma_t) != 0):
         raise ValueError(f"gamma_t must be 0 in a scene with tangential_damping=False, got {gamma_t}")
     tangential = (TangentialParams(f(k_t), f(gamma_t) if scene.tangential_damping else None, f(mu))

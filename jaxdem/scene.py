@@ -13,6 +13,8 @@ from typing import Literal, Optional
 
 import numpy as np
 
+from .walls import WALLS, PlaneWall  # noqa: F401  (PlaneWall: the scene's default wall, re-exported)
+
 Boundary = Literal["periodic_xy", "periodic", "free"]
 NormalLaw = Literal["hooke", "hertz", "hertz_lammps"]
 Integrator = Literal["extrapolated", "lammps"]
@@ -45,23 +47,6 @@ def _contact_model(normal, friction, tangential_damping, rolling, twisting, limi
 
 
 @dataclasses.dataclass(frozen=True)
-class PlaneWall:
-    """A flat frictional wall {x : normal . x = offset}; grains live on the + side.
-
-    `normal` is static (a unit 3-vector); the offset is a parameter
-    (`Params.wall_offset`, one entry per wall, in d) so it can be differentiated.
-    """
-
-    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
-
-    def __post_init__(self):
-        n = np.asarray(self.normal, dtype=float)
-        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
-            raise ValueError(f"PlaneWall.normal must be a finite non-zero 3-vector, got {self.normal}")
-        object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
-
-
-@dataclasses.dataclass(frozen=True)
 class Scene:
     """What a simulation contains (static; hashable).
 
@@ -79,7 +64,7 @@ class Scene:
         gamma_t = 0); with the extrapolated integrator also no extrapolated spin.
       rotation: integrate angular velocity (torques from tangential forces).
       limit_damping: clamp F_n >= 0 (LAMMPS `limit_damping`); default False as in LAMMPS.
-      walls: tuple of `PlaneWall`.
+      walls: tuple of walls (`walls`: PlaneWall, CylinderWall, ConeWall).
       max_diameter: largest grain diameter in d (sets the neighbour cutoff).
       monodisperse: every grain has one radius and every mobile grain one mass; the
         pair kernel takes the partner's radius (and, without frozen grains, its mass)
@@ -112,7 +97,7 @@ class Scene:
     tangential_damping: bool = True
     rotation: bool = True
     limit_damping: bool = False
-    walls: tuple[PlaneWall, ...] = ()
+    walls: tuple = ()
     max_diameter: float = 1.0
     monodisperse: bool = False
     frozen_grains: bool = True
@@ -146,8 +131,8 @@ class Scene:
             raise ValueError(f"Scene.max_diameter must be > 0 (in d), got {self.max_diameter}")
         if not (np.isfinite(self.skin) and self.skin >= 0):
             raise ValueError(f"Scene.skin must be >= 0 (in d), got {self.skin}")
-        if not all(isinstance(w, PlaneWall) for w in self.walls):
-            raise ValueError("Scene.walls must be a tuple of PlaneWall")
+        if not all(isinstance(w, tuple(WALLS.values())) for w in self.walls):
+            raise ValueError("Scene.walls must be a tuple of PlaneWall, CylinderWall or ConeWall")
         for slot, names in (("rolling", _ROLLING), ("twisting", _TWISTING)):
             value = getattr(self, slot)
             if value is not None and value not in names:

@@ -66,12 +66,21 @@ def check_material(k_n, gamma_n, k_t=None, gamma_t=None, mu=None, dt=None):
         check_range("dt", dt, 0.0, low_open=True)
 
 
+def check_wall_offset(scene, wall_offset):
+    """Finite offsets, and a radius > 0 for every cylinder and cone wall."""
+    offsets = check_finite("wall_offset", wall_offset)
+    for k, wall in enumerate(scene.walls):
+        if wall.kind != "plane" and offsets is not None and np.any(offsets[..., k] <= 0):
+            raise ValueError(f"wall_offset[{k}] (the {wall.kind} wall's radius) must be > 0 (in d), "
+                             f"got {offsets[..., k]}")
+
+
 def check_params(scene, params):
     t = params.tangential
     check_material(params.normal.k_n, params.normal.gamma_n, *((t.k_t, t.gamma_t, t.mu) if t else ()),
                    dt=params.dt)
     check_finite("gravity", params.gravity)
-    check_finite("wall_offset", params.wall_offset)
+    check_wall_offset(scene, params.wall_offset)
     for group in (params.rolling, params.twisting):
         if group is not None:
             for name, value in vars(group).items():

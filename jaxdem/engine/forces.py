@@ -195,10 +195,16 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
 def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
     """Grain-wall contact geometry on (N, W) (R_wall -> infinity, m_eff = m_i):
     (`contact.Geometry`, `contact.Relative`)."""
-    normals = [w.normal for w in scene.walls]
-    n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
     col = lambda a: a[:, None]
-    height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
+    if all(w.kind == "plane" for w in scene.walls):  # constant normals: one product for all walls
+        normals = [w.normal for w in scene.walls]
+        n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
+        height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
+    else:  # per wall: its surface's height and normal at each grain, as (N, W) columns
+        columns = [w.surface(tuple(col(c) for c in kin.position), params.wall_offset[k])
+                   for k, w in enumerate(scene.walls)]
+        height = jnp.concatenate([h for h, _ in columns], axis=1)
+        n = tuple(jnp.concatenate([nw[a] for _, nw in columns], axis=1) for a in range(3))
     r_i = col(kin.radius)
     overlap_raw = r_i - height
     real = overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter

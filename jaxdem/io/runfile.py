@@ -49,8 +49,9 @@ from jax_md import partition
 from .. import __version__
 from ..engine import neighbors as nb
 from ..params import GROUPS, NormalParams, Params, TangentialParams
-from ..scene import PlaneWall, Scene
+from ..scene import Scene
 from ..state import State
+from ..walls import wall_from_dict, wall_to_dict
 
 UNITS = {  # default `units` attribute by dataset name
     "time": "tau", "step": "1", "position": "d", "velocity": "d/tau", "angular_velocity": "rad/tau",
@@ -74,20 +75,17 @@ def _units(name: str, units: Optional[dict]) -> str:
 
 
 def scene_to_json(scene: Scene) -> str:
-    """JSON of every `Scene` field (walls as {"normal": [nx, ny, nz]})."""
-    return json.dumps(dataclasses.asdict(scene))
+    """JSON of every `Scene` field (walls as {"kind": "plane", "normal": [nx, ny, nz]}, ...)."""
+    d = dataclasses.asdict(scene)
+    d["walls"] = [wall_to_dict(w) for w in scene.walls]
+    return json.dumps(d)
 
 
 def scene_from_json(text: str) -> Scene:
     """Inverse of `scene_to_json`: equal (and same hash) as the saved `Scene`."""
     d = json.loads(text)
-    walls = []
-    for w in d.pop("walls"):
-        wall = PlaneWall(tuple(w["normal"]))  # validates
-        # Re-normalising a unit vector can move it by an ulp (and change the scene hash).
-        object.__setattr__(wall, "normal", tuple(w["normal"]))
-        walls.append(wall)
-    return Scene(**{**d, "box": tuple(d["box"]), "walls": tuple(walls)})
+    walls = tuple(wall_from_dict(w) for w in d.pop("walls"))
+    return Scene(**{**d, "box": tuple(d["box"]), "walls": walls})
 
 
 def _params_leaves(params: Params) -> dict:
