@@ -33,11 +33,11 @@ check (warn above t_c/20, refuse above t_c/5).
 Timing: wall time per simulated tau excludes compilation (the first, compiling chunk of
 each run is not timed); before each timed run the script waits briefly (bounded) for
 other processes to go quiet and records the cores they kept busy during the run
-(experiments/cpu_load.py) and the 1-min load average. float32 and float64 run in two
+(experiments/harness.py) and the 1-min load average. float32 and float64 run in two
 subprocesses (x64 switched on at process start for float64 only), float64 first.
 
 Usage:
-  python experiments/accuracy_cost.py           # default: 9.9 min measured on 2 cores with ~1 core of other load
+  python experiments/accuracy_cost.py           # default (its wall time is in the report)
   python experiments/accuracy_cost.py --full    # bigger chute and pack, longer runs
   python experiments/accuracy_cost.py --tiny    # smoke test (seconds of simulation, minutes of compilation)
   python experiments/accuracy_cost.py --from-json experiments/results/accuracy_cost.json   # re-render only
@@ -58,16 +58,12 @@ import tempfile
 import time
 import warnings
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
-sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import (CACHE, QUIET, RESULTS, ROOT, QuietWait, library_note, machine_info, machine_lines,  # noqa: E402
+                     table, write_json, write_text)
 
-from bench_step import machine_info  # noqa: E402
-from cpu_load import LoadMeter, wait_for_quiet  # noqa: E402
-
-QUIET = 0.2  # other processes below 0.2 cores: quiet (as bench_step.py)
 K_N, GAMMA_N, MU = 2e5, 50.0, 0.5
-PACK = os.path.join(RESULTS, "cache", "pack_N{n}_phi0.58_H20_seed0_settle15000.npz")
+PACK = os.path.join(CACHE, "pack_N{n}_phi0.58_H20_seed0_settle15000.npz")
 
 DEFAULT = dict(
     dt_divs=(10, 20, 50, 100, 200),
@@ -107,14 +103,8 @@ class Ctx:
         import jax.numpy as jnp
         self.cfg, self.dtype_name, self.tmp = cfg, dtype_name, tmp
         self.dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
-        self.budget = [cfg["max_wait"]]
+        self.waits = QuietWait(cfg["max_wait"], cfg["max_wait_case"])
         self.out = {}
-
-    def meter(self):
-        """Waits (bounded) for quiet, then starts a LoadMeter."""
-        _, waited = wait_for_quiet(threshold=QUIET, max_wait_s=min(self.cfg["max_wait_case"], self.budget[0]))
-        self.budget[0] = max(0.0, self.budget[0] - waited)
-        return LoadMeter()
 
 
 def load_of(meter):
@@ -138,7 +128,7 @@ def time_run(ctx, scene, params, state, chunk, n_chunks, observe=None, on_chunk=
     if n_chunks < 2:
         raise ValueError("need >= 2 chunks: the first one compiles and is not timed")
     chunk_s, loads = [], []
-    meter = ctx.meter()
+    meter = ctx.waits.meter()
     t_prev = [time.perf_counter()]
     t_first = [None]
 
@@ -175,7 +165,9 @@ def collisions(ctx):
     tc, en = tc_closed(K_N, GAMMA_N), en_closed(K_N, GAMMA_N)
     rows = []
     for n in ctx.cfg["dt_divs"]:
-        grids = (("t_c/n", float(n)), ("t_c/(n+1/2)", n + 0.5)) if ctx.dtype_name == "float64" else (("t_c/n", float(n)),)
+        grids = [("t_c/n", float(n))]
+        if ctx.dtype_name == "float64":
+            grids.append(("t_c/(n+1/2)", n + 0.5))
         for phase, div in grids:
             dt = tc / div
             with warnings.catch_warnings(record=True) as w:
@@ -244,8 +236,11 @@ def energy_drift(ctx):
                 state = jd.init_state(scene, params, pos, 0.5, velocity=vel, dtype=ctx.dtype)
             e0 = float(energy(params, state))
             energies = []
-            final, _, info = time_run(ctx, scene, params, state, g["chunk"], n_steps // g["chunk"],
-                                      on_chunk=lambda done, s: energies.append(float(energy(params, s))))
+
+            def record(done, s, energies=energies, energy=energy, params=params):
+                energies.append(float(energy(params, s)))
+
+            final, _, info = time_run(ctx, scene, params, state, g["chunk"], n_steps // g["chunk"], on_chunk=record)
             e = np.asarray(energies)
             rows.append(dict(variant=name, n=n, dt=dt, tc_over_dt=tc0 / dt, steps=n_steps, E0=e0, E_end=float(e[-1]),
                              drift=float((e[-1] - e0) / e0), max_dev=float(np.max(np.abs(e - e0)) / e0), **info))
@@ -337,8 +332,8 @@ def chute_run(ctx, chute, dt, label):
     final, _, info = time_run(ctx, chute.scene, params, chute.state, c, n_steps // c,
                               on_chunk=lambda done, s: series.append(float(M.bulk_series(s, area)["mean_vx"])))
     n_mobile = int((~chute.state.frozen).sum())
-    out = dict(label=label, dt=dt_eff, tc_over_dt=tc_closed(K_N, GAMMA_N) / dt_eff, steps=n_steps, mean_vx=series[-1], mean_vx_series=series, n_mobile=n_mobile,
-               **info)
+    out = dict(label=label, dt=dt_eff, tc_over_dt=tc_closed(K_N, GAMMA_N) / dt_eff, steps=n_steps, mean_vx=series[-1],
+               mean_vx_series=series, n_mobile=n_mobile, **info)
     log(f"  chute {ctx.dtype_name} {label} dt={dt_eff:.4g}: <v_x>(T) = {out['mean_vx']:.6f}, "
         f"{out['sec_per_tau']:.2f} s/tau (best chunk {out['sec_per_tau_best']:.2f}), "
         f"other {out['other_cores']:.2f} cores")
@@ -392,10 +387,10 @@ def pack_models(ctx):
     if os.path.exists(path):
         z = np.load(path)
         pos, vel, omega, box = z["position"], z["velocity"], z["angular_velocity"], tuple(float(b) for b in z["box"])
-        src = os.path.relpath(path, os.path.dirname(HERE))
+        src = os.path.relpath(path, ROOT)
     else:  # not cached: an unsettled FIRE pack, not written to the cache
-        from bench_config import random_pack
-        pos, box, _ = random_pack(n, 0.58, 20.0, 0, verbose=False)
+        from jaxdem.scenes.packing import random_pack
+        pos, box, _ = random_pack(n, 0.58, 20.0, 0)
         vel = omega = np.zeros_like(pos)
         src = "random_pack (unsettled; no LAMMPS-settled cache)"
     rows = []
@@ -491,7 +486,8 @@ def skin_capacity(ctx, flowing):
         _, (missed, ref), reg = jd.run(scene, params, state, chunk * n_chunks, chunk=chunk, observe=observe)
         check_s = time.perf_counter() - t0
         missed, ref = np.asarray(missed), np.asarray(ref)
-        ref0 = float(np.sum(np.where(~np.asarray(state.frozen)[:, None], np.asarray(state.neighbor.reference_position), 0)))
+        mobile = ~np.asarray(state.frozen)[:, None]
+        ref0 = float(np.sum(np.where(mobile, np.asarray(state.neighbor.reference_position), 0)))
         rebuilds = int(np.count_nonzero(np.diff(np.concatenate([[ref0], ref])) != 0))
         final, _, info = time_run(ctx, scene, params, state, chunk, n_chunks)
         finals[skin] = np.asarray(final.position)
@@ -562,7 +558,7 @@ def gradients(ctx):
             peak = int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
                        - getattr(mem, "alias_size_in_bytes", 0))
             jax.block_until_ready(compiled(theta))  # warm-up
-            meter = ctx.meter()
+            meter = ctx.waits.meter()
             times = []
             for _ in range(g["reps"]):
                 t = time.perf_counter()
@@ -683,9 +679,8 @@ def child_main(args):
         times[name] = time.perf_counter() - t
     ctx.out["section_s"] = times
     ctx.out["child_s"] = time.perf_counter() - t0
-    ctx.out["waited_s"] = cfg["max_wait"] - ctx.budget[0]
-    with open(os.path.join(args.tmp, f"res_{args.dtype}.json"), "w") as f:
-        json.dump(ctx.out, f)
+    ctx.out["waited_s"] = ctx.waits.waited_s
+    write_json(os.path.join(args.tmp, f"res_{args.dtype}.json"), ctx.out)
 
 
 # ============================================================================ parent
@@ -770,7 +765,8 @@ def recommendations(R):
                f"{T_gas:g} tau{' (and triggers the t_c/20 warning)' if warned[m] else ''}: acceptable for production "
                "flow runs whose observables are noise-limited, not for calibration against e_n or t_c.")
     rec["dt"] = (
-        f"keep dt = t_c/{n_rec} ({chute[n_rec]['dt']:.3g} for the reference grain; the default 1e-4 is t_c/{tc / 1e-4:.1f}): "
+        f"keep dt = t_c/{n_rec} ({chute[n_rec]['dt']:.3g} for the reference grain; the default 1e-4 is "
+        f"t_c/{tc / 1e-4:.1f}): "
         f"the coarsest measured step with the second-order errors (t_c, undamped energy drift per {T_gas:g} tau) "
         f"<= {ACCURACY['second_order']:g} and the e_n error <= {ACCURACY['e_n']:.2%} on either grid, without the dt "
         f"warning (here: t_c {tc_worst[n_rec]:.1e}, drift {drift[n_rec]:.1e}, e_n {en_worst[n_rec]:.1e}). t_c and the "
@@ -842,11 +838,13 @@ def recommendations(R):
                      f"{ch:+.0%} ({abs(ch) / floor if floor > 0 else float('inf'):.1f}x the chaos floor)")
     rec["model"] = ("keep the full model (Hooke + history + rotation) as the default. None of the alternatives is a "
                     "cheaper approximation of it; each is a different material and moves the chute's <v_x> beyond "
-                    f"the chaos floor ({floor:.0%}): " + "; ".join(parts) + f" (pack, {'float32' if f32 else 'float64'}, "
+                    f"the chaos floor ({floor:.0%}): " + "; ".join(parts)
+                    + f" (pack, {'float32' if f32 else 'float64'}, "
                     "fastest chunks). Without rotation the frictional pile does not flow at all at this angle "
                     f"(<v_x>(T) = {cm['no_rotation']['mean_vx']:.4f}): grains that cannot roll lock; dropping rotation "
                     "is not a speed knob for frictional flows. Hertz costs about what Hooke does; its head-on e_n at "
-                    f"v = 1 is {f64['collisions']['model_e_n']['hertz']:.3f} vs {f64['collisions']['model_e_n']['hooke']:.3f} "
+                    f"v = 1 is {f64['collisions']['model_e_n']['hertz']:.3f} vs "
+                    f"{f64['collisions']['model_e_n']['hooke']:.3f} "
                     "with the same k_n, gamma_n: choose it for the physics, then calibrate gamma_n.")
     # ---- skin
     sk = [r for r in f64["skin"]["rows"] if r["skin"] > 0]
@@ -872,8 +870,8 @@ def recommendations(R):
         f"{s0['sec_per_tau_best'] / step_cost - 1:.0f} steps. The per-step cost is set by the slot count K: with "
         f"extra_capacity 0/2/8/32 (K {', '.join(str(r['K']) for r in caps)}) it was "
         f"{cap_costs} s/tau: about proportional to K (+{slope / (slope * kk[0] + icpt):.0%} of the K = {int(kk[0])} "
-        f"cost per extra slot; 1/K = {1 / kk[0]:.0%}): padded slots cost as much as real ones, and K is set by the most "
-        f"crowded grain (mean listed {caps[0]['mean_listed']:.1f} of K {caps[0]['K']} at extra_capacity 0). So: a "
+        f"cost per extra slot; 1/K = {1 / kk[0]:.0%}): padded slots cost as much as real ones, and K is set by the "
+        f"most crowded grain (mean listed {caps[0]['mean_listed']:.1f} of K {caps[0]['K']} at extra_capacity 0). So: a "
         "smaller skin (0.05) for flowing systems at these speeds, 0.1 where grains move less; keep extra_capacity "
         "small (0-2: `run` regrows on overflow, which re-runs one chunk and recompiles once) - never large.")
     # ---- gradient
@@ -889,8 +887,8 @@ def recommendations(R):
         f"{ck['run_s'] / pr:.1f}x the primal time and {ck['peak_bytes'] / 2**20:.0f} MiB "
         f"({per_step['reverse + checkpoint'] / 1024:.0f} KiB per step); plain reverse {rv['run_s'] / pr:.1f}x and "
         f"{rv['peak_bytes'] / 2**20:.0f} MiB ({per_step['reverse (grad)'] / 1024:.0f} KiB per step) - checkpointing "
-        f"is {rv['run_s'] / ck['run_s']:.1f}x faster here as well as {rv['peak_bytes'] / ck['peak_bytes']:.0f}x smaller "
-        "(recomputing a step is cheaper than storing and re-reading every residual); forward mode (jacfwd) "
+        f"is {rv['run_s'] / ck['run_s']:.1f}x faster here as well as {rv['peak_bytes'] / ck['peak_bytes']:.0f}x "
+        "smaller (recomputing a step is cheaper than storing and re-reading every residual); forward mode (jacfwd) "
         f"{fw['run_s'] / pr:.1f}x with constant {fw['peak_bytes'] / 2**20:.1f} MiB, its cost growing with the number "
         "of parameters: the choice when memory is the limit (long rollouts, large N) and the parameters are few. All "
         "modes agree to round-off grown by the dynamics (rel diff column). Timings were taken at ~1-1.8 cores of "
@@ -906,7 +904,8 @@ def make_report(R, machine, run, total_s, cli, notes):
     run = {"full": "--full", "tiny": "--tiny"}.get(run, "default")
     L.append(f"Produced by `python experiments/accuracy_cost.py{'' if run == 'default' else ' ' + run}` "
              f"({run} run) in **{total_s / 60:.1f} min** wall time on this machine "
-             f"(float64 child {f64.get('child_s', 0) / 60:.1f} min, float32 child {f32.get('child_s', 0) / 60:.1f} min; "
+             f"(float64 child {f64.get('child_s', 0) / 60:.1f} min, float32 child "
+             f"{f32.get('child_s', 0) / 60:.1f} min; "
              f"waiting for quiet {f64.get('waited_s', 0) + f32.get('waited_s', 0):.0f} s).")
     timed = []
     for res in (f64, f32):
@@ -925,14 +924,10 @@ def make_report(R, machine, run, total_s, cli, notes):
                  f"{d} " + ", ".join(f"{k} {v:.0f}" for k, v in R[d].get("section_s", {}).items())
                  for d in ("float64", "float32") if d in R) + ".")
     L.append("")
-    L.append(f"- date: {machine['date']}; jaxdem at git {machine['git']}")
-    L.append(f"- machine: {machine['cpu']}, {machine['cores']} cores ({machine['cpu_flags']}); {machine['platform']}; "
-             f"load average at start {', '.join(f'{x:.2f}' for x in machine['loadavg_start'] or [])}")
-    v = machine["versions"]
-    L.append(f"- jax {v['jax']}, jaxlib {v['jaxlib']}, jax-md {v['jax-md']}, numpy {v['numpy']}; XLA CPU")
+    L += machine_lines(machine)
     L.append("- **time per tau** = wall seconds per simulated tau (d = m = g = 1), compilation excluded: the first "
              "(compiling) chunk of every run is not timed. **load** = cores other processes kept busy during that "
-             "timed run (experiments/cpu_load.py) / 1-min load average at its end. The machine is shared "
+             "timed run (experiments/harness.py) / 1-min load average at its end. The machine is shared "
              "(2 cores): timings are contended wherever the other load is above ~0.2 cores, and comparable only "
              "within a table at similar load.")
     L.append("- material: Silbert reference grain k_n = 2e5, gamma_n = 50, k_t = 2/7 k_n, gamma_t = 0, mu = 0.5; "
@@ -943,9 +938,10 @@ def make_report(R, machine, run, total_s, cli, notes):
     L.append(f"- chute: ChuteConfig(lx={c['lx']}, ly={c['ly']}, height={c['height']}, theta={c['theta']}, rough base): "
              f"{cb['n_mobile']} mobile + {cb['n_base']} frozen base grains, built once (float64, dt = 1e-4; "
              f"{cb['settle_steps']} settling steps, KE/grain at the end {cb['ke_per_grain']:.1e}, "
-             f"{cb['build_s']:.0f} s), tilted, then run for T = {R['cfg']['chute_T']:g} tau from that state (tangential "
-             f"history carried over) with `jaxdem.run` in chunks of {R['cfg']['chute_chunk']} steps; observable <v_x>(T) = "
-             "mean x-velocity of the mobile grains at the end (`jaxdem.analysis.bulk_series`, what `run_chute` samples)")
+             f"{cb['build_s']:.0f} s), tilted, then run for T = {R['cfg']['chute_T']:g} tau from that state "
+             f"(tangential history carried over) with `jaxdem.run` in chunks of {R['cfg']['chute_chunk']} steps; "
+             "observable <v_x>(T) = mean x-velocity of the mobile grains at the end (`jaxdem.analysis.bulk_series`, "
+             "what `run_chute` samples)")
     L.append("")
 
     # ---- dt
@@ -955,15 +951,12 @@ def make_report(R, machine, run, total_s, cli, notes):
              f"{f64['energy_drift']['n']} grains at phi = {f64['energy_drift']['phi']}, random velocities (rms 1 d/tau "
              f"per component), gamma_n = gamma_t = 0, relative change of total energy (kinetic + rotational + normal "
              f"and tangential spring) after {f64['energy_drift']['T']:g} tau, at dt near t_c0/n (undamped "
-             f"t_c0 = {f64['energy_drift']['t_c_undamped']:.4e}; gas and chute run a whole number of fixed-length chunks, "
+             f"t_c0 = {f64['energy_drift']['t_c_undamped']:.4e}; gas and chute run a whole number of fixed-length "
+             "chunks, "
              "so their dt is rounded: actual t_c/dt listed). Chute: error of <v_x>(T) against the finest dt. "
              "s/tau: mean over the timed chunks [fastest chunk].")
     L.append("")
-    L.append("| n | collision e_n err: t_c/n; t_c/(n+1/2) | collision t_c err: t_c/n; t_c/(n+1/2) | dt warning | "
-             "gas t_c0/dt | energy drift frictionless | energy drift mu=1e3 | gas s/tau [best] | chute dt (t_c/dt) | "
-             "chute <v_x>(T) | chute err vs finest | chute s/tau [best] | load (chute) |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    rows = f64["collisions"]["rows"]
+    rows, cells = f64["collisions"]["rows"], []
     drift = {(r["variant"], r["n"]): r for r in f64["energy_drift"]["rows"]}
     ref = f64["chute_dt"][-1]
     for ch in f64["chute_dt"]:
@@ -974,9 +967,13 @@ def make_report(R, machine, run, total_s, cli, notes):
         w = "yes" if any(r["warned"] for r in a) else "no"
         d0, d1 = drift[("frictionless", n)], drift[("frictional mu=1e3", n)]
         err = rel(ch["mean_vx"], ref["mean_vx"])
-        L.append(f"| {n} | {e} | {t} | {w} | {d0['tc_over_dt']:.1f} | {d0['drift']:+.1e} | {d1['drift']:+.1e} | "
-                 f"{cost_str(d0)} | {ch['dt']:.3g} ({ch['tc_over_dt']:.1f}) | {ch['mean_vx']:.5f} | "
-                 f"{'ref' if ch is ref else f'{err:.1e}'} | {cost_str(ch)} | {load_str(ch)} |")
+        cells.append([n, e, t, w, f"{d0['tc_over_dt']:.1f}", f"{d0['drift']:+.1e}", f"{d1['drift']:+.1e}",
+                      cost_str(d0), f"{ch['dt']:.3g} ({ch['tc_over_dt']:.1f})", f"{ch['mean_vx']:.5f}",
+                      "ref" if ch is ref else f"{err:.1e}", cost_str(ch), load_str(ch)])
+    L += table(["n", "collision e_n err: t_c/n; t_c/(n+1/2)", "collision t_c err: t_c/n; t_c/(n+1/2)", "dt warning",
+                "gas t_c0/dt", "energy drift frictionless", "energy drift mu=1e3", "gas s/tau [best]",
+                "chute dt (t_c/dt)", "chute <v_x>(T)", "chute err vs finest", "chute s/tau [best]", "load (chute)"],
+               cells)
     fl = f64["chute_floor"]
     floor = abs(fl["mean_vx"] - f64["chute_ref"]["mean_vx"]) / abs(f64["chute_ref"]["mean_vx"])
     L.append("")
@@ -988,47 +985,53 @@ def make_report(R, machine, run, total_s, cli, notes):
     # ---- precision
     L += ["## Precision: float32 vs float64", ""]
     if f32:
-        L.append("| observable | float64 | float32 | note |")
-        L.append("|---|---|---|---|")
+        cells = []
         for n in R["cfg"]["dt_divs"]:
             a64 = [r for r in f64["collisions"]["rows"] if r["n"] == n]
             a32 = [r for r in f32["collisions"]["rows"] if r["n"] == n]
-            L.append(f"| e_n err, t_c err at t_c/{n} (both grids, worst) | "
-                     f"{max(r['e_n_err'] for r in a64):.1e}, {max(r['t_c_err'] for r in a64):.1e} | "
-                     f"{max(r['e_n_err'] for r in a32):.1e}, {max(r['t_c_err'] for r in a32):.1e} | vs closed form |")
+            cells.append([f"e_n err, t_c err at t_c/{n} (both grids, worst)",
+                          f"{max(r['e_n_err'] for r in a64):.1e}, {max(r['t_c_err'] for r in a64):.1e}",
+                          f"{max(r['e_n_err'] for r in a32):.1e}, {max(r['t_c_err'] for r in a32):.1e}",
+                          "vs closed form"])
         d32 = {(r["variant"], r["n"]): r for r in f32["energy_drift"]["rows"]}
         for n in R["cfg"]["dt_divs"]:
-            L.append(f"| energy drift frictionless / mu=1e3 at t_c/{n} | {drift[('frictionless', n)]['drift']:+.1e} / "
-                     f"{drift[('frictional mu=1e3', n)]['drift']:+.1e} | {d32[('frictionless', n)]['drift']:+.1e} / "
-                     f"{d32[('frictional mu=1e3', n)]['drift']:+.1e} | after {f64['energy_drift']['T']:g} tau |")
+            cells.append([f"energy drift frictionless / mu=1e3 at t_c/{n}",
+                          f"{drift[('frictionless', n)]['drift']:+.1e} / "
+                          f"{drift[('frictional mu=1e3', n)]['drift']:+.1e}",
+                          f"{d32[('frictionless', n)]['drift']:+.1e} / {d32[('frictional mu=1e3', n)]['drift']:+.1e}",
+                          f"after {f64['energy_drift']['T']:g} tau"])
         r64, r32 = f64["chute_ref"], f32["chute_ref"]
-        L.append(f"| chute <v_x>(T) at dt = 1e-4 | {r64['mean_vx']:.6f} | {r32['mean_vx']:.6f} | "
-                 f"relative difference {abs(r32['mean_vx'] - r64['mean_vx']) / abs(r64['mean_vx']):.1e} "
-                 f"(chaos floor {floor:.1e}) |")
-        L.append(f"| chute s/tau (load) | {cost_str(r64)} ({load_str(r64)}) | {cost_str(r32)} "
-                 f"({load_str(r32)}) | {R['float64']['chute_ref']['n_mobile']} mobile grains |")
+        cells.append(["chute <v_x>(T) at dt = 1e-4", f"{r64['mean_vx']:.6f}", f"{r32['mean_vx']:.6f}",
+                      f"relative difference {abs(r32['mean_vx'] - r64['mean_vx']) / abs(r64['mean_vx']):.1e} "
+                      f"(chaos floor {floor:.1e})"])
+        cells.append(["chute s/tau (load)", f"{cost_str(r64)} ({load_str(r64)})", f"{cost_str(r32)} ({load_str(r32)})",
+                      f"{R['float64']['chute_ref']['n_mobile']} mobile grains"])
         p64 = {r["variant"]: r for r in f64["pack_models"]["rows"]}
         p32 = {r["variant"]: r for r in f32["pack_models"]["rows"]}
         for vname in ("full", "no_history"):
-            L.append(f"| pack N={R['cfg']['pack_n']} {vname} s/tau (load) | {cost_str(p64[vname])} "
-                     f"({load_str(p64[vname])}) | {cost_str(p32[vname])} ({load_str(p32[vname])}) | "
-                     f"{p64[vname]['psteps_per_s'] / 1e6:.2f} vs {p32[vname]['psteps_per_s'] / 1e6:.2f} M p-steps/s |")
+            cells.append([f"pack N={R['cfg']['pack_n']} {vname} s/tau (load)",
+                          f"{cost_str(p64[vname])} ({load_str(p64[vname])})",
+                          f"{cost_str(p32[vname])} ({load_str(p32[vname])})",
+                          f"{p64[vname]['psteps_per_s'] / 1e6:.2f} vs {p32[vname]['psteps_per_s'] / 1e6:.2f} "
+                          "M p-steps/s"])
+        L += table(["observable", "float64", "float32", "note"], cells)
         L.append("")
         L.append(f"Static touching pairs along x at |x| ~ X (X + U(0,1) d, {f32['pair_precision']['samples']} pairs "
                  "each), overlap and normal force from the engine (`init_state`'s initial forces) against the exact "
                  "overlap of the float64 inputs; max relative error over the pairs (float32 ulp spacing at X + 1):")
         L.append("")
-        L.append("| X (d) | f32 spacing | overlap 1e-5: f32 overlap / force err | f64 | overlap 1e-4: f32 overlap / force err | f64 |")
-        L.append("|---|---|---|---|---|---|")
         pp64 = {(r["x"], r["overlap"]): r for r in f64["pair_precision"]["rows"]}
         pp32 = {(r["x"], r["overlap"]): r for r in f32["pair_precision"]["rows"]}
+        cells = []
         for X in R["cfg"]["pair_x"]:
-            cells = []
+            row = [f"{X:g}", f"{pp32[(X, R['cfg']['pair_overlaps'][0])]['spacing']:.1e}"]
             for dl in R["cfg"]["pair_overlaps"]:
                 a, b = pp32[(X, dl)], pp64[(X, dl)]
-                cells += [f"{a['overlap_err_max']:.1e} / {a['force_err_max']:.1e}",
-                          f"{b['overlap_err_max']:.1e} / {b['force_err_max']:.1e}"]
-            L.append(f"| {X:g} | {pp32[(X, R['cfg']['pair_overlaps'][0])]['spacing']:.1e} | " + " | ".join(cells) + " |")
+                row += [f"{a['overlap_err_max']:.1e} / {a['force_err_max']:.1e}",
+                        f"{b['overlap_err_max']:.1e} / {b['force_err_max']:.1e}"]
+            cells.append(row)
+        L += table(["X (d)", "f32 spacing", "overlap 1e-5: f32 overlap / force err", "f64",
+                    "overlap 1e-4: f32 overlap / force err", "f64"], cells)
         L.append("")
         pp = f32["pair_precision"]
         L.append(f"Slow motion at |x| ~ X: free grains (no contacts, no gravity) moving along x at speed v for "
@@ -1037,13 +1040,11 @@ def make_report(R, machine, run, total_s, cli, notes):
                  "float32 an increment below half an ulp of x is lost.")
         L.append("")
         vs = R["cfg"]["slow_v"]
-        L.append("| X (d) | " + " | ".join(f"v = {v:g}: f32 | f64" for v in vs) + " |")
-        L.append("|---|" + "---|---|" * len(vs))
         s64 = {(r["x"], r["v"]): r for r in f64["pair_precision"]["slow"]}
         s32 = {(r["x"], r["v"]): r for r in f32["pair_precision"]["slow"]}
-        for X in R["cfg"]["pair_x"]:
-            L.append(f"| {X:g} | " + " | ".join(f"{s32[(X, v)]['vel_err_max']:.1e} | {s64[(X, v)]['vel_err_max']:.1e}"
-                                               for v in vs) + " |")
+        L += table(["X (d)"] + [h for v in vs for h in (f"v = {v:g}: f32", "f64")],
+                   [[f"{X:g}"] + [f"{s[(X, v)]['vel_err_max']:.1e}" for v in vs for s in (s32, s64)]
+                    for X in R["cfg"]["pair_x"]])
         L.append("")
 
     # ---- model
@@ -1056,17 +1057,17 @@ def make_report(R, machine, run, total_s, cli, notes):
              "gravity, dt = 1e-4) in float32 (the library default) and float64; change of the chute's <v_x>(T) "
              f"(float64, dt = 1e-4) against the full model (chaos floor {floor:.1e}).")
     L.append("")
-    L.append("| model | pack s/tau f32 (load) | pack s/tau f64 (load) | chute <v_x>(T) | change vs full | chute s/tau f64 | e_n head-on (v=1, dt=1e-4) |")
-    L.append("|---|---|---|---|---|---|---|")
-    me = f64["collisions"]["model_e_n"]
+    me, cells = f64["collisions"]["model_e_n"], []
     for vname, label in (("full", "full: Hooke + history + rotation"), ("hertz", "Hertz + history + rotation"),
                          ("no_history", "Hooke, no history (mu = 0)"), ("no_rotation", "Hooke + history, no rotation")):
         c = full if vname == "full" else cm[vname]
         ch = "ref" if vname == "full" else f"{(c['mean_vx'] - full['mean_vx']) / abs(full['mean_vx']):+.1e}"
         e = me["hertz"] if vname == "hertz" else me["hooke"]
         p32s = f"{cost_str(pk32[vname])} ({load_str(pk32[vname])})" if pk32 else "-"
-        L.append(f"| {label} | {p32s} | {cost_str(pk[vname])} ({load_str(pk[vname])}) | {c['mean_vx']:.5f} | "
-                 f"{ch} | {cost_str(c)} | {e:.4f} |")
+        cells.append([label, p32s, f"{cost_str(pk[vname])} ({load_str(pk[vname])})", f"{c['mean_vx']:.5f}", ch,
+                      cost_str(c), f"{e:.4f}"])
+    L += table(["model", "pack s/tau f32 (load)", "pack s/tau f64 (load)", "chute <v_x>(T)", "change vs full",
+                "chute s/tau f64", "e_n head-on (v=1, dt=1e-4)"], cells)
     L.append("")
 
     # ---- skin
@@ -1076,23 +1077,22 @@ def make_report(R, machine, run, total_s, cli, notes):
              f"({sk['steps'] * 1e-4:g} tau) per setting from the same state. missed: touching pairs (both grains, at "
              "least one mobile) found by an all-pairs search but absent from the list, counted after every step "
              "(max over steps). dF/F: max |F_list - F_all-pairs| / max |F_all-pairs| over mobile grains at the end "
-             "(same kinematics, dt = 0). dx vs skin 0: max |x - x_skin0| of the end positions against the skin-0 run (rebuild every step): only summation "
+             "(same kinematics, dt = 0). dx vs skin 0: max |x - x_skin0| of the end positions against the skin-0 "
+             "run (rebuild every step): only summation "
              "order differs, so this is round-off grown by the dynamics.")
     L.append("")
-    L.append("| skin (d) | K slots | rebuilds /1000 steps | s/tau [best] (load) | missed (max, steps) | dF/F vs all-pairs | dx vs skin 0 (d) |")
-    L.append("|---|---|---|---|---|---|---|")
-    for r in sk["rows"]:
-        L.append(f"| {r['skin']:g} | {r['K']} | {r['rebuilds_per_1000']:.1f} | {cost_str(r)} ({load_str(r)}) | "
-                 f"{r['missed_max']}, {r['missed_steps']} | {r['force_diff_vs_all_pairs']:.1e} | {r['max_dx_vs_skin0']:.1e} |")
+    L += table(["skin (d)", "K slots", "rebuilds /1000 steps", "s/tau [best] (load)", "missed (max, steps)",
+                "dF/F vs all-pairs", "dx vs skin 0 (d)"],
+               [[f"{r['skin']:g}", r["K"], f"{r['rebuilds_per_1000']:.1f}", f"{cost_str(r)} ({load_str(r)})",
+                 f"{r['missed_max']}, {r['missed_steps']}", f"{r['force_diff_vs_all_pairs']:.1e}",
+                 f"{r['max_dx_vs_skin0']:.1e}"] for r in sk["rows"]])
     L.append("")
     L.append(f"extra_capacity at skin {f64['capacity']['skin']:g} (neighbour slots beyond the measured maximum; "
              "`jaxdem.run` grows the list by 1.5x and re-runs the chunk on overflow):")
     L.append("")
-    L.append("| extra_capacity | K at start -> end | mean listed | regrowths | s/tau (load) |")
-    L.append("|---|---|---|---|---|")
-    for r in f64["capacity"]["rows"]:
-        L.append(f"| {r['extra_capacity']} | {r['K']} -> {r['K_end']} | {r['mean_listed']:.1f} | {r['regrowths']} | "
-                 f"{cost_str(r)} ({load_str(r)}) |")
+    L += table(["extra_capacity", "K at start -> end", "mean listed", "regrowths", "s/tau (load)"],
+               [[r["extra_capacity"], f"{r['K']} -> {r['K_end']}", f"{r['mean_listed']:.1f}", r["regrowths"],
+                 f"{cost_str(r)} ({load_str(r)})"] for r in f64["capacity"]["rows"]])
     L.append("")
 
     # ---- gradients
@@ -1104,16 +1104,15 @@ def make_report(R, machine, run, total_s, cli, notes):
              "checkpoint=True does nothing for forward mode (no residuals), so it is not listed there. "
              "rel diff: max |g - g_reverse| / max |g_reverse|.")
     L.append("")
-    L.append("| steps | mode | run s (compile s) | s per simulated tau | peak MiB | rel diff vs reverse | load |")
-    L.append("|---|---|---|---|---|---|---|")
-    for r in gr["rows"]:
-        rd = r.get("rel_diff_vs_reverse")
-        L.append(f"| {r['steps']} | {r['mode']} | {r['run_s']:.3f} ({r['compile_s']:.1f}) | {r['sec_per_tau']:.2f} | "
-                 f"{r['peak_bytes'] / 2**20:.2f} | {'-' if rd is None else f'{rd:.1e}'} | {load_str(r)} |")
+    L += table(["steps", "mode", "run s (compile s)", "s per simulated tau", "peak MiB", "rel diff vs reverse", "load"],
+               [[r["steps"], r["mode"], f"{r['run_s']:.3f} ({r['compile_s']:.1f})", f"{r['sec_per_tau']:.2f}",
+                 f"{r['peak_bytes'] / 2**20:.2f}",
+                 "-" if r.get("rel_diff_vs_reverse") is None else f"{r['rel_diff_vs_reverse']:.1e}", load_str(r)]
+                for r in gr["rows"]])
     last = [r for r in gr["rows"] if r["steps"] == max(R["cfg"]["grad"]["lengths"])]
     L.append("")
-    L.append("Gradient at the longest rollout: " + "; ".join(f"{r['mode']}: {np.array2string(np.asarray(r['value']), precision=4)}"
-                                                            for r in last if r["mode"] != "primal"))
+    L.append("Gradient at the longest rollout: " + "; ".join(
+        f"{r['mode']}: {np.array2string(np.asarray(r['value']), precision=4)}" for r in last if r["mode"] != "primal"))
     L.append("")
 
     # ---- dt safety check
@@ -1125,11 +1124,9 @@ def make_report(R, machine, run, total_s, cli, notes):
              + ", ".join(sorted({f"t_c/{r['steps_per_contact']:g}" for r in f64["collisions"]["rows"] if r["warned"]}))
              + " and at no finer step of the dt table. The CLI, run as a subprocess:")
     L.append("")
-    L.append("| command | dt / t_c | exit | message | e_n |")
-    L.append("|---|---|---|---|---|")
-    for c in cli:
-        L.append(f"| `{c['cmd']}` | 1/{1 / c['dt_over_tc']:.1f} | {c['rc']} | {c['message'][:400].replace('|', '/')} | "
-                 f"{fmt(c['e_n'], 4)} |")
+    L += table(["command", "dt / t_c", "exit", "message", "e_n"],
+               [[f"`{c['cmd']}`", f"1/{1 / c['dt_over_tc']:.1f}", c["rc"], c["message"][:400].replace("|", "/"),
+                 fmt(c["e_n"], 4)] for c in cli])
     L.append("")
 
     # ---- recommendations
@@ -1183,7 +1180,7 @@ def plots(R, stem):
     ax.plot(x[:-1], [max(rel(r["mean_vx"], ref["mean_vx"]), tiny) for r in f64["chute_dt"][:-1]],
             "D-", color="k", label="chute <v_x>(T) vs finest dt")
     ax.axhline(floor, color="k", lw=0.8, ls=":", label="chute chaos floor (1e-9 d perturbation)")
-    for n, xi in zip(ns, x):
+    for n, xi in zip(ns, x, strict=True):
         ax.text(xi, 0.97, f"t_c/{n}", transform=ax.get_xaxis_transform(), rotation=90, fontsize=7, va="top")
     ax.set(xscale="log", yscale="log", xlabel="chute wall time per simulated tau (s, float64, fastest chunk)",
            ylabel="relative error", title="time step dt (Pareto: error vs cost)")
@@ -1207,7 +1204,8 @@ def plots(R, stem):
             obs.setdefault(f"collision t_c err (t_c/{n_mid})", {})[d] = c["t_c_err"]
             obs.setdefault(f"|energy drift| gas (t_c/{n_mid})", {})[d] = abs(g["drift"])
             if pp:
-                obs.setdefault(f"pair force err, |x| = {pp[0]['x']:g} d, overlap {p0:g}", {})[d] = pp[0]["force_err_max"]
+                key = f"pair force err, |x| = {pp[0]['x']:g} d, overlap {p0:g}"
+                obs.setdefault(key, {})[d] = pp[0]["force_err_max"]
         obs["chute <v_x>(T) vs float64"] = {"float64": floor, "float32": rel(f32["chute_ref"]["mean_vx"],
                                                                              f64["chute_ref"]["mean_vx"])}
         for name, v in obs.items():
@@ -1276,7 +1274,8 @@ def plots(R, stem):
     # gradient
     fig, ax = plt.subplots(figsize=(6, 4.5))
     gr = f64["gradients"]["rows"]
-    for mode, mk in (("primal", "x"), ("forward (jacfwd)", "o"), ("reverse (grad)", "s"), ("reverse + checkpoint", "^")):
+    for mode, mk in (("primal", "x"), ("forward (jacfwd)", "o"), ("reverse (grad)", "s"),
+                     ("reverse + checkpoint", "^")):
         rows = [r for r in gr if r["mode"] == mode]
         ax.plot([r["run_s"] for r in rows], [r["peak_bytes"] / 2**20 for r in rows], mk + "-", label=mode)
         for r in rows:
@@ -1336,23 +1335,6 @@ def main():
     shutil.rmtree(tmp, ignore_errors=True)
 
 
-def library_note(old, new):
-    """What changed in the repository between the start and the end of a run."""
-    ro, rn = (old or "?").split()[0], (new or "?").split()[0]
-    files = []
-    if ro != rn:
-        p = subprocess.run(["git", "-C", os.path.dirname(HERE), "diff", "--name-only", ro, rn, "--", "jaxdem"],
-                           capture_output=True, text=True, timeout=30)
-        files = p.stdout.split() if p.returncode == 0 else ["(git diff failed)"]
-    dirty = lambda g: "uncommitted" in (g or "")
-    same = not files and dirty(old) == dirty(new) and not dirty(old)
-    return (f"git HEAD moved {ro} -> {rn} during the run (commits by others); files under jaxdem/ changed between "
-            f"them: {', '.join(files) if files else 'none'}; uncommitted changes in jaxdem/ at start / end: "
-            f"{'yes' if dirty(old) else 'no'} / {'yes' if dirty(new) else 'no'}"
-            + (" - the measured library code was the same throughout." if same else
-               " - WARNING: parts of the run may have used different library code."))
-
-
 def write_outputs(out, R, machine, run, total, notes):
     R["recommendations"] = recommendations(R)
     stem = os.path.splitext(out)[0]
@@ -1360,11 +1342,8 @@ def write_outputs(out, R, machine, run, total, notes):
     figs = plots(R, stem)
     report = make_report(R, machine, run, total, R["cli"], notes)
     report += "Figures: " + ", ".join(os.path.basename(f) for f in figs) + "\n"
-    with open(out, "w") as f:
-        f.write(report)
-    with open(stem + ".json", "w") as f:
-        json.dump(dict(machine=machine, total_s=total, run=run, results=R, notes=notes), f, indent=1, default=str)
-    print(report)
+    print(write_text(out, report))
+    write_json(stem + ".json", dict(machine=machine, total_s=total, run=run, results=R, notes=notes))
 
 
 if __name__ == "__main__":

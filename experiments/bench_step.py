@@ -14,19 +14,21 @@ tangential history is not carried over); without LAMMPS the unsettled pack is us
 Cases: N in --sizes; "frictionless" (Scene(friction=False)), "history" (friction=True,
 rotation=True, tangential_damping=False: gamma_t = 0 compiled out, as in a chute built
 with the reference grain) and "history+dashpot" (the same with the tangential dashpot
-code, evaluated with gamma_t = 0: the same physics); float32 and float64, each dtype in its own subprocess
-of this script (x64 enabled at process start only for float64).
+code, evaluated with gamma_t = 0: the same physics); float32 and float64, each dtype in its
+own subprocess of this script (x64 enabled at process start only for float64).
 
-Per case: the first call of the jitted chunk (`jaxdem.simulate._rollout_jit`: trace +
-compile + one chunk) is timed on its own, then the planned chunks (FULL_PLAN /
-QUICK_PLAN) with block_until_ready; throughput = (steps x N) / seconds over the quiet
+Per case: each chunk is one `jaxdem.run(..., n_steps=chunk, chunk=chunk)` call. The
+first (trace + compile + one chunk) is timed on its own, then the planned chunks
+(FULL_PLAN / QUICK_PLAN) with block_until_ready; a call that reallocated its neighbour
+list (and so compiled again and re-ran its chunk) is not a time of the step: its time is
+dropped and one more chunk is timed. Throughput = (steps x N) / seconds over the quiet
 timed chunks; compile = trace + lowering + XLA compile from jax.monitoring. The timed
 chunks observe nothing. Neighbour rebuilds are counted afterwards in an untimed replay
 of the same chunks from the same start (the run is deterministic, so it rebuilds on the
 same steps), through a cheap observable taken every OBSERVE_EVERY steps (sum of the
 reference positions of <= 64 sampled grains, which changes when the list was rebuilt;
-two rebuilds within OBSERVE_EVERY steps would count as one). Observing in the timed
-chunks cost 4% in a throwaway harness (3.11 against 2.99 ms/step, N = 10k float32 history).
+two rebuilds within OBSERVE_EVERY steps would count as one; observing inside the timed
+chunks would slow them).
 
 The machine may be shared: before each case the script waits (bounded) for other
 processes to go quiet and records how many cores they kept busy while it measured
@@ -37,31 +39,26 @@ data file, 1 MPI rank, OMP_NUM_THREADS=1, the same number of steps as jaxdem's f
 timed chunks, atom-steps/s from its "Loop time" line. LAMMPS is double precision.
 
 Usage:
-  python experiments/bench_step.py              # full run: ~8 min on 2 quiet cores, ~10 min the
-                                                # first time (FIRE + LAMMPS settling, then cached)
+  python experiments/bench_step.py              # full run (the first time also FIRE + LAMMPS settling, cached)
   python experiments/bench_step.py --quick      # smoke test (N = 2000, 10000; short chunks)
   python experiments/bench_step.py --sizes 2000 10000 --dtypes float32
-Writes experiments/results/bench_step.md (+ .json with every number); --out to change.
+Writes experiments/results/bench_step.md (+ .json with every number); --out to change
+(ab_step.py passes it, also to older revisions of this script).
 """
 from __future__ import annotations
 
 import argparse
-import datetime
-import importlib.metadata
 import json
 import os
-import platform
-import re
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-
-from cpu_load import LoadMeter, wait_for_quiet  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import (CACHE, QUIET, LoadMeter, QuietWait, library_note, machine_info, machine_lines,  # noqa: E402
+                     results_path, table, wait_for_quiet, write_json, write_text)
 
 PHI = 0.58
 HEIGHT = 20.0
@@ -71,7 +68,6 @@ MODELS = ("frictionless", "history", "history+dashpot")
 # the LAMMPS run each model is compared with (LAMMPS always evaluates the tangential dashpot)
 LAMMPS_MODEL = {"frictionless": "frictionless", "history": "history", "history+dashpot": "history"}
 OBSERVE_EVERY = 10  # steps between rebuild observations (chunks are multiples)
-QUIET = 0.2         # a timed chunk is "quiet" when other processes used < 0.2 cores meanwhile
 
 # (steps per chunk, timed chunks) per N
 FULL_PLAN = {2000: (1000, 3), 10000: (500, 3), 50000: (200, 2)}
@@ -86,61 +82,20 @@ def plan_for(n, quick):
     return max(20, int(round(target / n / 10)) * 10), 2 if quick else 3
 
 
-# ----------------------------------------------------------------------------- machine
-
-
-def machine_info():
-    cpu, flags = "unknown", ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            txt = f.read()
-        m = re.search(r"^model name\s*:\s*(.*)$", txt, re.M)
-        cpu = m.group(1).strip() if m else cpu
-        fam = re.search(r"^cpu family\s*:\s*(\d+)", txt, re.M)
-        mod = re.search(r"^model\s*:\s*(\d+)", txt, re.M)
-        fl = re.search(r"^flags\s*:\s*(.*)$", txt, re.M)
-        if fam and mod:
-            cpu += f" (family {fam.group(1)}, model {mod.group(1)})"
-        if fl:
-            have = set(fl.group(1).split())
-            flags = " ".join(f for f in ("avx2", "fma", "avx512f", "amx_tile") if f in have)
-    except OSError:
-        pass
-    vers = {}
-    for p in ("jax", "jaxlib", "jax-md", "numpy"):
-        try:
-            vers[p] = importlib.metadata.version(p)
-        except importlib.metadata.PackageNotFoundError:
-            vers[p] = "absent"
-    lmp = shutil.which("lmp")
-    lmp_version = None
-    if lmp:
-        try:
-            out = subprocess.run([lmp, "-h"], capture_output=True, text=True, timeout=30).stdout
-            m = re.search(r"Large-scale Atomic/Molecular Massively Parallel Simulator - (.*)", out)
-            lmp_version = m.group(1).strip() if m else "unknown"
-        except Exception:  # noqa: BLE001
-            lmp_version = "unknown"
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    git = None
-    try:
-        root = os.path.dirname(HERE)
-        rev = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--", "jaxdem"], capture_output=True,
-                               text=True, timeout=10).stdout.strip()
-        git = f"{rev}{' + uncommitted changes in jaxdem/' if dirty else ''}" if rev else None
-    except Exception:  # noqa: BLE001
-        pass
-    return dict(cpu=cpu, cpu_flags=flags, cores=os.cpu_count(), python=platform.python_version(),
-                platform=platform.platform(), versions=vers, lammps=lmp_version, lmp=lmp, git=git,
-                loadavg_start=load, date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"))
-
-
 # ----------------------------------------------------------------------------- jaxdem (child)
+
+
+def run_chunk(scene, params, state, chunk, observe=None):
+    """One chunk with `jaxdem.run`: (state, observations, wall seconds, regrowths).
+    A call that regrew its list ran the chunk twice and compiled again."""
+    import jax
+
+    import jaxdem
+    t = time.perf_counter()
+    new, obs, regrowths = jaxdem.run(scene, params, state, chunk, chunk=chunk, observe=observe,
+                                     observe_every=OBSERVE_EVERY if observe else 1)
+    jax.block_until_ready((new, obs))
+    return new, obs, time.perf_counter() - t, regrowths
 
 
 def child_main(args):
@@ -152,11 +107,9 @@ def child_main(args):
     import numpy as np
 
     import jaxdem
-    from jaxdem.engine import neighbors as nb
-    from jaxdem.engine import rollout as simulate
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    wait_budget = [args.max_wait]
+    waits = QuietWait(args.max_wait, args.max_wait_case)
     compile_events = []
     compile_names = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                      "/jax/core/compile/backend_compile_duration")
@@ -187,55 +140,38 @@ def child_main(args):
             jax.block_until_ready(state)
             t_init = time.perf_counter() - t0
             k_slots = int(state.neighbor.idx.shape[1])
-            regrowths = 0
 
-            def copy(state):
-                return jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state)
-
-            def one_chunk(state, obs_fn=None):
-                nonlocal regrowths
-                while True:
-                    keep = copy(state)
-                    jax.block_until_ready(keep)
-                    t = time.perf_counter()
-                    new, obs = simulate._rollout_jit(scene, params, state, chunk, obs_fn, False,
-                                                     OBSERVE_EVERY if obs_fn else 1)
-                    jax.block_until_ready((new, obs))
-                    dt = time.perf_counter() - t
-                    if simulate._error_code(new) & nb.OVERFLOW_BITS:
-                        state = simulate._grow(scene, keep, False)
-                        regrowths += 1
-                        continue
-                    return new, obs, dt
-
-            start = copy(state)
+            start = state
             compile_events.clear()
-            state, _, t_first = one_chunk(state)
+            state, _, t_first, regrowths = run_chunk(scene, params, state, chunk)
             t_compile = float(sum(compile_events))
             times, loads = [], []
-            extra = 0
+            n_run, extra = 1, 0  # chunks run (first + timed + regrown), extra timed chunks
             while True:
-                quiet, waited = wait_for_quiet(threshold=QUIET, max_wait_s=min(args.max_wait_case, wait_budget[0]))
-                wait_budget[0] = max(0.0, wait_budget[0] - waited)
+                quiet = waits.wait()
                 meter = LoadMeter()
-                state, _, dt = one_chunk(state)
-                loads.append(meter.foreign_cores())
+                state, _, dt, grown = run_chunk(scene, params, state, chunk)
+                load = meter.foreign_cores()
+                n_run += 1
+                if grown:  # reallocated and recompiled inside the call: not a time of the step
+                    regrowths += grown
+                    continue
+                loads.append(load)
                 times.append(dt)
                 n_quiet = sum(1 for x in loads if x < QUIET)
                 if len(times) >= n_chunks and (n_quiet > 0 or extra >= args.extra_chunks
-                                               or wait_budget[0] <= 0 or not quiet < QUIET):
+                                               or waits.left_s <= 0 or not quiet < QUIET):
                     break
                 if len(times) >= n_chunks:
                     extra += 1
             times_a, loads_a = np.asarray(times), np.asarray(loads)
             quiet_mask = loads_a < QUIET
             use = quiet_mask if quiet_mask.any() else np.ones_like(quiet_mask)
-            steps_total = chunk * (1 + len(times))
-            replay, seq, timed_regrowths = start, [float(jnp.sum(start.neighbor.reference_position[::stride]))], regrowths
-            for _ in range(1 + len(times)):
-                replay, obs, _ = one_chunk(replay, observe)
+            steps_total = chunk * n_run
+            replay, seq = start, [float(observe(start))]
+            for _ in range(n_run):
+                replay, obs, _, _ = run_chunk(scene, params, replay, chunk, observe)
                 seq.extend(np.asarray(obs).tolist())
-            regrowths = timed_regrowths
             rebuilds = int(np.count_nonzero(np.diff(seq) != 0))
             same_end = bool(np.array_equal(np.asarray(replay.position), np.asarray(state.position)))
             p_end = np.asarray(state.position)
@@ -253,15 +189,13 @@ def child_main(args):
                        k_slots=k_slots, k_slots_final=int(idx.shape[1]),
                        mean_listed=float(np.mean(np.sum(idx < n, axis=1))), regrowths=regrowths,
                        finite=finite, replay_same_end=same_end, z_top_end=float(np.max(p_end[:, 2])),
-                       other_load=float(loads_a[use].mean()), waited_s=args.max_wait - wait_budget[0])
-            other = res["other_load"]
+                       other_load=float(loads_a[use].mean()), waited_s=waits.waited_s)
             print(f"    jaxdem N={n} {model} {args.dtype}: {res['psteps_per_s'] / 1e6:.3f} M p-steps/s "
                   f"(first call {t_first:.1f} s, K={k_slots}, rebuilds {rebuilds}/{steps_total} steps, "
-                  f"other load {other:.2f} cores)", flush=True)
+                  f"other load {res['other_load']:.2f} cores)", flush=True)
             results.append(res)
             del state
-    with open(args.json_out, "w") as f:
-        json.dump(results, f)
+    write_json(args.json_out, results)
 
 
 # ----------------------------------------------------------------------------- report
@@ -272,14 +206,7 @@ def fmt_m(x):
 
 
 def make_report(machine, configs, jres, lres, args, notes):
-    L = ["# jaxdem step throughput", ""]
-    L.append(f"- date: {machine['date']}")
-    L.append(f"- machine: {machine['cpu']}, {machine['cores']} cores ({machine['cpu_flags']}); "
-             f"{machine['platform']}, Python {machine['python']}; load average at start "
-             f"{', '.join(f'{x:.2f}' for x in machine['loadavg_start'] or [])}")
-    v = machine["versions"]
-    L.append(f"- jax {v['jax']}, jaxlib {v['jaxlib']}, jax-md {v['jax-md']}, numpy {v['numpy']}; "
-             f"LAMMPS {machine['lammps'] or 'not found'}; jaxdem at git {machine['git'] or 'unknown'}")
+    L = ["# jaxdem step throughput", ""] + machine_lines(machine)
     L.append(f"- run: {'--quick' if args.quick else 'full'}; jaxdem: XLA CPU on all {machine['cores']} cores; "
              "LAMMPS: 1 MPI rank x 1 OpenMP thread, double precision")
     L.append("- system: unit spheres (m = 1), x,y-periodic slab above a PlaneWall floor at z = 0, gravity "
@@ -302,9 +229,7 @@ def make_report(machine, configs, jres, lres, args, notes):
              "LAMMPS: atom-steps/s from 'Loop time' (neighbour builds per 1000 steps; other load). "
              "ratio = jaxdem / LAMMPS.")
     L.append("")
-    L.append("| N | model | dtype | steps x chunks | compile s (first call) | M p-steps/s (worst-best) | K (listed) | "
-             "rebuilds /1000 | other load (quiet/timed) | LAMMPS M atom-steps/s (builds /1000; other) | ratio |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for r in sorted(jres, key=lambda r: (r["n"], MODELS.index(r["model"]), r["dtype"])):
         lm = lres.get((r["n"], LAMMPS_MODEL[r["model"]]))
         if lm is None:
@@ -322,11 +247,15 @@ def make_report(machine, configs, jres, lres, args, notes):
             flag += " (replay differs: rebuild count unreliable)"
         elif r["regrowths"]:
             flag += f" ({r['regrowths']} regrowths)"
-        L.append(f"| {r['n']} | {r['model']} | {r['dtype']} | {r['chunk']} x {r['n_chunks']} | "
-                 f"{r['compile_s']:.1f} ({r['first_call_s']:.1f}) | {fmt_m(r['psteps_per_s'])}{flag} "
-                 f"({fmt_m(r['psteps_per_s_worst'])}-{fmt_m(r['psteps_per_s_best'])}) | "
-                 f"{r['k_slots']} ({r['mean_listed']:.1f}) | {r['rebuilds_per_1000']:.1f} | "
-                 f"{r['other_load']:.2f} ({r['n_quiet_chunks']}/{r['n_chunks']}) | {lcell} | {ratio} |")
+        rows.append([r["n"], r["model"], r["dtype"], f"{r['chunk']} x {r['n_chunks']}",
+                     f"{r['compile_s']:.1f} ({r['first_call_s']:.1f})",
+                     f"{fmt_m(r['psteps_per_s'])}{flag} ({fmt_m(r['psteps_per_s_worst'])}-"
+                     f"{fmt_m(r['psteps_per_s_best'])})", f"{r['k_slots']} ({r['mean_listed']:.1f})",
+                     f"{r['rebuilds_per_1000']:.1f}", f"{r['other_load']:.2f} ({r['n_quiet_chunks']}/{r['n_chunks']})",
+                     lcell, ratio])
+    L += table(["N", "model", "dtype", "steps x chunks", "compile s (first call)", "M p-steps/s (worst-best)",
+                "K (listed)", "rebuilds /1000", "other load (quiet/timed)",
+                "LAMMPS M atom-steps/s (builds /1000; other)", "ratio"], rows)
     if notes:
         L.append("")
         L.extend(f"- {x}" for x in notes)
@@ -353,8 +282,8 @@ def main():
     ap.add_argument("--max-wait-case", type=float, default=15.0)
     ap.add_argument("--extra-chunks", type=int, default=2,
                     help="extra timed chunks per case when no chunk was quiet")
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "bench_step.md"))
-    ap.add_argument("--cache", default=os.path.join(HERE, "results", "cache"))
+    ap.add_argument("--out", default=results_path("bench_step.md"), help="the report (.md; the .json beside it)")
+    ap.add_argument("--cache", default=CACHE)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--dtype", default="float32", help=argparse.SUPPRESS)
@@ -446,20 +375,15 @@ def main():
         notes.append("LAMMPS runs on 1 core, jaxdem on 2: the ratio is per machine, not per core.")
     git_end = machine_info()["git"]
     if git_end != machine["git"]:
-        notes.append(f"WARNING: the library changed during the run (git {machine['git']} -> {git_end}); "
-                     "cases may have run different code")
+        notes.append(library_note(machine["git"], git_end))
     notes.append(f"timed chunks observe nothing; rebuilds counted in an untimed replay (one 64-row observable per "
                  f"{OBSERVE_EVERY} steps); total benchmark wall time {time.perf_counter() - t_start:.0f} s")
-    report = make_report(machine, configs, jres, lres, args, notes)
+    report = write_text(args.out, make_report(machine, configs, jres, lres, args, notes))
     print()
     print(report)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        f.write(report)
-    with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-        json.dump(dict(machine=machine, jaxdem=jres,
-                       lammps={f"{k[0]}_{k[1]}": v for k, v in lres.items()},
-                       configs={str(n): c[4] for n, c in configs.items()}), f, indent=1)
+    write_json(os.path.splitext(args.out)[0] + ".json",
+               dict(machine=machine, jaxdem=jres, lammps={f"{k[0]}_{k[1]}": v for k, v in lres.items()},
+                    configs={str(n): c[4] for n, c in configs.items()}))
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -18,9 +18,10 @@ Also: the loss and its gradient along k_n for the (k_n, gamma_n) restitution fit
 the fit's contact resolution (window edges, dt tied to the contact time) and with
 LAMMPS's (sampled edges, fixed dt = 1e-4), figure results/calibrate_smoothness.png.
 
-Run: python experiments/calibrate_impacts.py   (about 4 min on 2 cores)
+Run: python experiments/calibrate_impacts.py [--results DIR]
 Writes experiments/results/calibrate_impacts.{md,json}, calibrate_*.png and the two
-held-out tables calibrate_{hertz,impacts}_table.csv (inputs of the README's examples).
+held-out tables calibrate_{hertz,impacts}_table.csv (inputs of the README's examples);
+--results: another folder for all of them.
 """
 from __future__ import annotations
 
@@ -42,7 +43,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
-from bench_step import machine_info  # noqa: E402
 from calibrate import diagnostics as D  # noqa: E402
 from calibrate import fitting as F  # noqa: E402
 from calibrate.collisions import CollisionModel  # noqa: E402
@@ -50,9 +50,8 @@ from calibrate.setup import ImpactSetup  # noqa: E402
 from calibrate.plot import plot_result  # noqa: E402
 from calibrate.space import ParameterSpace  # noqa: E402
 from calibrate.targets import ObliqueImpacts, Restitution  # noqa: E402
-from cpu_load import LoadMeter  # noqa: E402
+from harness import RESULTS, LoadMeter, machine_info, machine_lines, table, write_json, write_text  # noqa: E402
 
-RESULTS = os.path.join(HERE, "results")
 K_N, GAMMA_N = 2e5, 50.0
 
 
@@ -72,7 +71,7 @@ def held_out(targets, setup, truth):
     return CollisionModel(targets, other, truth).simulated(truth)
 
 
-def cases():
+def cases(results):
     """(name, targets, setup, start material, fitted names, truth, figure stem or None)
     per row of the table."""
     out = []
@@ -89,7 +88,7 @@ def cases():
     data = held_out(Restitution(v_normal=speeds, e_n=[0.5] * 5), setup, truth)
     t_c = np.array([np.nan, np.nan, data["t_c"][2], np.nan, np.nan])
     t = Restitution(v_normal=speeds, e_n=data["e_n"], t_c=t_c)
-    write_table("calibrate_hertz_table.csv", dict(v_normal=np.array(speeds), e_n=data["e_n"], t_c=t_c))
+    write_table(results, "calibrate_hertz_table.csv", dict(v_normal=np.array(speeds), e_n=data["e_n"], t_c=t_c))
     out.append(("Hertz (LAMMPS) e_n(v), t_c(1) -> k_n, gamma_n", t, setup, dict(k_n=1e5, gamma_n=100.0),
                 ("k_n", "gamma_n"), truth, "hertz"))
     angles = [5.0, 15.0, 30.0, 45.0, 60.0, 75.0, 85.0]
@@ -100,20 +99,20 @@ def cases():
     out.append(("impacts rebound angle -> mu", t, setup, dict(truth, mu=0.5), ("mu",), dict(mu=0.3), "impacts"))
     t = ObliqueImpacts(incidence_deg=angles, rebound_angle_deg=data["rebound_angle_deg"],
                        vt_ratio=data["vt_ratio"], spin_out=data["spin_out"])
-    write_table("calibrate_impacts_table.csv", dict(incidence_deg=np.array(angles), **{
+    write_table(results, "calibrate_impacts_table.csv", dict(incidence_deg=np.array(angles), **{
         k: data[k] for k in ("rebound_angle_deg", "vt_ratio", "spin_out")}))
     out.append(("impacts angle, v_t ratio, spin -> mu, k_t_ratio", t, setup, dict(truth, mu=0.5, k_t_ratio=0.2),
                 ("mu", "k_t_ratio"), dict(mu=0.3, k_t_ratio=2.0 / 7.0), None))
     return out
 
 
-def write_table(name, columns):
-    """A target table as CSV in results/ (the README's command examples read them)."""
-    path = os.path.join(RESULTS, name)
+def write_table(results, name, columns):
+    """A target table as CSV in `results` (the README's command examples read them)."""
+    path = os.path.join(results, name)
     keys = list(columns)
     with open(path, "w") as f:
         f.write(",".join(keys) + "\n")
-        for row in zip(*(columns[k] for k in keys)):
+        for row in zip(*(columns[k] for k in keys), strict=True):
             f.write(",".join("" if np.isnan(v) else repr(float(v)) for v in row) + "\n")
     return path
 
@@ -131,7 +130,7 @@ def nelder_mead(model, space, max_evaluations=2000):
 
     def f(z):
         count[0] += 1
-        x = dict(x0, **{k: jnp.asarray(v, dtype) for k, v in zip(names, z)})
+        x = dict(x0, **{k: jnp.asarray(v, dtype) for k, v in zip(names, z, strict=True)})
         return float(F.loss(x, model.rows, names))
 
     f(np.array([float(x0[k]) for k in names]))  # compile outside the timing
@@ -140,18 +139,18 @@ def nelder_mead(model, space, max_evaluations=2000):
     res = scipy.optimize.minimize(f, np.array([float(x0[k]) for k in names]), method="Nelder-Mead",
                                   options=dict(xatol=1e-6, fatol=1e-12, maxfev=max_evaluations))
     wall = time.perf_counter() - t0
-    return dict(values={k: float(np.exp(v)) for k, v in zip(names, res.x)}, simulations=count[0],
+    return dict(values={k: float(np.exp(v)) for k, v in zip(names, res.x, strict=True)}, simulations=count[0],
                 iterations=int(res.nit), wall=wall, converged=bool(res.success), loss=float(res.fun))
 
 
-def run():
+def run(results):
     meter = LoadMeter()
     rows = []
-    for name, targets, setup, start, fit, truth, figure in cases():
+    for name, targets, setup, start, fit, truth, figure in cases(results):
         space = ParameterSpace(start, fit)
         t0 = time.perf_counter()
         model = CollisionModel(targets, setup, start)
-        cold = F.fit(model, space)
+        F.fit(model, space)
         cold_wall = time.perf_counter() - t0  # model setup + compilation + fit
         warm = F.fit(model, space)  # compiled: the cost of the fit itself
         entry = dict(case=name, fit=list(fit), lbfgs=dict(
@@ -168,7 +167,7 @@ def run():
         if figure:  # fitted curve against the data, loss and gradient along each parameter
             out = dict(warm.to_dict(), curve=D.fitted_curve(model, warm.endpoint),
                        profiles=[D.loss_profile(model, space, warm.endpoint, k) for k in fit])
-            entry["figures"] = plot_result(out, os.path.join(RESULTS, f"calibrate_{figure}"))
+            entry["figures"] = plot_result(out, os.path.join(results, f"calibrate_{figure}"))
         rows.append(entry)
         print(name, json.dumps(entry), flush=True)
     load = meter.foreign_cores()
@@ -213,29 +212,27 @@ def smoothness_figure(smooth, path):
 
 
 def report(res):
-    m = res["machine"]
     L = ["# Calibration by gradients vs Nelder-Mead (`experiments/calibrate_impacts.py`)", ""]
-    L.append(f"- date: {m['date']}; machine: {m['cpu']}, {m['cores']} cores; {m['platform']}, Python {m['python']}; "
-             f"jax {m['versions']['jax']}; jaxdem at git {m['git']}")
-    L.append(f"- load average at start {', '.join(f'{v:.2f}' for v in m['loadavg_start'])}; other processes kept "
-             f"{res['other_load']:.2f} cores busy on average during the run")
+    L += machine_lines(res["machine"])
+    L.append(f"- other processes kept {res['other_load']:.2f} cores busy on average during the run")
     L.append("- float64. simulations: loss or loss+gradient evaluations, each one simulation of every row. "
              "wall: the fit with compiled code (a second identical fit); cold: model setup + compilation + the "
              "first fit, in a process that has imported jaxdem. error: max relative error of the fitted "
              "parameters against the known answer (closed form, or held-out settings)")
     L.append("")
-    L.append("| target | fitted | L-BFGS iterations / simulations | wall s (cold) | error | Adam iterations / "
-             "simulations, error | Nelder-Mead iterations / simulations | wall s | error |")
-    L.append("|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for r in res["rows"]:
         g, n = r["lbfgs"], r["nelder_mead"]
         adam = r.get("adam")
         adam_txt = (f"{adam['iterations']} / {adam['simulations']}, {adam['error']:.1e}"
                     f"{'' if adam['converged'] else ' (not converged)'}" if adam else "-")
-        L.append(f"| {r['case']} | {', '.join(r['fit'])} | {g['iterations']} / {g['simulations']} | "
-                 f"{g['wall']:.2f} ({g['cold_wall']:.1f}) | {g['error']:.1e} | {adam_txt} | "
-                 f"{n['iterations']} / {n['simulations']} | {n['wall']:.2f} | {n['error']:.1e}"
-                 f"{'' if n['converged'] else ' (stopped at maxfev)'} |")
+        rows.append([r["case"], ", ".join(r["fit"]), f"{g['iterations']} / {g['simulations']}",
+                     f"{g['wall']:.2f} ({g['cold_wall']:.1f})", f"{g['error']:.1e}", adam_txt,
+                     f"{n['iterations']} / {n['simulations']}", f"{n['wall']:.2f}",
+                     f"{n['error']:.1e}{'' if n['converged'] else ' (stopped at maxfev)'}"])
+    L += table(["target", "fitted", "L-BFGS iterations / simulations", "wall s (cold)", "error",
+                "Adam iterations / simulations, error", "Nelder-Mead iterations / simulations", "wall s", "error"],
+               rows)
     L.append("")
     L.append("Loss and gradient along k_n (e_n = 0.7 and t_c targets, gamma_n at its optimum): "
              "`calibrate_smoothness.png`. With the fit's resolution the loss is smooth and jax's gradient equals "
@@ -253,15 +250,13 @@ def _mismatch(prof):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", default=os.path.join(RESULTS, "calibrate_impacts"))
+    p.add_argument("--results", default=RESULTS, help="folder for the report, figures and tables")
     args = p.parse_args(argv)
-    res = run()
-    smoothness_figure(res["smoothness"], os.path.join(os.path.dirname(args.out), "calibrate_smoothness.png"))
-    with open(args.out + ".json", "w") as f:
-        json.dump(res, f, indent=1, default=float)
-    with open(args.out + ".md", "w") as f:
-        f.write(report(res))
-    print(report(res))
+    os.makedirs(args.results, exist_ok=True)
+    res = run(args.results)
+    smoothness_figure(res["smoothness"], os.path.join(args.results, "calibrate_smoothness.png"))
+    write_json(os.path.join(args.results, "calibrate_impacts.json"), res)
+    print(write_text(os.path.join(args.results, "calibrate_impacts.md"), report(res)))
 
 
 if __name__ == "__main__":

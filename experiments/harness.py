@@ -1,0 +1,258 @@
+"""What the experiments share: where results go, the machine they ran on, the CPU time
+other processes took while they measured, timing, and writing JSON and markdown.
+
+Load metering: `LoadMeter` samples /proc/stat (all CPUs) and our own CPU time (this
+process and its waited-for children); `foreign_cores` = (busy CPU seconds of the
+machine - ours) / wall seconds, i.e. how many cores other processes kept busy on
+average. A measurement is "quiet" when that is below `QUIET` cores.
+
+Nothing here imports jax at module level: scripts that switch x64 on do so first.
+"""
+from __future__ import annotations
+
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results")
+CACHE = os.path.join(RESULTS, "cache")
+QUIET = 0.2  # cores of other load below which a timed span counts as quiet
+
+_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+# ----------------------------------------------------------------------------- machine
+
+
+def git_revision():
+    """Short HEAD revision, with a mark when jaxdem/ has uncommitted changes (None outside git)."""
+    try:
+        rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--", "jaxdem"], capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{rev}{' + uncommitted changes in jaxdem/' if dirty else ''}" if rev else None
+
+
+def lammps_version(lmp):
+    """The version line of `lmp -h` (None without `lmp`)."""
+    if not lmp:
+        return None
+    try:
+        out = subprocess.run([lmp, "-h"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    m = re.search(r"Large-scale Atomic/Molecular Massively Parallel Simulator - (.*)", out)
+    return m.group(1).strip() if m else "unknown"
+
+
+def machine_info():
+    """CPU model and flags, cores, Python, platform, package versions, LAMMPS, git
+    revision, load average and date: what a results file records of where it was made."""
+    cpu, flags = "unknown", ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            txt = f.read()
+        m = re.search(r"^model name\s*:\s*(.*)$", txt, re.M)
+        cpu = m.group(1).strip() if m else cpu
+        fam = re.search(r"^cpu family\s*:\s*(\d+)", txt, re.M)
+        mod = re.search(r"^model\s*:\s*(\d+)", txt, re.M)
+        fl = re.search(r"^flags\s*:\s*(.*)$", txt, re.M)
+        if fam and mod:
+            cpu += f" (family {fam.group(1)}, model {mod.group(1)})"
+        if fl:
+            have = set(fl.group(1).split())
+            flags = " ".join(f for f in ("avx2", "fma", "avx512f", "amx_tile") if f in have)
+    except OSError:
+        pass
+    vers = {}
+    for p in ("jax", "jaxlib", "jax-md", "numpy"):
+        try:
+            vers[p] = importlib.metadata.version(p)
+        except importlib.metadata.PackageNotFoundError:
+            vers[p] = "absent"
+    lmp = shutil.which("lmp")
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return dict(cpu=cpu, cpu_flags=flags, cores=os.cpu_count(), python=platform.python_version(),
+                platform=platform.platform(), versions=vers, lammps=lammps_version(lmp), lmp=lmp, git=git_revision(),
+                loadavg_start=load, date=datetime.datetime.now().astimezone().isoformat(timespec="seconds"))
+
+
+def machine_lines(machine):
+    """Markdown bullets: date and git revision, CPU, versions."""
+    v = machine["versions"]
+    return [f"- date: {machine['date']}; jaxdem at git {machine['git'] or 'unknown'}",
+            f"- machine: {machine['cpu']}, {machine['cores']} cores ({machine['cpu_flags']}); {machine['platform']}, "
+            f"Python {machine['python']}; load average at start "
+            f"{', '.join(f'{x:.2f}' for x in machine['loadavg_start'] or [])}",
+            f"- jax {v['jax']}, jaxlib {v['jaxlib']}, jax-md {v['jax-md']}, numpy {v['numpy']}; "
+            f"LAMMPS {machine['lammps'] or 'not found'}"]
+
+
+def library_note(old, new):
+    """What changed in jaxdem/ between two `git_revision()`s taken at the start and end of a run."""
+    ro, rn = (old or "?").split()[0], (new or "?").split()[0]
+    files = []
+    if ro != rn:
+        p = subprocess.run(["git", "-C", ROOT, "diff", "--name-only", ro, rn, "--", "jaxdem"],
+                           capture_output=True, text=True, timeout=30)
+        files = p.stdout.split() if p.returncode == 0 else ["(git diff failed)"]
+
+    def dirty(g):
+        return "uncommitted" in (g or "")
+
+    same = not files and not dirty(old) and not dirty(new)
+    return (f"git HEAD moved {ro} -> {rn} during the run (commits by others); files under jaxdem/ changed between "
+            f"them: {', '.join(files) if files else 'none'}; uncommitted changes in jaxdem/ at start / end: "
+            f"{'yes' if dirty(old) else 'no'} / {'yes' if dirty(new) else 'no'}"
+            + (" - the measured library code was the same throughout." if same else
+               " - WARNING: parts of the run may have used different library code."))
+
+
+# ----------------------------------------------------------------------------- load
+
+
+def _busy_seconds():
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()[1:]
+    except OSError:
+        return None
+    v = [int(x) for x in parts]
+    # user nice system idle iowait irq softirq steal guest guest_nice
+    busy = v[0] + v[1] + v[2] + v[5] + v[6] + (v[7] if len(v) > 7 else 0)
+    return busy / _TCK
+
+
+def _own_seconds():
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+class LoadMeter:
+    """Cores other processes kept busy since `start()` (called on construction)."""
+
+    def __init__(self):
+        self.start()
+
+    def start(self):
+        self.t0, self.b0, self.o0 = time.perf_counter(), _busy_seconds(), _own_seconds()
+
+    def foreign_cores(self):
+        b1 = _busy_seconds()
+        if b1 is None or self.b0 is None:
+            return float("nan")
+        wall = time.perf_counter() - self.t0
+        own = _own_seconds() - self.o0
+        return max(0.0, (b1 - self.b0 - own) / max(wall, 1e-9))
+
+
+def wait_for_quiet(threshold=0.25, sample_s=1.0, max_wait_s=20.0):
+    """Waits (up to max_wait_s) until other processes use < threshold cores over a sample.
+    Returns (foreign cores of the last sample, seconds waited)."""
+    t0 = time.perf_counter()
+    while True:
+        m = LoadMeter()
+        time.sleep(sample_s)
+        f = m.foreign_cores()
+        waited = time.perf_counter() - t0
+        if not (f >= threshold) or waited >= max_wait_s:
+            return f, waited
+
+
+class QuietWait:
+    """Bounded waiting for a quiet machine before each measurement: at most `per_case_s`
+    each time and `total_s` over the run."""
+
+    def __init__(self, total_s, per_case_s):
+        self.total_s, self.per_case_s, self.left_s = total_s, per_case_s, total_s
+
+    def wait(self):
+        """Waits; returns the other load of the last sample (cores)."""
+        quiet, waited = wait_for_quiet(threshold=QUIET, max_wait_s=min(self.per_case_s, self.left_s))
+        self.left_s = max(0.0, self.left_s - waited)
+        return quiet
+
+    def meter(self):
+        """Waits, then starts a LoadMeter."""
+        self.wait()
+        return LoadMeter()
+
+    @property
+    def waited_s(self):
+        return self.total_s - self.left_s
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def timed(fn, *args):
+    """(fn(*args), wall seconds until its jax arrays are ready)."""
+    import jax
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t
+
+
+def best_time(fn, *args, reps=10, rounds=3, max_wait_s=10.0):
+    """Best wall time of `fn(*args)` (after one warm-up call) over `rounds` rounds of
+    `reps` calls, each round after waiting for a quiet machine; only quiet rounds count
+    when there are any. Returns (seconds, quiet rounds)."""
+    timed(fn, *args)
+    best_quiet, best_any, n_quiet = float("inf"), float("inf"), 0
+    for _ in range(rounds):
+        wait_for_quiet(max_wait_s=max_wait_s)
+        timed(fn, *args)  # wake the thread pool, warm the caches
+        meter = LoadMeter()
+        t = min(timed(fn, *args)[1] for _ in range(reps))
+        best_any = min(best_any, t)
+        if meter.foreign_cores() < QUIET:
+            n_quiet += 1
+            best_quiet = min(best_quiet, t)
+    return (best_quiet if n_quiet else best_any), n_quiet
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def results_path(name, results=None):
+    """`name` under `results` (default experiments/results/), the folder created."""
+    folder = results or RESULTS
+    os.makedirs(folder, exist_ok=True)
+    return os.path.join(folder, name)
+
+
+def write_json(path, obj):
+    """`jaxdem.io.jsonable(obj)` as indented JSON (NaN and inf become null)."""
+    from jaxdem.io import jsonable
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(jsonable(obj), f, indent=1)
+
+
+def write_text(path, text):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+    return text
+
+
+def table(header, rows):
+    """Markdown table lines: a header row, the rule, one line per row (cells as given)."""
+    def line(cells):
+        return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
+
+    return [line(header), "|" + "---|" * len(header)] + [line(row) for row in rows]
