@@ -1,24 +1,19 @@
-"""Dense slab of unit spheres for benchmarks: random pack at phi, settled under gravity.
-
-1. `jittered_lattice`: N random sites of a lattice at the target density, jittered.
-2. `random_pack`: FIRE on a harmonic soft-sphere overlap energy (grain-grain, a floor at
-   z = 0 and a lid at z = H) until no overlap exceeds `tol` d. Below random close
-   packing (~0.64) this reaches zero energy: an unjammed random pack with packing
-   fraction N (pi/6) / (Lx Ly H) exactly, but no load-bearing contacts.
-3. `cached_pack(settle_steps=...)`: lets that pack settle under gravity with LAMMPS
-   (frictional reference grain), so that the benchmark sees a loaded pile, as in a
-   real run; cached as .npz. Without LAMMPS the unsettled pack is used.
-Grains are ordered by cell (z, y, x slabs of 1 d), the order a lattice generator
-would give, so that neighbour gathers have some locality.
-
-Uses jax_md's cell list and FIRE; nothing from the jaxdem force code.
+"""Dense slab of unit spheres for the benchmarks: `jaxdem.scenes.packing.random_pack`
+(an unjammed FIRE pack at phi exactly), settled under gravity with LAMMPS when `lmp`
+exists (a loaded pile, as in a real run), cached as .npz. Without LAMMPS the unsettled
+pack is used. Grains are ordered by cell (`order_by_cell`) so that neighbour gathers
+have some locality.
 """
 from __future__ import annotations
 
-import math
+import json
+import os
+import tempfile
 import time
 
 import numpy as np
+
+from jaxdem.scenes.packing import bulk_phi, order_by_cell, random_pack
 
 
 def cached_pack(n: int, phi: float = 0.58, height: float = 20.0, seed: int = 0, cache_dir=None,
@@ -26,9 +21,6 @@ def cached_pack(n: int, phi: float = 0.58, height: float = 20.0, seed: int = 0, 
     """`random_pack`, optionally settled under gravity by LAMMPS (`bench_lammps.settle`,
     frictional reference grain, `settle_steps` steps of 1e-4), cached as an .npz under
     `cache_dir` (None: no cache). Returns (position, velocity, angular_velocity, box, info)."""
-    import json
-    import os
-    import tempfile
     settle_steps = settle_steps if lmp else 0
     path = None
     if cache_dir is not None:
@@ -41,7 +33,7 @@ def cached_pack(n: int, phi: float = 0.58, height: float = 20.0, seed: int = 0, 
             if verbose:
                 print(f"  config N={n}: cached {path}", flush=True)
             return z["position"], z["velocity"], z["angular_velocity"], tuple(float(b) for b in z["box"]), info
-    pos, box, info = random_pack(n, phi, height, seed, verbose=verbose)
+    pos, box, info = random_pack(n, phi, height, seed)
     vel = np.zeros_like(pos)
     omega = np.zeros_like(pos)
     info["phi_bulk_unsettled"] = bulk_phi(pos, box)

@@ -11,7 +11,6 @@ Frictionless: LAMMPS has no history-free frictionless granular style, so gran/ho
 """
 from __future__ import annotations
 
-import math
 import os
 import re
 import subprocess
@@ -19,51 +18,21 @@ import time
 
 import numpy as np
 
-DENSITY = 6.0 / math.pi
-
 
 def write_data(path, pos, box, velocity=None, omega=None):
-    """atom_style sphere data file; box = (Lx, Ly, Lz) with the origin at 0."""
-    n = pos.shape[0]
-    lx, ly, lz = box
-    with open(path, "w") as f:
-        f.write("jaxdem benchmark configuration\n\n")
-        f.write(f"{n} atoms\n1 atom types\n\n")
-        f.write(f"0.0 {lx:.17g} xlo xhi\n0.0 {ly:.17g} ylo yhi\n0.0 {lz:.17g} zlo zhi\n\n")
-        f.write("Atoms # sphere\n\n")
-        f.writelines(f"{i} 1 1.0 {DENSITY:.17g} {x:.17g} {y:.17g} {z:.17g}\n"
-                     for i, (x, y, z) in enumerate(pos, start=1))
-        if velocity is not None:
-            w = np.zeros_like(velocity) if omega is None else omega
-            f.write("\nVelocities\n\n")
-            f.writelines(f"{i} {v[0]:.17g} {v[1]:.17g} {v[2]:.17g} {o[0]:.17g} {o[1]:.17g} {o[2]:.17g}\n"
-                         for i, (v, o) in enumerate(zip(velocity, w), start=1))
+    """The configuration as a LAMMPS data file (`jaxdem.io.write_lammps_data`: atom_style
+    sphere, diameter 1, density 6/pi so m = 1, type 1 = mobile); box = (Lx, Ly, Lz) with
+    the origin at 0, x and y periodic, a floor at z = 0. Written from a float64 State."""
+    import jax
+    import jax.numpy as jnp
 
-
-def read_data(path):
-    """Positions, velocities, angular velocities (sorted by atom id) of a write_data file."""
-    with open(path) as f:
-        lines = f.read().splitlines()
-    sec, atoms, vels = None, {}, {}
-    for line in lines:
-        s = line.split("#")[0].strip()
-        if not s:
-            continue
-        if s in ("Atoms", "Velocities") or s.startswith("Atoms") or s.startswith("Velocities"):
-            sec = s.split()[0]
-            continue
-        if s[0].isalpha():
-            sec = None if not s.endswith("xhi") else sec
-            continue
-        p = s.split()
-        if sec == "Atoms" and len(p) >= 7:
-            atoms[int(p[0])] = [float(p[4]), float(p[5]), float(p[6])]
-        elif sec == "Velocities" and len(p) >= 7:
-            vels[int(p[0])] = [float(x) for x in p[1:7]]
-    ids = sorted(atoms)
-    pos = np.array([atoms[i] for i in ids])
-    vw = np.array([vels.get(i, [0.0] * 6) for i in ids])
-    return pos, vw[:, :3], vw[:, 3:]
+    import jaxdem
+    from jaxdem.io import write_lammps_data
+    scene = jaxdem.Scene(box=tuple(box), boundary="periodic_xy", walls=(jaxdem.PlaneWall((0.0, 0.0, 1.0)),))
+    with jax.enable_x64(True):
+        state = jaxdem.init_state(scene, jaxdem.make_params(scene, dtype=jnp.float64), pos, 0.5, velocity=velocity,
+                                  angular_velocity=omega, dtype=jnp.float64)
+        write_lammps_data(path, state, scene)
 
 
 def input_script(data, steps, model, thermo=None, tail=""):
@@ -125,18 +94,20 @@ def run(lmp, script_path, workdir):
 def settle(lmp, pos, box, steps, workdir):
     """Lets the pack settle under gravity with the frictional reference grain.
     Returns (positions, velocities, angular velocities, info)."""
+    from jaxdem.io import read_lammps_data
     os.makedirs(workdir, exist_ok=True)
-    data = os.path.join(workdir, "settle_in.lmp")
+    data_in = os.path.join(workdir, "settle_in.lmp")
     out = os.path.join(workdir, "settle_out.lmp")
-    write_data(data, pos, box)
+    write_data(data_in, pos, box)
     script = os.path.join(workdir, "in.settle")
     with open(script, "w") as f:
-        f.write(input_script(data, steps, "history", thermo=max(1, steps // 10),
+        f.write(input_script(data_in, steps, "history", thermo=max(1, steps // 10),
                              tail=f"write_data {out} nocoeff\n"))
     r = run(lmp, script, workdir)
     if "error" in r:
         raise RuntimeError(f"LAMMPS settling failed:\n{r['error']}")
-    p, v, w = read_data(out)
+    settled = read_lammps_data(out)
+    p, v, w = settled["position"], settled["velocity"], settled["angular_velocity"]
     for a in range(2):
         p[:, a] = np.mod(p[:, a], box[a])
     kes = [float(x) for x in re.findall(r"^\s*\d+\s+([0-9.eE+-]+)\s*$", r["output"], re.M)]

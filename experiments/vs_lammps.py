@@ -20,13 +20,14 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, results_path, table, write_json, write_text  # noqa: E402
 
 
 def lammps_input(theta, steps, dump_every, k_n, gamma_n, mu, dt):
@@ -65,14 +66,14 @@ def short_trajectory(lmp, steps=2000, every=500):
     agree to round-off if their physics is the same."""
     import jax
     import jax.numpy as jnp
+    import jaxdem
     from jaxdem import io
-    from jaxdem.engine import rollout as simulate
     from jaxdem.scenes import chute as CH
     jax.config.update("jax_enable_x64", True)
     c = CH.build(CH.ChuteConfig(lx=5.25, ly=5.25, height=4, theta=24), settle_steps=20_000, integrator="lammps")
     st = c.state.replace(history=jnp.zeros_like(c.state.history), velocity=jnp.zeros_like(c.state.velocity),
                          angular_velocity=jnp.zeros_like(c.state.angular_velocity))
-    st = simulate.initial_forces(c.scene, c.params, st)
+    st = jaxdem.initial_forces(c.scene, c.params, st)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         io.write_lammps_data(os.path.join(tmp, "chute.data"), st, c.scene)
@@ -81,27 +82,17 @@ def short_trajectory(lmp, steps=2000, every=500):
         with open(os.path.join(tmp, "in.chute"), "w") as f:
             f.write(text)
         subprocess.run([lmp, "-in", "in.chute", "-screen", "none"], cwd=tmp, check=True)
-        frames = read_dump(os.path.join(tmp, "traj.dump"))
+        frames = io.read_lammps_dump(os.path.join(tmp, "traj.dump"))
     n_base, done, s = int(np.asarray(st.frozen).sum()), 0, st
-    for step, fr in frames:
-        if step > done:
-            s, _, _ = simulate.run(c.scene, c.params, s, step - done, chunk=step - done)
-            done = step
-        v = np.asarray(s.velocity)[fr[:, 0].astype(int) - 1]
-        rows.append((step, float(np.abs(v - fr[:, 4:7]).max()), float(v[:, 0].mean()), float(fr[:, 4].mean())))
+    for fr in frames:
+        if fr["step"] > done:
+            s, _, _ = jaxdem.run(c.scene, c.params, s, fr["step"] - done, chunk=fr["step"] - done)
+            done = fr["step"]
+        v = np.asarray(s.velocity)[fr["id"] - 1]
+        v_lammps = np.stack([fr["vx"], fr["vy"], fr["vz"]], axis=1)
+        rows.append((fr["step"], float(np.abs(v - v_lammps).max()), float(v[:, 0].mean()), float(fr["vx"].mean())))
     jax.config.update("jax_enable_x64", False)
-    return n_base, len(frames[0][1]), rows
-
-
-def read_dump(path):
-    """Frames of a LAMMPS custom dump: list of (step, (n, cols) array)."""
-    frames, lines = [], open(path).read().split("\n")
-    i = 0
-    while i < len(lines) and lines[i].startswith("ITEM: TIMESTEP"):
-        step, n = int(lines[i + 1]), int(lines[i + 3])
-        frames.append((step, np.loadtxt(lines[i + 9:i + 9 + n], ndmin=2)))
-        i += 9 + n
-    return frames
+    return n_base, len(frames[0]["id"]), rows
 
 
 def binned(z, vx, radius, z0, dz, n_bins, area):
@@ -126,20 +117,21 @@ def main():
     ap.add_argument("--sample-every", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--report", metavar="JSON", help="only rewrite the .md from a saved results .json")
+    ap.add_argument("--results", default=RESULTS, help="folder for vs_lammps.{md,json}")
     args = ap.parse_args()
     if args.report:
         with open(args.report) as f:
-            print(report(json.load(f)))
+            print(report(json.load(f), args.results))
         return
     lmp = shutil.which("lmp") or shutil.which("lmp_serial")
     if lmp is None:
         print("vs_lammps: `lmp` not found (apt-get install -y lammps); skipped")
         return
     n_base_short, n_short, traj = short_trajectory(lmp)
-    from jaxdem.scenes import chute as CH
-    from jaxdem.app import chute_run as CR
+    from jaxdem import analysis as M
     from jaxdem import io
-    from jaxdem.io import jsonable
+    from jaxdem.app import chute_run as CR
+    from jaxdem.scenes import chute as CH
     k_n, gamma_n, mu, dt = 2e5, 50.0, 0.5, 1e-4
     cfg = CH.ChuteConfig(theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, seed=args.seed)
     chute = CH.build(cfg, k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt, integrator="lammps")
@@ -159,15 +151,15 @@ def main():
         proc = subprocess.run([lmp, "-in", "in.chute", "-log", "log.lammps", "-screen", "none"], cwd=tmp,
                               capture_output=True, text=True)
         lmp_wall = time.perf_counter() - t0
+        log_path = os.path.join(tmp, "log.lammps")
+        log = open(log_path).read() if os.path.exists(log_path) else ""
         if proc.returncode != 0:
-            log = open(os.path.join(tmp, "log.lammps")).read() if os.path.exists(os.path.join(tmp, "log.lammps")) else ""
             raise RuntimeError(f"LAMMPS failed:\n{log[-2000:]}\n{proc.stderr[-2000:]}")
-        log = open(os.path.join(tmp, "log.lammps")).read()
-        frames = read_dump(os.path.join(tmp, "traj.dump"))
+        frames = io.read_lammps_dump(os.path.join(tmp, "traj.dump"))
         loop = [line for line in log.splitlines() if line.startswith("Loop time")]
-    lmp_series = np.asarray([fr[:, 4].mean() for _, fr in frames[1:]])
+    lmp_series = np.asarray([fr["vx"].mean() for fr in frames[1:]])
     half = len(frames) // 2
-    acc = [binned(fr[:, 3], fr[:, 4], fr[:, 7], chute.z_base, dz, n_bins, area) for _, fr in frames[half + 1:]]
+    acc = [binned(fr["z"], fr["vx"], fr["radius"], chute.z_base, dz, n_bins, area) for fr in frames[half + 1:]]
     msum = np.sum([a[2] for a in acc], axis=0)
     lmp_phi = np.mean([a[0] for a in acc], axis=0)
     lmp_vx = np.sum([a[1] * a[2] for a in acc], axis=0) / np.where(msum > 0, msum, 1)
@@ -177,7 +169,8 @@ def main():
     top, surface = M.pile_extent(dict(z=prof["z"], phi=lmp_phi))
     bulk = M.bulk_slice(prof, 0.0, surface)
     out = dict(short_trajectory=traj, short_base=n_base_short, short_grains=n_short, window=window,
-               sample_every=args.sample_every, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly, steps=args.steps, n_grains=n_flow,
+               sample_every=args.sample_every, theta=args.theta, height=args.height, lx=args.lx, ly=args.ly,
+               steps=args.steps, n_grains=n_flow,
                jaxdem=dict(mean_vx=res["mean_vx"], regime=res["regime"], phi_bulk=res["phi_bulk"],
                            particle_steps_per_s=n_flow * args.steps / jax_wall, wall_s=jax_wall,
                            series=res["series"]["mean_vx"].tolist(), vx=prof["vx"].tolist(), phi=prof["phi"].tolist()),
@@ -186,56 +179,50 @@ def main():
                            wall_s=lmp_wall, loop=loop, series=lmp_series.tolist(), vx=lmp_vx.tolist(),
                            phi=lmp_phi.tolist()),
                z=prof["z"].tolist(), machine=f"{platform.machine()}, {os.cpu_count()} cores; {proc.args[0]}")
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "vs_lammps.json"), "w") as f:
-        json.dump(jsonable(out), f, indent=1)
-    print(report(out))
+    write_json(results_path("vs_lammps.json", args.results), out)
+    print(report(out, args.results))
 
 
-def report(out):
-    """Writes experiments/results/vs_lammps.md from a run's results (also from a saved
+def report(out, results):
+    """Writes vs_lammps.md under `results` from a run's results (also from a saved
     .json with --report) and returns its text. The steady mean velocity is the mean of
     the <v_x> series over the second half of the run (the span the profiles average)."""
     from jaxdem import analysis as M
-    j, l = out["jaxdem"], out["lammps"]
+    j, lm = out["jaxdem"], out["lammps"]
     half = {}
-    for name, r in (("jaxdem", j), ("lammps", l)):
+    for name, r in (("jaxdem", j), ("lammps", lm)):
         ser = np.asarray(r["series"], float)
         half[name] = float(np.mean(ser[len(ser) // 2:]))
         r["window_means"] = M.window_means(ser, out["window"]).tolist()
     rel_half = abs(half["jaxdem"] - half["lammps"]) / abs(half["lammps"])
-    rel_last = abs(j["mean_vx"] - l["mean_vx"]) / abs(l["mean_vx"])
-    dphi = abs(j["phi_bulk"] - l["phi_bulk"])
+    rel_last = abs(j["mean_vx"] - lm["mean_vx"]) / abs(lm["mean_vx"])
     steps, every = out["steps"], out["sample_every"]
     window = out["window"]
-    lines = [f"# jaxdem vs LAMMPS: chute theta = {out['theta']:g}, h = {out['height']:g}, {out['lx']:g} x {out['ly']:g} d, "
-             f"{out['n_grains']} flowing grains, {steps} steps", "",
+    lines = [f"# jaxdem vs LAMMPS: chute theta = {out['theta']:g}, h = {out['height']:g}, "
+             f"{out['lx']:g} x {out['ly']:g} d, {out['n_grains']} flowing grains, {steps} steps", "",
              f"Machine: {out['machine']}. `python experiments/vs_lammps.py --steps {steps}`. Steady mean: <v_x> "
              f"averaged over the second half of the run ({steps // 2} steps); last window: the last {window} samples "
-             f"(of {every} steps); profiles over the second half.", "",
-             "| | jaxdem (integrator=lammps) | LAMMPS | difference |", "|---|---|---|---|",
-             f"| steady <v_x>, second half (d/tau) | {half['jaxdem']:.4f} | {half['lammps']:.4f} | {100 * rel_half:.1f}% |",
-             f"| <v_x>, last window (d/tau) | {j['mean_vx']:.4f} | {l['mean_vx']:.4f} | {100 * rel_last:.1f}% |",
-             f"| <v_x> window means | {', '.join(f'{v:.3f}' for v in j['window_means'])} | "
-             f"{', '.join(f'{v:.3f}' for v in l['window_means'])} | |",
-             f"| regime (5% criterion) | {j['regime']} | {l['regime']} | |",
-             f"| phi bulk | {j['phi_bulk']:.4f} | {l['phi_bulk']:.4f} | {dphi:.4f} |",
-             f"| particle-steps/s | {j['particle_steps_per_s']:.3g} | {l['particle_steps_per_s']:.3g} | |",
-             f"| wall time (s) | {j['wall_s']:.1f} | {l['wall_s']:.1f} | |", "",
-             "| z (d) | v_x jaxdem | v_x LAMMPS | phi jaxdem | phi LAMMPS |", "|---|---|---|---|---|"]
+             f"(of {every} steps); profiles over the second half.", ""]
+    lines += table(["", "jaxdem (integrator=lammps)", "LAMMPS", "difference"], [
+        ["steady <v_x>, second half (d/tau)", f"{half['jaxdem']:.4f}", f"{half['lammps']:.4f}",
+         f"{100 * rel_half:.1f}%"],
+        ["<v_x>, last window (d/tau)", f"{j['mean_vx']:.4f}", f"{lm['mean_vx']:.4f}", f"{100 * rel_last:.1f}%"],
+        ["<v_x> window means", ", ".join(f"{v:.3f}" for v in j["window_means"]),
+         ", ".join(f"{v:.3f}" for v in lm["window_means"]), ""],
+        ["regime (5% criterion)", j["regime"], lm["regime"], ""],
+        ["phi bulk", f"{j['phi_bulk']:.4f}", f"{lm['phi_bulk']:.4f}", f"{abs(j['phi_bulk'] - lm['phi_bulk']):.4f}"],
+        ["particle-steps/s", f"{j['particle_steps_per_s']:.3g}", f"{lm['particle_steps_per_s']:.3g}", ""],
+        ["wall time (s)", f"{j['wall_s']:.1f}", f"{lm['wall_s']:.1f}", ""]])
     z = out["z"]
-    top = max(k for k in range(len(z)) if l["phi"][k] > 0.5 * max(l["phi"]))
-    for k in range(top + 1):
-        lines.append(f"| {z[k]:.1f} | {j['vx'][k]:.4f} | {l['vx'][k]:.4f} | {j['phi'][k]:.3f} | {l['phi'][k]:.3f} |")
-    n_base, n_short = out["short_base"], out["short_grains"]
-    lines += ["", f"Short-time check (same start, {n_short} flowing grains on {n_base} base grains, "
-              "h = 4, 5.25 x 5.25 d, theta = 24, jaxdem float64, LAMMPS dump at %.17g):", "",
-              "| step | max abs v difference (d/tau) | <v_x> jaxdem | <v_x> LAMMPS |", "|---|---|---|---|"]
-    lines += [f"| {st} | {dv:.2e} | {a:.8f} | {b:.8f} |" for st, dv, a, b in out["short_trajectory"]]
-    text = "\n".join(lines) + "\n"
-    with open(os.path.join(RESULTS, "vs_lammps.md"), "w") as f:
-        f.write(text)
-    return text
+    top = max(k for k in range(len(z)) if lm["phi"][k] > 0.5 * max(lm["phi"]))
+    lines += [""] + table(["z (d)", "v_x jaxdem", "v_x LAMMPS", "phi jaxdem", "phi LAMMPS"], [
+        [f"{z[k]:.1f}", f"{j['vx'][k]:.4f}", f"{lm['vx'][k]:.4f}", f"{j['phi'][k]:.3f}", f"{lm['phi'][k]:.3f}"]
+        for k in range(top + 1)])
+    lines += ["", f"Short-time check (same start, {out['short_grains']} flowing grains on {out['short_base']} base "
+              "grains, h = 4, 5.25 x 5.25 d, theta = 24, jaxdem float64, LAMMPS dump at %.17g):", ""]
+    lines += table(["step", "max abs v difference (d/tau)", "<v_x> jaxdem", "<v_x> LAMMPS"],
+                   [[st, f"{dv:.2e}", f"{a:.8f}", f"{b:.8f}"] for st, dv, a, b in out["short_trajectory"]])
+    return write_text(results_path("vs_lammps.md", results), "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
