@@ -4,10 +4,10 @@ alternating A, B, A, B, ... in one invocation, so both see the same machine.
 Each run is `experiments/bench_step.py --sizes N --dtypes DTYPE --models MODEL
 --no-lammps` from its own tree (A: a temporary `git worktree` of --ref; B: this
 checkout), in a fresh process with PYTHONPATH at that tree, sharing the pack cache.
-Rounds alternate the order (A, B then B, A). Reports each run's M particle-steps/s (mean over its quiet timed chunks, as the bench)
-and the medians of A and B.
+Rounds alternate the order (A, B then B, A). Reports each run's M particle-steps/s (mean
+over its quiet timed chunks, as the bench) and the medians of A and B.
 
-Run: python experiments/ab_step.py --ref main --rounds 3   (about 2 min a run)
+Run: python experiments/ab_step.py --ref main --rounds 3
 Writes experiments/results/ab_step.md (+ .json).
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ import tempfile
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import CACHE, ROOT, results_path, table, write_json, write_text  # noqa: E402
 
 
 def git(*args, cwd=ROOT):
@@ -48,8 +48,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--model", default="history")
-    ap.add_argument("--cache", default=os.path.join(HERE, "results", "cache"))
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "ab_step.md"))
+    ap.add_argument("--cache", default=CACHE)
+    ap.add_argument("--out", default=results_path("ab_step.md"), help="the report (.md; the .json beside it)")
     args = ap.parse_args(argv)
     a_rev, b_rev = git("rev-parse", "--short", args.ref), git("rev-parse", "--short", "HEAD")
     dirty = bool(git("status", "--porcelain", "--", "jaxdem"))
@@ -71,18 +71,16 @@ def main(argv=None):
     lines = [f"# A/B of the bench row N = {args.n} {args.dtype} {args.model} (`experiments/ab_step.py`)", "",
              f"A: git {a_rev} ({args.ref}); B: git {b_rev}{' + uncommitted changes in jaxdem/' if dirty else ''}; "
              f"{args.rounds} rounds, A, B then B, A. M particle-steps/s per run (other load: cores other "
-             "processes kept busy):", "", "| round | A | B |", "|---|---|---|"]
+             "processes kept busy):", ""]
+    rows = []
     for r in range(args.rounds):
         a, b = sorted(runs[2 * r:2 * r + 2], key=lambda x: x["label"])
-        lines.append(f"| {r} | {a['psteps_per_s'] / 1e6:.3f} ({a['other_load']:.2f}) | "
-                     f"{b['psteps_per_s'] / 1e6:.3f} ({b['other_load']:.2f}) |")
-    lines += ["", f"median: A {med['A'] / 1e6:.3f}, B {med['B'] / 1e6:.3f} M p-steps/s; B/A = {med['B'] / med['A']:.3f}"]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    with open(args.out, "w") as f:
-        f.write(text)
-    with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-        json.dump(dict(a=a_rev, b=b_rev, runs=runs, median=med), f, indent=1)
+        rows.append([r] + [f"{x['psteps_per_s'] / 1e6:.3f} ({x['other_load']:.2f})" for x in (a, b)])
+    lines += table(["round", "A", "B"], rows)
+    lines += ["", f"median: A {med['A'] / 1e6:.3f}, B {med['B'] / 1e6:.3f} M p-steps/s; "
+                  f"B/A = {med['B'] / med['A']:.3f}"]
+    print(write_text(args.out, "\n".join(lines) + "\n"))
+    write_json(os.path.splitext(args.out)[0] + ".json", dict(a=a_rev, b=b_rev, runs=runs, median=med))
 
 
 if __name__ == "__main__":

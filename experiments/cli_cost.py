@@ -7,7 +7,7 @@ jaxdem.scenes.chute`: jax, jax-md, the package); with --quickstart also the READ
 command in a temporary directory (its wall time, regime and regime_reason). Writes
 experiments/results/cli_cost.md and .json.
 
-    python experiments/cli_cost.py [--reps 3] [--quickstart]
+    python experiments/cli_cost.py [--reps 3] [--quickstart] [--results DIR]
 """
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, results_path, table, write_json, write_text  # noqa: E402
+
 JAXDEM = os.path.join(os.path.dirname(sys.executable), "jaxdem")
 QUICKSTART = ["chute", "--preset", "small", "--plot", "--json"]
 CASES = [  # (label, command line, expected exit status)
@@ -30,11 +32,12 @@ CASES = [  # (label, command line, expected exit status)
     ("range error (jaxdem chute --mu -1)", [JAXDEM, "chute", "--mu", "-1"], 2),
     ("missing --out directory", [JAXDEM, "chute", "--out", "/no/such/dir/x.h5"], 2),
     ("time-step refusal (jaxdem chute --dt 1)", [JAXDEM, "chute", "--dt", "1", "--out", "/tmp/x.h5"], 2),
-    ("engine import (python -c 'import jaxdem.scenes.chute')", [sys.executable, "-c", "import jaxdem.scenes.chute"], 0),
+    ("engine import (python -c 'import jaxdem.scenes.chute')", [sys.executable, "-c", "import jaxdem.scenes.chute"],
+     0),
 ]
 
 
-def timed(cmd, cwd=None):
+def run_timed(cmd, cwd=None):
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
     return time.perf_counter() - t0, p
@@ -44,13 +47,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--quickstart", action="store_true", help="also run the README's quickstart command")
+    ap.add_argument("--results", default=RESULTS, help="folder for cli_cost.{md,json}")
     args = ap.parse_args()
     load = os.getloadavg()
     rows = []
     for label, cmd, code in CASES:
         times = []
         for _ in range(args.reps):
-            t, p = timed(cmd)
+            t, p = run_timed(cmd)
             assert p.returncode == code, (label, p.returncode, p.stderr[-500:])
             times.append(t)
         rows.append(dict(case=label, best_s=min(times), worst_s=max(times)))
@@ -59,7 +63,7 @@ def main():
                cores=os.cpu_count(), python=platform.python_version())
     if args.quickstart:
         with tempfile.TemporaryDirectory() as tmp:
-            t, p = timed([JAXDEM, *QUICKSTART], cwd=tmp)
+            t, p = run_timed([JAXDEM, *QUICKSTART], cwd=tmp)
             assert p.returncode == 0, p.stderr[-2000:]
             res = json.loads(p.stdout.strip().splitlines()[-1])
         warnings = [line for line in p.stderr.splitlines() if "warning:" in line]
@@ -68,14 +72,13 @@ def main():
                                      "regime", "regime_reason", "mean_vx", "stress_ratio", "inertia", "h",
                                      "phi_bulk", "flow_time", "settled", "particle_steps_per_s", "n_grains")})
         print(json.dumps(out["quickstart"], indent=1))
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "cli_cost.json"), "w") as f:
-        json.dump(out, f, indent=1)
+    write_json(results_path("cli_cost.json", args.results), out)
     lines = ["# Cost of the `jaxdem` command before it works, and the quickstart", "",
              f"`python experiments/cli_cost.py{' --quickstart' if args.quickstart else ''}`; {out['cores']} cores, "
              f"Python {out['python']}, load average at start {load[0]:.2f}; wall time of fresh processes, "
-             f"best (worst) of {args.reps}.", "", "| case | best s | worst s |", "|---|---|---|"]
-    lines += [f"| {r['case']} | {r['best_s']:.3f} | {r['worst_s']:.3f} |" for r in rows]
+             f"best (worst) of {args.reps}.", ""]
+    lines += table(["case", "best s", "worst s"], [[r["case"], f"{r['best_s']:.3f}", f"{r['worst_s']:.3f}"]
+                                                   for r in rows])
     if args.quickstart:
         q = out["quickstart"]
         lines += ["", f"Quickstart `{q['command']}`: {q['wall_s']:.0f} s wall (load average at the end "
@@ -85,8 +88,7 @@ def main():
                       f"{q['flow_time']:.0f} tau of flow, settled: {q['settled']}, "
                       f"{q['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s ({q['n_grains']} grains)."]
         lines += [f"- {w}" for w in q["warnings"]]
-    with open(os.path.join(HERE, "results", "cli_cost.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(results_path("cli_cost.md", args.results), "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

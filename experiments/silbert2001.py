@@ -30,18 +30,19 @@ import dataclasses
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
 
+from jaxdem import analysis as M
+from jaxdem import io
+from jaxdem.app import chute_run as CR
 from jaxdem.scenes import chute as CH
 
-from jaxdem.app import chute_run as CR
-from jaxdem import io
-from jaxdem.io import jsonable
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, table, write_json, write_text  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
 TAU_STEPS = 10_000  # steps per tau at dt = 1e-4
 
 QUICK = dict(
@@ -178,7 +179,7 @@ def report_height(h, entry):
 def run_map(cfg, settle, sample_every):
     c = cfg["map"]
     heights, t_start = {}, time.perf_counter()
-    for h, thetas in zip(c["heights"], c["thetas"]):
+    for h, thetas in zip(c["heights"], c["thetas"], strict=True):
         chute, flow_vx = flowing_pile(c, h, settle, sample_every)
         res, _ = run_ensemble(chute, thetas, c["steps"], sample_every)
         ms = refine(chute, members(res, thetas, sample_every), c, sample_every)
@@ -219,14 +220,13 @@ def fmt(v, p=3):
     return "-" if v is None or not np.isfinite(v) else f"{v:.{p}f}"
 
 
-def row(h, m):
-    return (f"| {h:g} | {m['theta']:g} | {m['regime']} | {fmt(m['mean_vx'])} | {fmt(m['h'], 1)} | "
-            f"{fmt(m['phi_bulk'])} | {fmt(m['stress_ratio'])} | {np.tan(np.deg2rad(m['theta'])):.3f} | "
-            f"{fmt(m['bagnold_A'], 4)} | {fmt(m['bagnold_r2'])} |")
-
-
-HEAD = ["| h | theta | regime | <v_x> (d/tau, last window) | h measured | phi bulk | -sigma_xz/sigma_zz | "
-        "tan theta | Bagnold A | R^2 |", "|---|---|---|---|---|---|---|---|---|---|"]
+def member_table(rows):
+    """Markdown table of (h, member) pairs."""
+    return table(["h", "theta", "regime", "<v_x> (d/tau, last window)", "h measured", "phi bulk",
+                  "-sigma_xz/sigma_zz", "tan theta", "Bagnold A", "R^2"],
+                 [[f"{h:g}", f"{m['theta']:g}", m["regime"], fmt(m["mean_vx"]), fmt(m["h"], 1), fmt(m["phi_bulk"]),
+                   fmt(m["stress_ratio"]), f"{np.tan(np.deg2rad(m['theta'])):.3f}", fmt(m["bagnold_A"], 4),
+                   fmt(m["bagnold_r2"])] for h, m in rows])
 
 
 def drift_text(vx_per_tau, average_last):
@@ -239,7 +239,8 @@ def drift_text(vx_per_tau, average_last):
 
 
 def write_table(parts, path, flag):
-    lines = ["# Silbert (2001) chute: rough base, reference grain (k_n = 2e5, gamma_n = 50, mu = 0.5), dt = 1e-4 tau", "",
+    lines = ["# Silbert (2001) chute: rough base, reference grain (k_n = 2e5, gamma_n = 50, mu = 0.5), "
+             "dt = 1e-4 tau", "",
              f"Made by `python experiments/silbert2001.py{flag}`. Regimes as the runs reported them, from the <v_x> "
              "series in windows of a fifth of the run: no_flow = last window below 1e-3 d/tau or below a tenth of the "
              "largest window (flowed after tilting, then came to rest: creep); steady = the last three window means "
@@ -252,15 +253,16 @@ def write_table(parts, path, flag):
         lines += [f"## Profiles at h = {c['height']:g}", "",
                   f"{c['lx']:g} x {c['ly']:g} d, {p['n_grains']} grains, {c['steps'] // TAU_STEPS} tau per angle, "
                   f"profiles averaged over the last {c['average_last'] * c['steps'] / TAU_STEPS:.0f} tau. "
-                  f"{p['machine']}: {p['wall_s'] / 60:.1f} min{' (the last, resumed part)' if p.get('resumed') else ''}, "
-                  f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""] + HEAD
-        lines += [row(c["height"], m) for m in p["members"]]
+                  f"{p['machine']}: {p['wall_s'] / 60:.1f} min"
+                  f"{' (the last, resumed part)' if p.get('resumed') else ''}, "
+                  f"{p['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s.", ""]
+        lines += member_table([(c["height"], m) for m in p["members"]])
         lines += ["", "<v_x> per 10 tau: " + "; ".join(
             f"{m['theta']:g} deg: " + " ".join(f"{v:.2f}" for v in M.window_means(m["vx_per_tau"], 10))
             for m in p["members"]), ""]
         lines += ["Drift of <v_x> over the averaging window (`analysis.relative_drift` of the per-tau series, the "
-                  "trend criterion of `analysis.steady_flow`: at most 10%; the block stresses of its momentum criterion "
-                  "were not stored): " + "; ".join(
+                  "trend criterion of `analysis.steady_flow`: at most 10%; the block stresses of its momentum "
+                  "criterion were not stored): " + "; ".join(
                       f"{m['theta']:g} deg {drift_text(m['vx_per_tau'], c['average_last'])}" for m in p["members"]), ""]
     if "map" in parts:
         mp = parts["map"]
@@ -269,17 +271,22 @@ def write_table(parts, path, flag):
                   f"{c['lx']:g} x {c['ly']:g} d. Each height: a settled pile flows at {c['flow_theta']:g} deg for "
                   f"{c['flow_steps'] // TAU_STEPS} tau; that flowing state is tilted back to each angle and run "
                   f"{c['steps'] // TAU_STEPS} tau (theta_r: the angle at which a flowing pile comes to rest). "
-                  f"{mp['machine']}: {mp['wall_s'] / 60:.1f} min.", ""] + HEAD
-        for h, r in mp["heights"].items():
-            lines += [row(float(h), m) for m in r["members"]]
+                  f"{mp['machine']}: {mp['wall_s'] / 60:.1f} min.", ""]
+        lines += member_table([(float(h), m) for h, r in mp["heights"].items() for m in r["members"]])
         lines += [""] + [f"h = {float(h):g}: <v_x> per tau at the end of the {c['flow_theta']:g} deg flow "
                          + " ".join(f"{v:.2f}" for v in r["flow_vx_per_tau"][-5:]) + "; per 5 tau after the tilt: "
-                         + "; ".join(f"{m['theta']:g} deg " + " ".join(f"{v:.3f}" for v in M.window_means(m["vx_per_tau"], 5))
+                         + "; ".join(f"{m['theta']:g} deg "
+                                     + " ".join(f"{v:.3f}" for v in M.window_means(m["vx_per_tau"], 5))
                                      for m in r["members"]) for h, r in mp["heights"].items()]
         lines += ["", "theta_r(h) (midpoint between the steepest stopped angle and the next flowing one, deg): " +
                   ", ".join(f"h = {float(h):g}: {fmt(r['theta_r'], 1)}" for h, r in mp["heights"].items()), ""]
-    with open(path, "w") as f:
-        f.write("\n".join(lines))
+    return write_text(path, "\n".join(lines))
+
+
+def save(plt, fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def plot(parts, stem, theta_fixed):
@@ -302,13 +309,13 @@ def plot(parts, stem, theta_fixed):
         h = p["config"]["height"]
         ax.set(xlabel="v_x (d/tau)", ylabel="z (d)", title=f"h = {h:g}: profiles and Bagnold fits", ylim=(0, h + 3))
         ax.legend(fontsize=7)
-        fig.tight_layout(); fig.savefig(stem + "_profiles.png", dpi=120); plt.close(fig)
+        save(plt, fig, stem + "_profiles.png")
         fig, ax = plt.subplots(figsize=(5, 4))
         for m in p["members"]:
             ax.plot(np.arange(len(m["vx_per_tau"])) + 0.5, m["vx_per_tau"], label=f"{m['theta']:g} deg")
         ax.set(xlabel="t (tau)", ylabel="<v_x> (d/tau)", title=f"h = {h:g}: approach to steady flow")
         ax.legend(fontsize=7)
-        fig.tight_layout(); fig.savefig(stem + "_vx_series.png", dpi=120); plt.close(fig)
+        save(plt, fig, stem + "_vx_series.png")
     if "map" in parts:
         hs = parts["map"]["heights"]
         fig, ax = plt.subplots(figsize=(5, 4))
@@ -321,10 +328,10 @@ def plot(parts, stem, theta_fixed):
             if r["theta_r"] is not None:
                 ax.plot(r["theta_r"], float(h), "k|", ms=14, label="theta_r")
         handles, labels = ax.get_legend_handles_labels()
-        uniq = dict(zip(labels, handles))
+        uniq = dict(zip(labels, handles, strict=True))
         ax.legend(uniq.values(), uniq.keys(), fontsize=7)
         ax.set(xlabel="theta (deg)", ylabel="h (d)", title="regime map")
-        fig.tight_layout(); fig.savefig(stem + "_regimes.png", dpi=120); plt.close(fig)
+        save(plt, fig, stem + "_regimes.png")
         fig, ax = plt.subplots(figsize=(5, 4))
         for r in hs.values():
             for m in r["members"]:
@@ -332,7 +339,7 @@ def plot(parts, stem, theta_fixed):
                     ax.plot(m["h"] ** 1.5, m["mean_vx"], "o", color="tab:blue")
                     ax.annotate(m["regime"], (m["h"] ** 1.5, m["mean_vx"]), fontsize=7)
         ax.set(xlabel="h^(3/2) (d^(3/2), h measured)", ylabel="<v_x> (d/tau)", title=f"theta = {theta_fixed:g} deg")
-        fig.tight_layout(); fig.savefig(stem + "_v_vs_h.png", dpi=120); plt.close(fig)
+        save(plt, fig, stem + "_v_vs_h.png")
 
 
 def main():
@@ -343,27 +350,28 @@ def main():
     ap.add_argument("--report", action="store_true", help="only rebuild the table and figures from the .json files")
     ap.add_argument("--refine", action="store_true",
                     help="continue the finished map: bisect brackets wider than 1 degree (same piles)")
+    ap.add_argument("--results", default=RESULTS,
+                    help="folder of the .json, .md and figures (the profiles' run file stays under results/cache)")
     args = ap.parse_args()
     cfg, name = (FULL, "silbert2001_full") if args.full else (QUICK, "silbert2001")
-    os.makedirs(RESULTS, exist_ok=True)
-    for part, fn in (("profiles", run_profiles), ("map", run_map)):
-        path = os.path.join(RESULTS, f"{name}_{part}.json")
+    for part in ("profiles", "map"):
+        path = os.path.join(args.results, f"{name}_{part}.json")
         if args.refine and part == "map":
-            fn = lambda cfg, settle, every: refine_map(path, cfg, settle, every)
+            out = refine_map(path, cfg, cfg["settle"], args.sample_every)
         elif args.report or args.refine or args.part not in (part, "all"):
             continue
-        out = fn(cfg, cfg["settle"], args.sample_every)
-        with open(path, "w") as f:
-            json.dump(jsonable(out), f, indent=1)
+        else:
+            out = (run_profiles if part == "profiles" else run_map)(cfg, cfg["settle"], args.sample_every)
+        write_json(path, out)
     parts = {}
     for part in ("profiles", "map"):
-        path = os.path.join(RESULTS, f"{name}_{part}.json")
+        path = os.path.join(args.results, f"{name}_{part}.json")
         if os.path.exists(path):
             with open(path) as f:
                 parts[part] = json.load(f)
-    write_table(parts, os.path.join(RESULTS, name + ".md"), " --full" if args.full else "")
-    plot(parts, os.path.join(RESULTS, name), cfg["theta_fixed"])
-    print(open(os.path.join(RESULTS, name + ".md")).read())
+    text = write_table(parts, os.path.join(args.results, name + ".md"), " --full" if args.full else "")
+    plot(parts, os.path.join(args.results, name), cfg["theta_fixed"])
+    print(text)
 
 
 if __name__ == "__main__":

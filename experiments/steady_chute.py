@@ -72,10 +72,10 @@ def main():
 def extend(path, steps, sample_every):
     """Runs the stored fixture `steps` further; appends the series (time continuing
     the stored series), replaces the checkpoint, adds the steps to the spin-up count."""
-    from jaxdem.scenes import chute as CH
-    from jaxdem.app import chute_run as CR
-    from jaxdem import io
     import numpy as np
+
+    from jaxdem import io
+    from jaxdem.app import chute_run as CR
     t0 = time.perf_counter()
     chute, stored = CR.load_chute(path)
     meta, t_end = stored["meta"], float(stored["series"]["time"][-1])
@@ -84,7 +84,8 @@ def extend(path, steps, sample_every):
         writer.append_series({k: v + t_end if k == "time" else v for k, v in res["series"].items()})
         writer.write_checkpoint(res["state"])
     v = np.concatenate([stored["series"]["mean_vx"], res["series"]["mean_vx"]])
-    print(f"{chute.config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, {int(meta['steps']) + steps} in all")
+    print(f"{chute.config}: {steps} more steps in {time.perf_counter() - t0:.0f} s, "
+          f"{int(meta['steps']) + steps} in all")
     print("<v_x> every 10 samples, whole spin-up:", " ".join(f"{x:.3f}" for x in v[::10]))
     print(f"regime of the extension {res['regime']}, last-window <v_x> {res['mean_vx']:.4f}, wrote {path}")
 
@@ -94,9 +95,9 @@ def check(path):
     100 samples, profiles over all of them; prints regime, reason and the stress ratio."""
     import jax
     jax.config.update("jax_enable_x64", True)
-    from jaxdem.scenes import chute as CH
-    from jaxdem.app import chute_run as CR
     import numpy as np
+
+    from jaxdem.app import chute_run as CR
     chute, _ = CR.load_chute(path)
     res = CR.run_chute(chute, 300_000, sample_every=3000, average_last=1.0)
     print(f"{chute.flow_time:.0f} tau of flow before the run; regime {res['regime']}: {res['regime_reason']}")

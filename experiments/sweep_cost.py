@@ -4,29 +4,29 @@ Builds one settled chute, then times `run_chute(..., thetas=[...])` against a lo
 single `run_chute` calls at the same angles (each timed after a warm-up call of the
 same shape, so compilation is excluded). Writes experiments/results/sweep_cost.md.
 
-    python experiments/sweep_cost.py [--members 4] [--steps 10000] [--height 8]
+    python experiments/sweep_cost.py [--members 4] [--steps 10000] [--height 8] [--results DIR]
 """
 from __future__ import annotations
 
 import argparse
 import os
 import platform
-import time
+import sys
 
 import numpy as np
 
+from jaxdem.app import chute_run as CR
 from jaxdem.scenes import chute as CH
 
-from jaxdem.app import chute_run as CR
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, results_path, table, timed, write_text  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
-
-def timed(fn):
-    fn()  # compile
-    t0 = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - t0, out
+def warm_timed(fn):
+    """(seconds, result) of fn() after a first, compiling call."""
+    fn()
+    out, seconds = timed(fn)
+    return seconds, out
 
 
 def main():
@@ -36,31 +36,29 @@ def main():
     ap.add_argument("--height", type=float, default=8.0)
     ap.add_argument("--lx", type=float, default=10.5)
     ap.add_argument("--ly", type=float, default=5.25)
+    ap.add_argument("--settle-steps", type=int, default=60_000)
+    ap.add_argument("--results", default=RESULTS, help="folder for sweep_cost.md")
     args = ap.parse_args()
-    chute = CH.build(CH.ChuteConfig(height=args.height, lx=args.lx, ly=args.ly), settle_steps=60_000)
+    chute = CH.build(CH.ChuteConfig(height=args.height, lx=args.lx, ly=args.ly), settle_steps=args.settle_steps)
     thetas = list(np.linspace(20.0, 28.0, args.members))
     n = int(np.sum(~np.asarray(chute.state.frozen)))
     load0 = os.getloadavg()
-    t_ens, res = timed(lambda: CR.run_chute(chute, args.steps, sample_every=1000, thetas=thetas))
+    t_ens, _ = warm_timed(lambda: CR.run_chute(chute, args.steps, sample_every=1000, thetas=thetas))
     t_seq = 0.0
     for th in thetas:
-        t, single = timed(lambda th=th: CR.run_chute(CH.tilt(chute, th), args.steps, sample_every=1000))
+        t, _ = warm_timed(lambda th=th: CR.run_chute(CH.tilt(chute, th), args.steps, sample_every=1000))
         t_seq += t
     load1 = os.getloadavg()
     rows = [("ensemble (one compiled call)", t_ens), ("sequential (one call per theta)", t_seq)]
     lines = [f"# Tilt sweep: {args.members} members x {n} flowing grains, {args.steps} steps, "
              f"box {args.lx:g} x {args.ly:g}, h = {args.height:g}", "",
              f"Machine: {platform.machine()}, {os.cpu_count()} cores; load average before {load0[0]:.2f}, "
-             f"after {load1[0]:.2f} (`python experiments/sweep_cost.py`). Compilation excluded.", "",
-             "| run | wall s | s per member | particle-steps/s |", "|---|---|---|---|"]
-    for name, t in rows:
-        lines.append(f"| {name} | {t:.2f} | {t / args.members:.2f} | {n * args.steps * args.members / t:.3g} |")
+             f"after {load1[0]:.2f} (`python experiments/sweep_cost.py`). Compilation excluded.", ""]
+    lines += table(["run", "wall s", "s per member", "particle-steps/s"],
+                   [[name, f"{t:.2f}", f"{t / args.members:.2f}", f"{n * args.steps * args.members / t:.3g}"]
+                    for name, t in rows])
     lines += ["", f"ensemble / sequential time: {t_ens / t_seq:.2f}", ""]
-    text = "\n".join(lines)
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "sweep_cost.md"), "w") as f:
-        f.write(text)
-    print(text)
+    print(write_text(results_path("sweep_cost.md", args.results), "\n".join(lines)))
 
 
 if __name__ == "__main__":

@@ -12,14 +12,16 @@ LAMMPS: `pair_style granular` with the same coefficients, `fix wall/gran granula
 float64. Prints both series and writes experiments/results/vs_lammps_resistance.md;
 without `lmp` on PATH it prints jaxdem's series only and says so.
 
-Run: python experiments/vs_lammps_resistance.py   (seconds)
+Run: python experiments/vs_lammps_resistance.py [--results DIR]
 """
 from __future__ import annotations
 
+import argparse
 import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 
 import jax
@@ -30,7 +32,9 @@ import numpy as np  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, results_path, table, write_text  # noqa: E402
+
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU = 2e5, 50.0, 0.5
 CASES = {
@@ -88,8 +92,8 @@ def run_lammps(case):
         out = subprocess.run([lmp, "-in", path, "-log", "none"], capture_output=True, text=True, cwd=d,
                              timeout=300, check=True).stdout
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+\s+\S+\s+\S+\s+\S+\s*$", line)]
-    table = np.array([[float(v) for v in r] for r in rows])
-    return {"v_x": table[:, 1], "w_y": table[:, 2], "w_z": table[:, 3]}
+    thermo = np.array([[float(v) for v in r] for r in rows])
+    return {"v_x": thermo[:, 1], "w_y": thermo[:, 2], "w_z": thermo[:, 3]}
 
 
 def run_jaxdem(case):
@@ -101,33 +105,29 @@ def run_jaxdem(case):
     _, obs = jd.rollout(scene, params, state, STEPS, observe=lambda s: (s.velocity[0, 0], s.angular_velocity[0, 1],
                                                                         s.angular_velocity[0, 2]), observe_every=EVERY)
     first = {"v_x": case["velocity"][0], "w_y": case["spin"][1], "w_z": case["spin"][2]}
-    return {k: np.concatenate([[first[k]], np.asarray(v)]) for k, v in zip(("v_x", "w_y", "w_z"), obs)}
+    return {k: np.concatenate([[first[k]], np.asarray(v)]) for k, v in zip(("v_x", "w_y", "w_z"), obs, strict=True)}
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", default=RESULTS, help="folder for vs_lammps_resistance.md")
+    args = ap.parse_args()
     lines = ["# Rolling and twisting resistance vs LAMMPS pair granular (`experiments/vs_lammps_resistance.py`)", "",
              __doc__.split("\n\n")[1].strip(), ""]
     for name, case in CASES.items():
         ours, theirs = run_jaxdem(case), run_lammps(case)
-        lines += [f"## {name}", "", "| t (tau) | " + " | ".join(
-            f"{c} jaxdem | {c} LAMMPS" for c in case["columns"]) + " |",
-                  "|---|" + "---|---|" * len(case["columns"])]
-        for i in range(STEPS // EVERY + 1):
-            cells = []
-            for c in case["columns"]:
-                cells.append(f"{ours[c][i]:.12f}")
-                cells.append("-" if theirs is None else f"{theirs[c][i]:.12f}")
-            lines.append(f"| {i * EVERY * 1e-4:.1f} | " + " | ".join(cells) + " |")
+        lines += [f"## {name}", ""] + table(
+            ["t (tau)"] + [f"{c} {code}" for c in case["columns"] for code in ("jaxdem", "LAMMPS")],
+            [[f"{i * EVERY * 1e-4:.1f}"] + [x for c in case["columns"] for x in (
+                f"{ours[c][i]:.12f}", "-" if theirs is None else f"{theirs[c][i]:.12f}")]
+             for i in range(STEPS // EVERY + 1)])
         if theirs is None:
             lines.append("\n`lmp` not found: LAMMPS columns not run.")
         else:
             diff = max(float(np.max(np.abs(ours[c] - theirs[c]))) for c in case["columns"])
             lines.append(f"\nlargest difference over the run: {diff:.3g}")
         lines.append("")
-    text = "\n".join(lines)
-    print(text)
-    with open(os.path.join(HERE, "results", "vs_lammps_resistance.md"), "w") as f:
-        f.write(text)
+    print(write_text(results_path("vs_lammps_resistance.md", args.results), "\n".join(lines)))
 
 
 if __name__ == "__main__":
