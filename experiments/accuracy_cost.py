@@ -782,6 +782,7 @@ def recommendations(R):
         pk = {(d, r["variant"]): r for d in ("float32", "float64") for r in R[d]["pack_models"]["rows"]}
         sp_full = pk[("float64", "full")]["sec_per_tau_best"] / pk[("float32", "full")]["sec_per_tau_best"]
         sp_free = pk[("float64", "no_history")]["sec_per_tau_best"] / pk[("float32", "no_history")]["sec_per_tau_best"]
+        pack_load = [pk[(d, v)]["other_cores"] for d in ("float32", "float64") for v in ("full", "no_history")]
         p0 = min(R["cfg"]["pair_overlaps"])
         pp = {r["x"]: r for r in f32["pair_precision"]["rows"] if r["overlap"] == p0}
         p1 = {r["x"]: r for r in f32["pair_precision"]["rows"] if r["overlap"] == max(R["cfg"]["pair_overlaps"])}
@@ -808,8 +809,9 @@ def recommendations(R):
                 bench = ""
         rec["precision"] = (
             f"float32 stays the default for flow runs: float64 costs {sp_full:.2f}x (with history) / {sp_free:.2f}x "
-            f"(frictionless) the float32 time on the N = {R['cfg']['pack_n']} pack (fastest chunks, both at ~1 core "
-            f"of other load{bench}), and the chute's <v_x> differs by {d32:.1e}, inside the chaos floor {floor:.1e}. "
+            f"(frictionless) the float32 time on the N = {R['cfg']['pack_n']} pack (fastest chunks, both at "
+            f"{min(pack_load):.1f}-{max(pack_load):.1f} cores of other load{bench}), and the chute's <v_x> differs "
+            f"by {d32:.1e}, inside the chaos floor {floor:.1e}. "
             "Use float64 for calibration and gradients, for dt below ~t_c/50, for large boxes and for slow or arrested "
             "grains: float32 resolves positions only to ulp(|x|) (|x| < L along periodic axes), and it shows in two "
             "ways. (1) The position increment dt v is rounded every step: a grain at "
@@ -876,7 +878,8 @@ def recommendations(R):
         "small (0-2: `run` regrows on overflow, which re-runs one chunk and recompiles once) - never large.")
     # ---- gradient
     gr = f64["gradients"]["rows"]
-    n_max = max(r["steps"] for r in gr)
+    lengths = sorted({r["steps"] for r in gr})
+    n_max = lengths[-1]
     g = {r["mode"]: r for r in gr if r["steps"] == n_max}
     per_step = {m: (g[m]["peak_bytes"] - min(r["peak_bytes"] for r in gr if r["mode"] == m)) /
                 (n_max - min(r["steps"] for r in gr)) for m in g}
@@ -891,8 +894,9 @@ def recommendations(R):
         "smaller (recomputing a step is cheaper than storing and re-reading every residual); forward mode (jacfwd) "
         f"{fw['run_s'] / pr:.1f}x with constant {fw['peak_bytes'] / 2**20:.1f} MiB, its cost growing with the number "
         "of parameters: the choice when memory is the limit (long rollouts, large N) and the parameters are few. All "
-        "modes agree to round-off grown by the dynamics (rel diff column). Timings were taken at ~1-1.8 cores of "
-        "other load and are noisy at 100-300 steps; the memory figures are exact (static buffer assignment).")
+        "modes agree to round-off grown by the dynamics (rel diff column). Timings were taken at "
+        f"{min(r['other_cores'] for r in gr):.1f}-{max(r['other_cores'] for r in gr):.1f} cores of other load and are "
+        f"noisy at {lengths[0]}-{lengths[1]} steps; the memory figures are exact (static buffer assignment).")
     return rec
 
 
