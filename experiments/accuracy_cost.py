@@ -1155,12 +1155,14 @@ def plots(R, stem):
 
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
-    def save(fig, name):
-        for ax in fig.axes:  # readable log ticks: 1, 2, 5 x 10^k, no minor labels
+    def save(fig, name, fixed_ticks=()):
+        """Writes the figure; log axes get readable ticks (1, 2, 5 x 10^k, no minor labels)
+        unless they are in `fixed_ticks` (ticks the plot set itself)."""
+        for ax in fig.axes:
             for axis, scale in ((ax.xaxis, ax.get_xscale()), (ax.yaxis, ax.get_yscale())):
                 if scale == "log":
                     lo, hi = sorted(ax.get_xlim() if axis is ax.xaxis else ax.get_ylim())
-                    if hi / lo < 1e3 and not getattr(axis, "_fixed_ticks", False):
+                    if hi / lo < 1e3 and axis not in fixed_ticks:
                         axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
                         axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
                     axis.set_minor_formatter(NullFormatter())
@@ -1221,7 +1223,6 @@ def plots(R, stem):
         a1.set_xlim(min(cost.values()) / 1.15, max(cost.values()) * 1.15)
         a1.set_xticks(sorted(cost.values()))
         a1.set_xticklabels([f"{v:.3g}\n{d}" for d, v in sorted(cost.items(), key=lambda kv: kv[1])])
-        a1.xaxis._fixed_ticks = True
         a1.legend(fontsize=6, loc="center left")
         for d, res, mk in (("float64", f64, "o"), ("float32", f32, "s")):
             for dl in R["cfg"]["pair_overlaps"]:
@@ -1235,7 +1236,7 @@ def plots(R, stem):
         a2.set(xscale="log", yscale="log", xlabel="|x| (d)", ylabel="max relative error",
                title="position resolution at large |x|")
         a2.legend(fontsize=6)
-        save(fig, "precision")
+        save(fig, "precision", fixed_ticks=(a1.xaxis,))
 
     # model
     fig, ax = plt.subplots(figsize=(6, 4.5))
