@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 
 import jax
@@ -28,7 +29,9 @@ import numpy as np  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import RESULTS, results_path, table, write_text  # noqa: E402
+
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU, RADIUS = 2e5, 50.0, 0.5, 3.0
 START, VELOCITY, SPIN = (0.5, -0.5, 2.0), (3.0, 1.0, 0.0), (0.0, 0.0, 4.0)
@@ -94,26 +97,21 @@ def run_jaxdem():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--results", default=os.path.join(HERE, "results"), help="directory of the written table")
+    ap.add_argument("--results", default=RESULTS, help="folder for vs_lammps_walls.md")
     args = ap.parse_args()
     ours, theirs = run_jaxdem(), run_lammps()
     lines = ["# A sphere inside a cylinder wall vs LAMMPS fix wall/gran zcylinder (`experiments/vs_lammps_walls.py`)",
-             "", __doc__.split("\n\n")[1].strip(), "",
-             "| t (tau) | " + " | ".join(f"{c} jaxdem | {c} LAMMPS" for c in COLUMNS) + " |",
-             "|---|" + "---|---|" * len(COLUMNS)]
-    for i in range(STEPS // EVERY + 1):
-        cells = [v for c in COLUMNS for v in (f"{ours[c][i]:.12f}", "-" if theirs is None else f"{theirs[c][i]:.12f}")]
-        lines.append(f"| {i * EVERY * 1e-4:.1f} | " + " | ".join(cells) + " |")
+             "", __doc__.split("\n\n")[1].strip(), ""] + table(
+        ["t (tau)"] + [f"{c} {code}" for c in COLUMNS for code in ("jaxdem", "LAMMPS")],
+        [[f"{i * EVERY * 1e-4:.1f}"] + [x for c in COLUMNS for x in (
+            f"{ours[c][i]:.12f}", "-" if theirs is None else f"{theirs[c][i]:.12f}")]
+         for i in range(STEPS // EVERY + 1)])
     if theirs is None:
         lines.append("\n`lmp` not found: LAMMPS columns not run.")
     else:
         diff = max(float(np.max(np.abs(ours[c] - theirs[c]))) for c in COLUMNS)
         lines.append(f"\nlargest difference over the run: {diff:.3g}")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    os.makedirs(args.results, exist_ok=True)
-    with open(os.path.join(args.results, "vs_lammps_walls.md"), "w") as f:
-        f.write(text)
+    print(write_text(results_path("vs_lammps_walls.md", args.results), "\n".join(lines) + "\n"))
 
 
 if __name__ == "__main__":
