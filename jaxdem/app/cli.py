@@ -11,6 +11,7 @@ Errors are one line naming the option, exit status 2; warnings are one line each
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
 import json
 import math
@@ -278,6 +279,27 @@ def build_parser():
     _chute_arguments(c)
     c.set_defaults(func=_sweep)
 
+    c = sub.add_parser("pack", help="grains poured into a box or a silo and settled: packing fraction, "
+                                    "coordination, rattlers, plastic contacts")
+    c.add_argument("--container", choices=["box", "cylinder"], default="box",
+                   help="box: periodic in x, y over a floor; cylinder: a silo of --diameter over a floor")
+    c.add_argument("--n", type=_whole(1), default=2000, help="number of grains, >= 1")
+    c.add_argument("--lx", type=_real(3.5), default=None, help="box length (d), >= 3.5 (default: 10; box only)")
+    c.add_argument("--ly", type=_real(3.5), default=None, help="box width (d), >= 3.5 (default: 10; box only)")
+    c.add_argument("--diameter", type=_real(3.0), default=None,
+                   help="silo inner diameter (d), >= 3 (default: 10; cylinder only)")
+    c.add_argument("--polydispersity", type=_real(0.0, 0.5, high_open=True), default=0.0,
+                   help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
+    c.add_argument("--seed", type=_whole(0), default=0, help="fill seed")
+    _material_arguments(c, 1e-4)
+    c.add_argument("--max-steps", type=_whole(0), default=200_000,
+                   help="bound on the settling run (it stops once settled)")
+    c.add_argument("--out", default="pack.h5", help="HDF5 run file (refused if it exists, unless --overwrite)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--force", action="store_true", help="accept dt > t_c/5 (and a dashpot step beyond its limit)")
+    c.set_defaults(func=_pack)
+
     c = sub.add_parser("plot", help="PNG figures of a chute or sweep HDF5 file (or a saved calibration result)")
     c.add_argument("file", help="run file of jaxdem chute or sweep, or a --out file of jaxdem calibrate")
     c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
@@ -302,7 +324,7 @@ def _plugins(group):
 # ---------------------------------------------------------------- checks before any work
 
 
-def _check_out(path, overwrite):
+def _check_out(path, overwrite, resumable=True):
     """--out: its directory exists and is writable; an existing file only with --overwrite."""
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
@@ -312,8 +334,8 @@ def _check_out(path, overwrite):
     if os.path.isdir(path):
         raise UsageError(f"--out {path} is a directory")
     if os.path.exists(path) and not overwrite:
-        raise UsageError(f"--out {path} exists: pass --overwrite to replace it (or --resume {path} "
-                         "to continue an interrupted run)")
+        raise UsageError(f"--out {path} exists: pass --overwrite to replace it"
+                         + (f" (or --resume {path} to continue an interrupted run)" if resumable else ""))
 
 
 def _check_run_file(path, option):
@@ -509,6 +531,38 @@ def _sweep(args):
     rate = out["particle_steps_per_s"]
     print(f"{'particle-steps/s not measured (one chunk)' if rate is None else f'{rate:.3g} particle-steps/s'}; "
           f"wrote {out['out']}")
+
+
+def _pack(args):
+    """Fill, settle and measure a packing (`scenes.container`); writes the run file."""
+    shape = {"box": ("lx", "ly"), "cylinder": ("diameter",)}
+    for option in ("lx", "ly", "diameter"):
+        if getattr(args, option) is not None and option not in shape[args.container]:
+            raise UsageError(f"--{option} has no effect with --container {args.container}")
+    material = _material(args)
+    _check_out(args.out, args.overwrite, resumable=False)
+    _x64(args)
+    _check_time_step(args, material)
+    from .. import io
+    from ..scenes import container as P
+    config = P.PackConfig(args.container, n=args.n, lx=args.lx or 10.0, ly=args.ly or 10.0,
+                          diameter=args.diameter or 10.0, polydispersity=args.polydispersity, seed=args.seed)
+    pack = P.build(config, **material, normal=args.model, max_steps=args.max_steps, force_dt=args.force,
+                   progress=not args.quiet)
+    out = io.jsonable(P.measure(pack))
+    meta = dict(job="pack", config=json.dumps(dataclasses.asdict(config)), float64=bool(args.float64))
+    with io.RunFile(args.out, pack.scene, pack.params, meta=meta) as writer:
+        writer.write_checkpoint(pack.state)
+        writer.write_final({}, out)
+    out["out"] = os.path.abspath(args.out)
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f"{out['n']} grains in a {out['container']}: {'settled' if out['settled'] else 'NOT settled'} "
+          f"({out['settled_reason']}); phi = {_number(out['phi'], '.4f')}, z = {_number(out['z_mean'], '.3f')} "
+          f"({_number(out['z_mean_no_rattlers'], '.3f')} without rattlers, k_min = {out['k_min']}; isostatic "
+          f"{out['isostatic_z']:g}), rattlers {_number(out['rattler_fraction'], '.3f')}, plastic contacts "
+          f"{_number(out['plastic_fraction'], '.3f')}; wrote {out['out']}")
 
 
 def _plot(args):

@@ -30,11 +30,10 @@ from ..engine.rollout import init_state, stack_states
 from ..params import Params, make_params
 from ..scene import PlaneWall, Scene
 from ..state import State
-from .packing import SETTLE_KE, loose_lattice, settle
+from .packing import FILL_SPACING, SETTLE_KE, loose_lattice, settle
 
 PHI_NOMINAL = 0.58           # packing fraction of a settled pile, sets N from h
 ROUGH_BASE_THICKNESS = 1.2   # d, slab of the random packing kept as the rough base
-FILL_SPACING = 1.05          # lattice spacing of the random fill, in max diameters (phi 0.45)
 
 Base = Literal["rough", "ordered", "smooth"]
 

@@ -20,6 +20,7 @@ from ..analysis.energy import kinetic_energy
 from ..engine.rollout import run
 
 SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled
+FILL_SPACING = 1.05  # lattice spacing of a loose fill, in max diameters (phi 0.45)
 
 
 def loose_lattice(rng, lx, ly, z_start, n, spacing, jitter):

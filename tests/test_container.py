@@ -1,0 +1,65 @@
+"""Packings poured into a container (`jaxdem.scenes.container`, `jaxdem pack`): a small
+box pile settles by the stated criterion with no grain lost and shallow overlaps, its
+numbers agree with the analysis run on the stored state, a run stopped early is not
+called settled, and a silo keeps its grains inside the wall."""
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxdem import analysis as A
+from jaxdem import io
+from jaxdem.app.cli import main
+from jaxdem.scenes import container as P
+
+SOFT = ["--k-n", "2e4", "--gamma-n", "200", "--dt", "5e-4"]  # t_c = 0.018 tau: settles in ~20 tau
+
+
+def _max_overlap(x, r):
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
+    return float(np.max(r[:, None] + r[None] - d))
+
+
+def test_box_pack_settles_and_reports(tmp_path, capsys):
+    out = tmp_path / "pack.h5"
+    assert main(["pack", "--n", "120", "--lx", "4", "--ly", "4", *SOFT, "--max-steps", "60000", "--out", str(out),
+                 "--json", "--quiet", "--float64"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("n", "phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction", "plastic_fraction", "pz",
+                "ke_per_grain", "settled", "time_tau"):
+        assert key in res, key
+    assert res["settled"] and res["ke_per_grain"]["translational"] < 1e-5, res["settled_reason"]
+    assert res["n"] == 120 and sum(res["pz"]) == 120
+    scene, params, state = io.load_checkpoint(out)
+    x, r = np.asarray(state.position), np.asarray(state.radius)
+    assert np.all(x[:, 2] > 0) and np.all((x[:, :2] >= 0) & (x[:, :2] <= 4))  # nothing lost
+    assert _max_overlap(x, r) < 0.01  # m g h / k_n ~ 3e-4 d per layer load: soft but shallow
+    co = A.coordination(A.contact_network(scene, params, state), np.asarray(state.frozen), k_min=2)
+    assert co["z_mean"] == pytest.approx(res["z_mean"]) and co["pz"].tolist() == res["pz"]
+    assert 3.5 < res["z_mean_no_rattlers"] < 7 and 0.5 < res["phi"] < 0.66  # a loose frictional packing
+    with h5py.File(out, "r") as f:
+        assert f.attrs["job"] == "pack" and json.loads(f["final"].attrs["summary"])["settled"]
+
+
+def test_silo_pack_stopped_early_is_not_settled():
+    pack = P.build(P.PackConfig("cylinder", n=60, diameter=4.0), k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=2000)
+    m = P.measure(pack)
+    assert not m["settled"] and "still" in m["settled_reason"] and "after 2000 steps" in m["settled_reason"]
+    x = np.asarray(pack.state.position)
+    centre = np.asarray(pack.scene.walls[1].center)
+    assert np.all(np.hypot(*(x[:, :2] - centre).T) <= 2.0 - 0.5 + 0.01)  # inside the silo wall
+    assert m["time_tau"] == pytest.approx(1.0) and math.isfinite(m["z_mean"])
+
+
+def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
+    for argv, message in ((["--n", "0"], "--n must be a whole number >= 1"),
+                          (["--container", "box", "--diameter", "5"], "--diameter has no effect with --container box"),
+                          (["--container", "cylinder", "--lx", "5"], "--lx has no effect"),
+                          (["--diameter", "2", "--container", "cylinder"], "--diameter must be >= 3"),
+                          (["--dt", "0.01"], "dt must be <= t_c/5")):
+        assert main(["pack", *argv, "--out", str(tmp_path / "p.h5")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (argv, err)
+    assert not (tmp_path / "p.h5").exists()
