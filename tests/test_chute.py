@@ -408,28 +408,35 @@ SHARDED_SWEEP = """
 import json, sys, h5py, jax, numpy as np
 from jaxdem import io
 from jaxdem.app.cli import main
-out = sys.argv[1]
-job = ["sweep", "--theta", "20,24,28", "--lx", "4", "--ly", "4", "--height", "3", "--settle-steps", "4000",
-       "--steps", "1500", "--sample-every", "500", "--float64", "--quiet"]
-assert main([*job, "--out", out + "/full.h5"]) == 0
-original, calls = io.RunFile.append_series, []
-def interrupt(self, data, units=None):
-    calls.append(1)
-    if len(calls) == 2:
-        raise KeyboardInterrupt
-    return original(self, data, units)
-io.RunFile.append_series = interrupt
-try:
-    main([*job, "--out", out + "/cut.h5"])
-except KeyboardInterrupt:
-    pass
-io.RunFile.append_series = original
-assert main(["sweep", "--resume", out + "/cut.h5", "--quiet"]) == 0
-x = {}
-for name in ("full", "cut"):
-    with h5py.File(out + "/" + name + ".h5") as f:
-        x[name] = f["checkpoint/position"][()].tolist()
-print(json.dumps(dict(n=jax.device_count(), **x)))
+
+
+def run(out):
+    job = ["sweep", "--theta", "20,24,28", "--lx", "4", "--ly", "4", "--height", "3", "--base", "ordered",
+           "--settle-steps", "4000", "--steps", "1500", "--sample-every", "500", "--float64", "--quiet"]
+    assert main([*job, "--out", out + "/full.h5"]) == 0
+    original, calls = io.RunFile.append_series, []
+    def interrupt(self, data, units=None):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return original(self, data, units)
+    io.RunFile.append_series = interrupt
+    try:
+        main([*job, "--out", out + "/cut.h5"])
+    except KeyboardInterrupt:
+        pass
+    finally:
+        io.RunFile.append_series = original
+    assert main(["sweep", "--resume", out + "/cut.h5", "--quiet"]) == 0
+    x = {}
+    for name in ("full", "cut"):
+        with h5py.File(out + "/" + name + ".h5") as f:
+            x[name] = f["checkpoint/position"][()].tolist()
+    return dict(n=jax.device_count(), **x)
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(sys.argv[1])))
 """
 
 
@@ -438,15 +445,19 @@ def test_sweep_sharded_over_two_devices_matches_one(tmp_path):
     """With two (forced host) devices the 3-member sweep is padded to 4 and split across
     them; the result equals the one-device run, and a run interrupted after one of three
     chunks and resumed (`jaxdem sweep --resume`) equals the uninterrupted one bit for bit
-    on either device count, with the padding member dropped from the checkpoint."""
-    outs = []
-    for n in (1, 2):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
-        (tmp_path / str(n)).mkdir()
-        p = subprocess.run([sys.executable, "-c", SHARDED_SWEEP, str(tmp_path / str(n))], env=env,
-                           capture_output=True, text=True, timeout=600)
-        assert p.returncode == 0, p.stderr[-2000:]
-        outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    on either device count, with the padding member dropped from the checkpoint. The
+    one-device run is this process's; the two-device one a subprocess (the device count
+    is fixed at jax's start)."""
+    (tmp_path / "1").mkdir()
+    (tmp_path / "2").mkdir()
+    script = {}
+    exec(SHARDED_SWEEP, script)
+    outs = [script["run"](str(tmp_path / "1"))]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", SHARDED_SWEEP, str(tmp_path / "2")], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
     assert [o["n"] for o in outs] == [1, 2]
     for o in outs:
         full, cut = np.asarray(o["full"]), np.asarray(o["cut"])
