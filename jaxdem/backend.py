@@ -2,7 +2,7 @@
 
 - `materialize`: a fusion boundary the physics calls where XLA CPU would otherwise
   recompute an expression in each of its consumers.
-- `CHUNK_COMPILER_OPTIONS`: compiler options of `simulate.run`'s chunks, by whether the
+- `CHUNK_COMPILER_OPTIONS`: compiler options of `engine.rollout.run`'s chunks, by whether the
   scene has friction.
 Other backends ignore both (a `lax.cond` on a true predicate costs nothing there; the
 options are XLA-CPU flags).
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 
@@ -20,8 +21,7 @@ def materialize(tree, always_true):
     XLA's CPU backend fuses the whole tangential expression (slip, projection, Coulomb
     cap) into each of its consumers and recomputes it there (five copies measured in the
     pair kernel), and it drops `optimization_barrier`. A `lax.cond` on a runtime
-    predicate is a fusion boundary (README's bench section: 1.13 -> 1.78 M
-    particle-steps/s at N = 10k when it was introduced). `always_true` must be a traced
+    predicate is a fusion boundary (docs/performance.md). `always_true` must be a traced
     boolean that is true (callers pass dt == dt: dt is validated finite, and 0 in
     `initial_forces`); under vmap it becomes a select, which is still correct.
     """
@@ -29,11 +29,24 @@ def materialize(tree, always_true):
 
 
 # XLA CPU hands row reductions to YNNPACK fusions, which take their inputs materialized:
-# with friction, compiling without them is faster (6.10 -> 5.20 ms/step at N = 10k,
-# float32, 2 cores: the reductions fuse with the pair kernel); frictionless, slower
-# (1.58 -> 1.94). Copy insertion with region analysis inserts fewer buffer copies around
-# the loops and conds: with friction 3.7 -> 3.0-3.2 ms/step (no tangential dashpot),
-# 4.9 -> 4.25 (with it); frictionless unchanged (1.48 / 1.46).
+# with friction, compiling without them is faster (the reductions fuse with the pair
+# kernel); frictionless, slower. Copy insertion with region analysis inserts fewer buffer
+# copies around the loops and conds. Measurements: docs/performance.md.
 CHUNK_COMPILER_OPTIONS = {False: None,
                           True: {"xla_cpu_experimental_ynn_fusion_type": "",
                                  "xla_cpu_copy_insertion_use_region_analysis": True}}
+
+
+def shard_batch(tree, n_members):
+    """Places a batched pytree with its leading axis split over all JAX devices (the
+    batch is padded by repeating the last member to a multiple of the device count).
+    Returns (tree, padded batch size)."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return tree, n_members
+    pad = -n_members % len(devices)
+    if pad:
+        tree = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), tree)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, sharding), n_members + pad

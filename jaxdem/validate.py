@@ -36,7 +36,8 @@ def _concrete(x):
 def check_finite(name, value):
     v = _concrete(value)
     if v is not None and not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite (no NaN/inf), got {value if v.size < 8 else 'an array with non-finite entries'}")
+        got = value if v.size < 8 else "an array with non-finite entries"
+        raise ValueError(f"{name} must be finite (no NaN/inf), got {got}")
     return v
 
 
@@ -47,7 +48,8 @@ def check_range(name, value, low=None, high=None, low_open=False):
         return
     if low is not None and (np.any(v <= low) if low_open else np.any(v < low)):
         op = ">" if low_open else ">="
-        raise ValueError(f"{name} must be {op} {low}{'' if high is None else f' and <= {high}'}, got {value if v.size < 8 else v.min()}")
+        upper = "" if high is None else f" and <= {high}"
+        raise ValueError(f"{name} must be {op} {low}{upper}, got {value if v.size < 8 else v.min()}")
     if high is not None and np.any(v > high):
         raise ValueError(f"{name} must be <= {high}, got {value if v.size < 8 else v.max()}")
 
@@ -64,12 +66,21 @@ def check_material(k_n, gamma_n, k_t=None, gamma_t=None, mu=None, dt=None):
         check_range("dt", dt, 0.0, low_open=True)
 
 
+def check_wall_offset(scene, wall_offset):
+    """Finite offsets, and a radius > 0 for every cylinder and cone wall."""
+    offsets = check_finite("wall_offset", wall_offset)
+    for k, wall in enumerate(scene.walls):
+        if wall.kind != "plane" and offsets is not None and np.any(offsets[..., k] <= 0):
+            raise ValueError(f"wall_offset[{k}] (the {wall.kind} wall's radius) must be > 0 (in d), "
+                             f"got {offsets[..., k]}")
+
+
 def check_params(scene, params):
     t = params.tangential
     check_material(params.normal.k_n, params.normal.gamma_n, *((t.k_t, t.gamma_t, t.mu) if t else ()),
                    dt=params.dt)
     check_finite("gravity", params.gravity)
-    check_finite("wall_offset", params.wall_offset)
+    check_wall_offset(scene, params.wall_offset)
     for group in (params.rolling, params.twisting):
         if group is not None:
             for name, value in vars(group).items():

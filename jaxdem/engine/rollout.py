@@ -21,13 +21,13 @@ from jax import lax
 
 from . import integrate
 from . import neighbors as nb
-from . import validate as V
-from .backend import CHUNK_COMPILER_OPTIONS
+from .. import validate as V
+from ..backend import CHUNK_COMPILER_OPTIONS
 from .forces import kinematics, total_forces
-from .params import Params
-from .scene import Scene
+from ..params import Params
+from ..scene import Scene
 from .space import make_space
-from .state import State
+from ..state import State
 
 OVERLAP_TOLERANCE = 0.05  # initial overlap allowed, as a fraction of R_i + R_j
 
@@ -158,9 +158,8 @@ def _while_steps(scene: Scene, params: Params, state: State, n_steps: int):
     drift-kick steps until some grain has moved skin/2, the outer one rebuilds.
 
     Bit-identical to the scan of `integrate.step`, without its per-step rebuild
-    `lax.cond`, whose branches copy the state (history included) on XLA CPU: measured
-    (N = 10k, float32, median of 6 calls) 6.68 -> 5.93 ms/step with history and
-    1.65 -> 1.31 frictionless. Not reverse-differentiable (`lax.while_loop`).
+    `lax.cond`, whose branches copy the state (history included) on XLA CPU
+    (docs/performance.md). Not reverse-differentiable (`lax.while_loop`).
     """
     def plain(c):  # kick the drifted state, drift the next step, ask for a rebuild
         i, _, drifted, _ = c
@@ -276,7 +275,7 @@ def _grow(scene, state, ensemble):
     """Reallocates the neighbour list(s) with more room."""
     if not ensemble:
         return _with_neighbor(state, nb.grow(scene, state.position, state.neighbor))
-    members = [jax.tree.map(lambda a: a[b], state) for b in range(state.position.shape[0])]
+    members = [jax.tree.map(lambda a, b=b: a[b], state) for b in range(state.position.shape[0])]
     return stack_states(scene, [_grow(scene, m, False) for m in members])
 
 
