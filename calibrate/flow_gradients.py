@@ -1,0 +1,272 @@
+"""Gradients of the steady mean velocity V of a chute flow with respect to contact parameters.
+
+V is the mean x velocity of the flowing (mobile) grains in steady flow (d/tau), a long-time
+average of a chaotic flow: the derivative of one long trajectory does not estimate dV/dp
+(`../shared/notes/flow-rule-gradients.md`). Three functions of an ensemble of steady
+states (M members of one scene: params and state with a leading member axis, as
+`jaxdem.chute.ensemble` stacks them; each member one compiled `lax.map` iteration):
+
+- `implicit_gradient` (the estimator): steady-state implicit differentiation of the mean
+  momentum balance of the flowing grains. In steady flow their mean acceleration
+  A(V, p) = g sin(theta) - (basal traction)/(M_flow) vanishes, so
+
+      dV/dp = -(dA/dp) / (dA/dV),
+
+  both partials measured by forward-mode AD over a short window of W steps from each
+  steady state (W dt of a few contact times, shorter than the Lyapunov time): dA/dp with
+  the state held, dA/dV by scaling the flowing grains' velocities and spins by (1 + eps)
+  at the window start (a faster copy of the same flow) and dividing by dV/deps = V0.
+- `windowed_gradient` (the failing baseline): AD of the window mean of V itself. Over a
+  short window it measures the response of the acceleration, ~(W dt / 2) dA/dp, not
+  dV/dp; over a long one the tangent grows with the Lyapunov rate.
+- `paired_difference` (the reference): central finite differences of steady V from runs
+  at p + delta and p - delta started from the same states, averaged after a relaxation.
+
+Error bars are one standard error from a jackknife over the members, or over groups of
+members (`groups`: e.g. states from one trajectory, which are correlated).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxdem as jd
+from jaxdem import neighbors as nb
+
+# parameter name -> (Params group, field): the contact parameters a gradient is taken for
+PARAMETERS = {"mu": ("tangential", "mu"), "gamma_n": ("normal", "gamma_n"), "k_n": ("normal", "k_n"),
+              "mu_roll": ("rolling", "mu_roll")}
+
+
+def _group(params, name):
+    if name not in PARAMETERS:
+        raise ValueError(f"unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
+    group, field = PARAMETERS[name]
+    sub = getattr(params, group)
+    if sub is None:
+        raise ValueError(f"{name}: this scene has no {group} parameters")
+    return group, field, sub
+
+
+def parameter(params, name):
+    """The value of contact parameter `name` (a key of PARAMETERS) in `params`."""
+    _, field, sub = _group(params, name)
+    return getattr(sub, field)
+
+
+def with_parameters(params, values: dict):
+    """`params` with the contact parameters in `values` (name -> value) replaced (k_t is
+    not tied to k_n here: it keeps its value)."""
+    for name, v in values.items():
+        group, field, sub = _group(params, name)
+        old = getattr(sub, field)
+        params = params.replace(**{group: dataclasses.replace(sub, **{field: jnp.asarray(v, old.dtype)})})
+    return params
+
+
+def mean_vx(state):
+    """Mean x velocity of the mobile grains (d/tau), scalar."""
+    mobile = ~state.frozen
+    return jnp.sum(jnp.where(mobile, state.velocity[:, 0], 0.0)) / jnp.maximum(jnp.sum(mobile), 1)
+
+
+def scale_flow(state, factor):
+    """The state with the mobile grains' velocities and angular velocities times `factor`."""
+    f = jnp.where(state.frozen, 1.0, factor)[:, None]
+    changes = dict(velocity=state.velocity * f)
+    if state.angular_velocity is not None:
+        changes["angular_velocity"] = state.angular_velocity * f
+    return state.replace(**changes)
+
+
+def _overflow(state):
+    return state.neighbor.error.code if state.neighbor is not None else jnp.zeros((), jnp.int32)
+
+
+def _check_overflow(codes, what):
+    if int(np.bitwise_or.reduce(np.asarray(codes).reshape(-1))) & nb.OVERFLOW_BITS:
+        raise RuntimeError(f"{what}: a neighbour list overflowed inside the fixed-capacity window; "
+                           "grow the members' lists (jaxdem.run) before differentiating")
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "names", "window"))
+def acceleration_responses(scene, params, state, names: tuple, window: int):
+    """Per member: V0 (d/tau), A = (V(W) - V0)/(W dt) (d/tau^2), dA/dp for each name and
+    dA/deps for the flow scaled by (1 + eps) at the start (forward mode, state held).
+
+    Args: params, state with a leading member axis (M members); window W in steps.
+    Returns: dict of V0 (M,), A (M,), dA_dp (M, len(names)), dA_deps (M,), and the
+      neighbour error codes (M,).
+    """
+    def member(ps):
+        p, s = ps
+        dt = p.dt
+
+        def accel(x):
+            q = with_parameters(p, {n: x[i] for i, n in enumerate(names)})
+            start = scale_flow(s, 1.0 + x[-1])
+            final, _ = jd.rollout(scene, q, start, window, scan=False)
+            a = (mean_vx(final) - mean_vx(start)) / (window * dt)
+            return a, (a, _overflow(final))
+
+        x0 = jnp.stack([parameter(p, n) for n in names] + [jnp.zeros_like(dt)])
+        jac, (a, code) = jax.jacfwd(accel, has_aux=True)(x0)
+        return dict(V0=mean_vx(s), A=a, dA_dp=jac[:-1], dA_deps=jac[-1], code=code)
+
+    return jax.lax.map(member, (params, state))
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "names", "window"))
+def window_mean_responses(scene, params, state, names: tuple, window: int):
+    """Per member: the window mean of V over W steps (sampled after every step, d/tau)
+    and its derivative in each name by forward mode (state held). Returns dict of
+    V_window (M,), dV_dp (M, len(names)), code (M,)."""
+    def member(ps):
+        p, s = ps
+
+        def vbar(x):
+            q = with_parameters(p, {n: x[i] for i, n in enumerate(names)})
+            final, v = jd.rollout(scene, q, s, window, observe=mean_vx, scan=False)
+            return jnp.mean(v), (jnp.mean(v), _overflow(final))
+
+        x0 = jnp.stack([parameter(p, n) for n in names])
+        jac, (v, code) = jax.jacfwd(vbar, has_aux=True)(x0)
+        return dict(V_window=v, dV_dp=jac, code=code)
+
+    return jax.lax.map(member, (params, state))
+
+
+def jackknife(stat, columns: Sequence[np.ndarray], groups=None):
+    """Value and jackknife standard error of `stat(*means)`, the means of `columns`
+    (arrays with the member axis first) over the members; leave-one-group-out when
+    `groups` (one label per member) is given. Returns (value, standard error); the
+    error is NaN with fewer than 2 groups."""
+    columns = [np.asarray(c, float) for c in columns]
+    n = len(columns[0])
+    labels = np.arange(n) if groups is None else np.asarray(groups)
+    if labels.shape != (n,):
+        raise ValueError(f"groups must give one label per member ({n}), got shape {labels.shape}")
+    value = stat(*[c.mean(axis=0) for c in columns])
+    unique = np.unique(labels)
+    if len(unique) < 2:
+        return value, np.full_like(np.asarray(value, float), np.nan)
+    loo = np.stack([stat(*[c[labels != g].mean(axis=0) for c in columns]) for g in unique])
+    k = len(unique)
+    return value, np.sqrt((k - 1) / k * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0))
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowGradient:
+    """An ensemble estimate of dV/dp (d/tau per unit of p).
+
+    Attributes:
+      method: "implicit", "windowed" or "paired_fd".
+      names: the parameters; value, sem: dicts name -> estimate and one standard error.
+      members: per-member arrays (numpy) the estimate is made of.
+      steps: time steps simulated per member (all evaluations; forward-mode tangents
+        are carried along the same steps); simulated_tau = steps * dt summed over members.
+      particle_steps: mobile grains x steps, summed over members and evaluations.
+      wall_s: wall-clock seconds of the call (compilation included).
+      settings: the window / delta / averaging that define the estimate.
+    """
+
+    method: str
+    names: tuple
+    value: dict
+    sem: dict
+    members: dict
+    steps: int
+    simulated_tau: float
+    particle_steps: int
+    wall_s: float
+    settings: dict
+
+
+def _n_mobile(state):
+    frozen = np.asarray(state.frozen)
+    return int(np.sum(~frozen[0])) if frozen.ndim == 2 else int(np.sum(~frozen))
+
+
+def _dt(params):
+    return float(np.asarray(params.dt).reshape(-1)[0])
+
+
+def implicit_gradient(scene, params, state, names=("mu",), window: int = 50, groups=None) -> FlowGradient:
+    """dV/dp = -(dA/dp)/(dA/dV) (steady-state implicit differentiation), ratio of the
+    ensemble means of the per-member responses (`acceleration_responses` over a window
+    of `window` steps), dA/dV = (dA/deps)/V0; jackknife error over members or `groups`.
+
+    Args: scene; params, state with a leading member axis (M steady states); names:
+      parameters (keys of PARAMETERS).
+    """
+    names = tuple(names)
+    t0 = time.perf_counter()
+    r = jax.tree.map(np.asarray, acceleration_responses(scene, params, state, names, window))
+    wall = time.perf_counter() - t0
+    _check_overflow(r["code"], "implicit_gradient")
+    dA_dV = r["dA_deps"] / r["V0"]
+    value, sem = jackknife(lambda num, den: -num / den, [r["dA_dp"], dA_dV], groups)
+    m = len(r["V0"])
+    members = dict(V0=r["V0"], A=r["A"], dA_dp=r["dA_dp"], dA_dV=dA_dV)
+    return FlowGradient("implicit", names, dict(zip(names, value.tolist())), dict(zip(names, sem.tolist())),
+                        members, window, m * window * _dt(params), m * window * _n_mobile(state), wall,
+                        dict(window=window, window_tau=window * _dt(params), members=m))
+
+
+def windowed_gradient(scene, params, state, names=("mu",), window: int = 50, groups=None) -> FlowGradient:
+    """The baseline: d/dp of the window mean of V over `window` steps by AD from each
+    state, averaged over the members (jackknife error). Not an estimate of dV/dp: over a
+    short window it is ~(W dt / 2) dA/dp."""
+    names = tuple(names)
+    t0 = time.perf_counter()
+    r = jax.tree.map(np.asarray, window_mean_responses(scene, params, state, names, window))
+    wall = time.perf_counter() - t0
+    _check_overflow(r["code"], "windowed_gradient")
+    value, sem = jackknife(lambda g: g, [r["dV_dp"]], groups)
+    m = len(r["V_window"])
+    return FlowGradient("windowed", names, dict(zip(names, value.tolist())), dict(zip(names, sem.tolist())),
+                        dict(V_window=r["V_window"], dV_dp=r["dV_dp"]), window, m * window * _dt(params),
+                        m * window * _n_mobile(state), wall,
+                        dict(window=window, window_tau=window * _dt(params), members=m))
+
+
+def paired_difference(scene, params, state, name: str = "mu", delta: float = 0.05, relax_steps: int = 10_000,
+                      average_steps: int = 20_000, sample_every: int = 500, groups=None,
+                      chunk: Optional[int] = None) -> FlowGradient:
+    """Paired ensemble central finite difference of steady V: every member runs at
+    p + delta and at p - delta from its own state (2M runs, one compiled ensemble via
+    `jaxdem.run`), V sampled every `sample_every` steps; each run's V is the mean over
+    the `average_steps` after the first `relax_steps` (the relaxation to the new steady
+    flow). dV/dp = mean over members of (V+ - V-)/(2 delta); jackknife error.
+
+    Returns a FlowGradient whose members hold V_plus, V_minus (M,) and the series
+    series_plus, series_minus (M, samples) with their times t (tau after the change).
+    """
+    if relax_steps % sample_every or average_steps % sample_every or average_steps < sample_every:
+        raise ValueError("relax_steps and average_steps must be multiples of sample_every (average_steps > 0)")
+    m = int(np.asarray(state.position).shape[0])
+    p0 = np.asarray(parameter(params, name))
+    both = jax.tree.map(lambda a: jnp.concatenate([a, a]), params)
+    both = with_parameters(both, {name: jnp.concatenate([jnp.asarray(p0 + delta), jnp.asarray(p0 - delta)])})
+    states = jax.tree.map(lambda a: jnp.concatenate([a, a]), state)
+    n = relax_steps + average_steps
+    t0 = time.perf_counter()
+    _, v, _ = jd.run(scene, both, states, n, observe=mean_vx, observe_every=sample_every,
+                     chunk=chunk or min(n, 20 * sample_every), ensemble=True, keep_observations=True)
+    wall = time.perf_counter() - t0
+    v = np.asarray(v).T  # (2M, samples)
+    first = relax_steps // sample_every
+    v_plus, v_minus = v[:m, first:].mean(axis=1), v[m:, first:].mean(axis=1)
+    value, sem = jackknife(lambda d: d / (2 * delta), [v_plus - v_minus], groups)
+    dt = _dt(params)
+    members = dict(V_plus=v_plus, V_minus=v_minus, series_plus=v[:m], series_minus=v[m:],
+                   t=dt * sample_every * np.arange(1, v.shape[1] + 1))
+    return FlowGradient("paired_fd", (name,), {name: float(value)}, {name: float(sem)}, members, 2 * n,
+                        2 * m * n * dt, 2 * m * n * _n_mobile(state), wall,
+                        dict(delta=delta, relax_tau=relax_steps * dt, average_tau=average_steps * dt, members=m))
