@@ -2,11 +2,11 @@
 
 V is the mean x velocity of the flowing (mobile) grains in steady flow (d/tau), a long-time
 average of a chaotic flow: the derivative of one long trajectory does not estimate dV/dp
-(`../shared/notes/flow-rule-gradients.md`). Three functions of an ensemble of steady
+(`../shared/notes/flow-rule-gradients.md`). Four functions of an ensemble of steady
 states (M members of one scene: params and state with a leading member axis, as
 `jaxdem.chute.ensemble` stacks them; each member one compiled `lax.map` iteration):
 
-- `implicit_gradient` (the estimator): steady-state implicit differentiation of the mean
+- `implicit_gradient`: steady-state implicit differentiation of the mean
   momentum balance of the flowing grains. In steady flow their mean acceleration
   A(V, p) = g sin(theta) - (basal traction)/(M_flow) vanishes, so
 
@@ -16,13 +16,18 @@ states (M members of one scene: params and state with a leading member axis, as
   steady state (W dt of a few contact times, shorter than the Lyapunov time): dA/dp with
   the state held, dA/dV by scaling the flowing grains' velocities and spins by (1 + eps)
   at the window start (a faster copy of the same flow) and dividing by dV/deps = V0.
+- `paired_implicit_gradient`: the same ratio with both partials from paired central
+  differences over a window T of a few tau (longer than the Lyapunov time, where the
+  forward-mode tangents of `implicit_gradient` explode, and long enough for the grains'
+  structure to follow the perturbation; exact at every T if V relaxes with one rate).
 - `windowed_gradient` (the failing baseline): AD of the window mean of V itself. Over a
   short window it measures the response of the acceleration, ~(W dt / 2) dA/dp, not
   dV/dp; over a long one the tangent grows with the Lyapunov rate.
 - `paired_difference` (the reference): central finite differences of steady V from runs
   at p + delta and p - delta started from the same states, averaged after a relaxation.
 
-Error bars are one standard error from a jackknife over the members, or over groups of
+experiments/flow_rule_gradients.py validates them against `paired_difference` (its
+results table says which passed where). Error bars are one standard error from a jackknife over the members, or over groups of
 members (`groups`: e.g. states from one trajectory, which are correlated).
 """
 from __future__ import annotations
@@ -270,3 +275,53 @@ def paired_difference(scene, params, state, name: str = "mu", delta: float = 0.0
     return FlowGradient("paired_fd", (name,), {name: float(value)}, {name: float(sem)}, members, 2 * n,
                         2 * m * n * dt, 2 * m * n * _n_mobile(state), wall,
                         dict(delta=delta, relax_tau=relax_steps * dt, average_tau=average_steps * dt, members=m))
+
+
+def paired_implicit_gradient(scene, params, state, name: str = "mu", delta: float = 0.05, eps: float = 0.1,
+                             window_steps: int = 6400, sample_every: int = 400, windows=None,
+                             groups=None) -> FlowGradient:
+    """dV/dp = -(dA/dp)/(dA/dV) with both partials from paired central differences over
+    a window T of several tau (beyond the Lyapunov time, where tangents explode, and
+    over the grains' structural relaxation): every member runs at p +- delta and with
+    its mobile grains' velocities and spins scaled by 1 +- eps (4M runs, one ensemble);
+    with Vbar the mean of V over (0, T] (samples every `sample_every` steps),
+      num = (Vbar(p + delta) - Vbar(p - delta)) / (2 delta),
+      den = (Vbar(1 + eps) - Vbar(1 - eps)) / (2 eps V0) - 1,
+    dV/dp = -<num>/<den> (ratio of ensemble means, jackknife error). If V relaxes
+    towards its steady value with one rate lambda (dV/dt = A, dA/dV = -lambda), num =
+    (dA/dp) f(T) and den = -lambda f(T) with the same f, so the ratio is dV/dp at every T.
+
+    Args: windows: window lengths in steps (multiples of sample_every, at most
+      window_steps) at which the ratio is also reported (settings["by_window"]).
+    """
+    if window_steps % sample_every:
+        raise ValueError("window_steps must be a multiple of sample_every")
+    m = int(np.asarray(state.position).shape[0])
+    p0 = np.asarray(parameter(params, name))
+    four = jax.tree.map(lambda a: jnp.concatenate([a] * 4), params)
+    four = with_parameters(four, {name: jnp.concatenate([jnp.asarray(p0 + delta), jnp.asarray(p0 - delta),
+                                                         jnp.asarray(p0), jnp.asarray(p0)])})
+    factors = jnp.concatenate([jnp.ones(2 * m), jnp.full(m, 1.0 + eps), jnp.full(m, 1.0 - eps)])
+    states = jax.vmap(scale_flow)(jax.tree.map(lambda a: jnp.concatenate([a] * 4), state), factors)
+    v0 = np.asarray(jax.vmap(mean_vx)(state))
+    t0 = time.perf_counter()
+    _, v, _ = jd.run(scene, four, states, window_steps, observe=mean_vx, observe_every=sample_every,
+                     chunk=min(window_steps, 20 * sample_every), ensemble=True, keep_observations=True)
+    wall = time.perf_counter() - t0
+    v = np.asarray(v).T  # (4M, samples)
+    vbar = np.cumsum(v, axis=1) / np.arange(1, v.shape[1] + 1)  # mean over (0, T] for every T
+    num = (vbar[:m] - vbar[m:2 * m]) / (2 * delta)
+    den = (vbar[2 * m:3 * m] - vbar[3 * m:]) / (2 * eps * v0[:, None]) - 1.0
+    ratio = lambda a, b: -a / b
+    value, sem = jackknife(ratio, [num[:, -1], den[:, -1]], groups)
+    by_window = {}
+    for w in windows or ():
+        k = w // sample_every - 1
+        by_window[int(w)] = tuple(float(x) for x in jackknife(ratio, [num[:, k], den[:, k]], groups))
+    dt = _dt(params)
+    return FlowGradient("paired_implicit", (name,), {name: float(value)}, {name: float(sem)},
+                        dict(V0=v0, num=num[:, -1], den=den[:, -1], series=v,
+                             t=dt * sample_every * np.arange(1, v.shape[1] + 1)),
+                        4 * window_steps, 4 * m * window_steps * dt, 4 * m * window_steps * _n_mobile(state), wall,
+                        dict(delta=delta, eps=eps, window=window_steps, window_tau=window_steps * dt, members=m,
+                             by_window=by_window))

@@ -1,0 +1,433 @@
+"""Validates estimators of dV/dmu (V: steady mean x velocity of the flowing grains of a
+chute flow) against paired ensemble central finite differences of steady V, before
+anything is fitted with them (issue 16).
+
+Scene: 10 x 5 d box, rough base, diameters uniform in [0.85, 1.15] (a monodisperse pile
+of this box at 24 deg, h = 8 flowed steadily at V ~ 0.6 for one seed and kept
+accelerating to V = 2.4 after 130 tau for the other), Hooke grains k_n = 2e4, gamma_n = 50,
+k_t = 2/7 k_n, gamma_t = 0, dt = 6.25e-4 (t_c / 25), float32. Operating points
+(theta, h, mu): two angles x two heights at mu = 0.5, and one point at mu = 0.3.
+Per point (every stage cached in experiments/results/cache/flow_rule_gradients/):
+1. piles: one settled pile per (h, seed), `SEEDS` seeds;
+2. steady states: each pile tilted, mu set, run SPIN_TAU from rest, then SNAP_TAU more
+   with a snapshot every tau (the starts; V sampled every 0.25 tau);
+3. reference: `paired_difference` from the starts at every BLOCK_TAU of each seed
+   (FD members), runs at mu +- delta for RELAX_TAU, then averaged over AVERAGE_TAU;
+4. estimator: `implicit_gradient` at the pre-registered window W = 48 steps (0.03 tau,
+   as the note's prototype) from every start, jackknife over the FD members' blocks
+   (groups: seed x block of BLOCK_TAU); the W sweep; the baseline `windowed_gradient`
+   at W = 48 steps (all starts) and at 1 tau (the FD members' starts).
+Acceptance (per point): the estimate has the FD's sign, and |est - FD| <= 2 sqrt(se_est^2
++ se_FD^2) and <= 0.25 |FD|. Writes experiments/results/flow_rule_gradients.{md,json,png}.
+
+    python experiments/flow_rule_gradients.py            # everything (resumes from the cache)
+    python experiments/flow_rule_gradients.py --quick    # a tiny end-to-end check (cache/.../quick, /tmp output)
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+
+MATERIAL = dict(k_n=2e4, gamma_n=50.0, mu=0.5, dt=6.25e-4)
+POINTS = [(24.0, 8.0, 0.5), (25.0, 8.0, 0.5), (23.0, 8.0, 0.3), (24.0, 10.0, 0.5), (25.0, 10.0, 0.5)]
+FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, snap_tau=32.0, block_tau=8.0, relax_tau=25.0,
+            average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
+            paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS)
+QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0, relax_tau=0.5,
+             average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
+             paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)])
+SAMPLE_TAU = 0.25
+
+
+def steps_of(tau, dt):
+    n = tau / dt
+    if abs(n - round(n)) > 1e-6:
+        raise ValueError(f"{tau} tau is not a whole number of steps of {dt}")
+    return int(round(n))
+
+
+def tag(point):
+    theta, h, mu = point
+    return f"theta{theta:g}_h{h:g}_mu{mu:g}"
+
+
+def pile(cfg, cache, h, seed):
+    """The settled pile (h, seed) (cached as a run-file checkpoint)."""
+    from jaxdem import chute as CH, io
+    config = CH.ChuteConfig(theta=0.0, height=h, lx=cfg["lx"], ly=cfg["ly"], seed=seed,
+                            polydispersity=cfg["polydispersity"])
+    path = os.path.join(cache, f"pile_h{h:g}_s{seed}.h5")
+    if os.path.exists(path):
+        scene, params, state = io.load_checkpoint(path)
+        return CH.Chute(config, scene, params, state, 0.0), 0.0
+    t0 = time.perf_counter()
+    chute = CH.build(config, settle_steps=200_000, **MATERIAL)
+    with io.RunFile(path + ".tmp", chute.scene, chute.params,
+                    meta=CH.run_meta(chute, 1, sample_every=1)) as f:
+        f.write_checkpoint(chute.state)
+    os.replace(path + ".tmp", path)
+    return chute, time.perf_counter() - t0
+
+
+def steady_starts(cfg, cache, point):
+    """Steady states of a point: (scene, params (members,), state (members,), info),
+    members = seeds x snapshots (one per tau over snap_tau, after spin_tau of flow)."""
+    import jax
+    import jax.numpy as jnp
+    import jaxdem as jd
+    from jaxdem import chute as CH, io
+    from calibrate import flow_gradients as FG
+    theta, h, mu = point
+    path = os.path.join(cache, f"starts_{tag(point)}.h5")
+    info_path = os.path.join(cache, f"starts_{tag(point)}.json")
+    if os.path.exists(path) and os.path.exists(info_path):
+        scene, params, state = io.load_checkpoint(path)
+        with open(info_path) as f:
+            info = json.load(f)
+        m = state.position.shape[0]
+        return scene, jax.tree.map(lambda a: jnp.stack([a] * m), params), state, info
+    chutes, build_s = zip(*[pile(cfg, cache, h, s) for s in cfg["seeds"]])
+    chutes = [CH.tilt(c, theta) for c in chutes]
+    chutes = [dataclasses.replace(c, params=FG.with_parameters(c.params, {"mu": mu})) for c in chutes]
+    scene, params, state, _ = CH.ensemble(chutes)
+    dt = MATERIAL["dt"]
+    every = steps_of(SAMPLE_TAU, dt)
+    t0 = time.perf_counter()
+    state, v_spin, _ = jd.run(scene, params, state, steps_of(cfg["spin_tau"], dt), observe=FG.mean_vx,
+                              observe_every=every, chunk=steps_of(1.0, dt) * 8 if cfg["spin_tau"] >= 8 else every,
+                              ensemble=True)
+    snaps, v_snap = [], []
+    per_tau = steps_of(1.0, dt) if cfg["snap_tau"] >= 8 else steps_of(cfg["block_tau"] / 4, dt)
+    n_snap = int(round(cfg["snap_tau"] / (per_tau * dt)))
+    for _ in range(n_snap):
+        snaps.append(state)
+        state, v, _ = jd.run(scene, params, state, per_tau, observe=FG.mean_vx, observe_every=every, chunk=per_tau,
+                             ensemble=True)
+        v_snap.append(np.asarray(v))
+    wall = time.perf_counter() - t0
+    n_seeds = len(cfg["seeds"])
+    print(f"{tag(point)}: steady starts in {wall:.0f} s, V at the end {np.asarray(v_snap[-1])[-1]}", flush=True)
+    members = [jax.tree.map(lambda a: a[s], snap).replace(step=jnp.zeros((), jnp.int32))
+               for s in range(n_seeds) for snap in snaps]  # seed-major
+    starts = jd.stack_states(scene, members)
+    series = np.concatenate([np.asarray(v_spin), np.concatenate(v_snap)]).T  # (seeds, samples)
+    t = every * dt * np.arange(1, series.shape[1] + 1)
+    snap_t = cfg["spin_tau"] + per_tau * dt * np.arange(n_snap)
+    block = int(round(cfg["block_tau"] / (per_tau * dt)))
+    from jaxdem import measure as M
+    tail = t > cfg["spin_tau"]
+    drift = [M.relative_drift(t[tail], series[s, tail], cfg["snap_tau"])[:2] for s in range(n_seeds)]
+    info = dict(point=list(point), n_mobile=int(np.sum(~np.asarray(members[0].frozen))), snap_t=snap_t.tolist(),
+                groups=[s * 1000 + k // block for s in range(n_seeds) for k in range(n_snap)],
+                fd_members=[s * n_snap + k for s in range(n_seeds) for k in range(0, n_snap, block)],
+                series_t=t.tolist(), series=series.tolist(), snap_drift=drift,
+                V_snap_window=[float(series[s, tail].mean()) for s in range(n_seeds)],
+                prep_wall_s=wall, build_wall_s=list(build_s), prep_tau=n_seeds * (t[-1]),
+                prep_particle_steps=n_seeds * len(t) * every * int(np.sum(~np.asarray(members[0].frozen))))
+    with io.RunFile(path + ".tmp", scene, jax.tree.map(lambda a: a[0], params),
+                    meta=dict(note=f"steady starts of {tag(point)}")) as f:
+        f.write_checkpoint(starts)
+    os.replace(path + ".tmp", path)
+    with open(info_path, "w") as f:
+        json.dump(info, f)
+    m = len(members)
+    return scene, jax.tree.map(lambda a: jnp.stack([a[0]] * m), params), starts, info
+
+
+def gradient_record(g):
+    """A FlowGradient as JSON-ready dict."""
+    d = dataclasses.asdict(g)
+    d["names"] = list(g.names)
+    d["members"] = {k: np.asarray(v).tolist() for k, v in g.members.items()}
+    return d
+
+
+def cached(path, compute):
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    rec = gradient_record(compute())
+    with open(path + ".tmp", "w") as f:
+        json.dump(rec, f)
+    os.replace(path + ".tmp", path)
+    return rec
+
+
+def subset(tree, idx):
+    import jax
+    return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
+
+
+def paired_implicit(cfg, cache, point, scene, params, state, info):
+    """The paired implicit estimate of a point from a start every `paired_every` tau (cached)."""
+    from calibrate import flow_gradients as FG
+    dt = MATERIAL["dt"]
+    groups = np.asarray(info["groups"])
+    idx = np.arange(0, len(groups), cfg["paired_every"])
+    return cached(os.path.join(cache, f"paired_implicit_{tag(point)}.json"), lambda: FG.paired_implicit_gradient(
+        scene, subset(params, idx), subset(state, idx), "mu", delta=cfg["rel_delta"] * point[2], eps=cfg["eps"],
+        window_steps=steps_of(cfg["paired_window_tau"], dt), sample_every=steps_of(SAMPLE_TAU, dt),
+        windows=[steps_of(x, dt) for x in cfg["paired_windows_tau"]], groups=groups[idx]))
+
+
+def estimate_point(cfg, cache, point):
+    from calibrate import flow_gradients as FG
+    scene, params, state, info = steady_starts(cfg, cache, point)
+    dt = MATERIAL["dt"]
+    theta, h, mu = point
+    fd_idx = info["fd_members"]
+    groups = np.asarray(info["groups"])
+    out = dict(point=point, info=info)
+    delta = cfg["rel_delta"] * mu
+    out["implicit"] = {}
+    for w in cfg["windows"]:
+        out["implicit"][w] = cached(os.path.join(cache, f"implicit_W{w}_{tag(point)}.json"),
+                                    lambda: FG.implicit_gradient(scene, params, state, ("mu",), w, groups=groups))
+    out["windowed"] = cached(os.path.join(cache, f"windowed_W{cfg['window']}_{tag(point)}.json"),
+                             lambda: FG.windowed_gradient(scene, params, state, ("mu",), cfg["window"], groups=groups))
+    long_w = steps_of(cfg["long_window_tau"], dt)
+    out["windowed_long"] = cached(os.path.join(cache, f"windowed_W{long_w}_{tag(point)}.json"),
+                                  lambda: FG.windowed_gradient(scene, subset(params, fd_idx), subset(state, fd_idx),
+                                                               ("mu",), long_w))
+    est = out["implicit"][cfg["window"]]
+    print(f"{tag(point)}: implicit {est['value']['mu']:.3f} +- {est['sem']['mu']:.3f}, direct AD "
+          f"{out['windowed']['value']['mu']:.3g}; {long_w} steps {out['windowed_long']['value']['mu']:.3g}", flush=True)
+    out["paired_implicit"] = paired_implicit(cfg, cache, point, scene, params, state, info)
+    pi = out["paired_implicit"]
+    print(f"{tag(point)}: paired implicit {pi['value']['mu']:.3f} +- {pi['sem']['mu']:.3f}", flush=True)
+    out["fd"] = cached(os.path.join(cache, f"fd_{tag(point)}.json"), lambda: FG.paired_difference(
+        scene, subset(params, fd_idx), subset(state, fd_idx), "mu", delta=delta,
+        relax_steps=steps_of(cfg["relax_tau"], dt), average_steps=steps_of(cfg["average_tau"], dt),
+        sample_every=steps_of(SAMPLE_TAU, dt)))
+    print(f"{tag(point)}: FD {out['fd']['value']['mu']:.3f} +- {out['fd']['sem']['mu']:.3f}", flush=True)
+    return out
+
+
+def verdict(est, se_est, fd, se_fd):
+    """Acceptance: same sign, within combined 2 sigma, within 25% of the FD."""
+    diff = abs(est - fd)
+    sign = bool(np.sign(est) == np.sign(fd))
+    sigma2 = bool(diff <= 2 * np.hypot(se_est, se_fd))
+    rel = bool(diff <= 0.25 * abs(fd))
+    return dict(sign=sign, within_2sigma=sigma2, within_25pct=rel, passed=sign and sigma2 and rel,
+                z=float(diff / np.hypot(se_est, se_fd)), rel_diff=float((est - fd) / abs(fd)))
+
+
+def fd_windows(fd, edges):
+    """The FD's member-mean (V+ - V-)/(2 delta) over windows (lo, hi] of tau after the
+    change, with its standard error: the relaxation of the reference."""
+    m = fd["members"]
+    t = np.asarray(m["t"])
+    d = (np.asarray(m["series_plus"]) - np.asarray(m["series_minus"])) / (2 * fd["settings"]["delta"])
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        per = d[:, (t > lo + 1e-9) & (t <= hi + 1e-9)].mean(axis=1)
+        out.append((float(lo), float(hi), float(per.mean()), float(per.std(ddof=1) / np.sqrt(len(per)))))
+    return out
+
+
+def estimators(cfg, r):
+    """(label, record) of every estimate at a point, in table order."""
+    dt = MATERIAL["dt"]
+    rows = [(f"implicit AD, W = {w} steps ({w * dt:.3g} tau)" + (" [pre-registered]" if w == cfg["window"] else ""),
+             r["implicit"][w]) for w in cfg["windows"]]
+    rows.append((f"paired implicit, T = {cfg['paired_window_tau']:g} tau", r["paired_implicit"]))
+    rows.append((f"direct AD of V (baseline), W = {cfg['window']} steps", r["windowed"]))
+    rows.append((f"direct AD of V (baseline), W = {cfg['long_window_tau']:g} tau", r["windowed_long"]))
+    return rows
+
+
+def summarize(cfg, results, wall_total):
+    points = []
+    for r in results:
+        theta, h, mu = r["point"]
+        fd = r["fd"]
+        f, se_f = fd["value"]["mu"], fd["sem"]["mu"]
+        est_rows = []
+        for label, g in estimators(cfg, r):
+            est_rows.append(dict(estimator=label, method=g["method"], value=g["value"]["mu"], se=g["sem"]["mu"],
+                                 verdict=verdict(g["value"]["mu"], g["sem"]["mu"], f, se_f),
+                                 cost=dict(tau=g["simulated_tau"], particle_steps=g["particle_steps"],
+                                           wall_s=g["wall_s"]), settings=g["settings"]))
+        lam = [-float(np.mean(r["implicit"][w]["members"]["dA_dV"])) for w in cfg["windows"]]
+        edges = [0, 5, 10, 15, 20, 25] + [cfg["relax_tau"] + cfg["average_tau"] / 2, cfg["relax_tau"] + cfg["average_tau"]]
+        points.append(dict(theta=theta, h=h, mu=mu, n_mobile=r["info"]["n_mobile"],
+                           V=float(np.mean(r["implicit"][cfg["window"]]["members"]["V0"])),
+                           V_plus=float(np.mean(fd["members"]["V_plus"])), V_minus=float(np.mean(fd["members"]["V_minus"])),
+                           fd=f, fd_se=se_f, fd_settings=fd["settings"],
+                           fd_cost=dict(tau=fd["simulated_tau"], particle_steps=fd["particle_steps"], wall_s=fd["wall_s"]),
+                           fd_relaxation=fd_windows(fd, sorted(set(edges))),
+                           dA_dV_by_window={int(w): l for w, l in zip(cfg["windows"], [-x for x in lam])},
+                           dA_dmu_by_window={int(w): float(np.mean(np.asarray(r["implicit"][w]["members"]["dA_dp"])[:, 0]))
+                                             for w in cfg["windows"]},
+                           paired_by_window={int(w): v for w, v in r["paired_implicit"]["settings"]["by_window"].items()},
+                           estimators=est_rows,
+                           prep=dict(tau=r["info"]["prep_tau"], particle_steps=r["info"]["prep_particle_steps"],
+                                     wall_s=r["info"]["prep_wall_s"]),
+                           steady=dict(V_start_window=r["info"]["V_snap_window"], drift=r["info"]["snap_drift"])))
+    passed = {}
+    for p in points:
+        for e in p["estimators"]:
+            if e["method"] != "windowed":
+                passed.setdefault(e["estimator"], []).append(e["verdict"]["passed"])
+    return dict(config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}, material=MATERIAL,
+                sample_tau=SAMPLE_TAU, points=points,
+                passed_everywhere={k: all(v) and len(v) == len(points) for k, v in passed.items()},
+                wall_total_s=wall_total)
+
+
+def write_markdown(summary, path):
+    cfg = summary["config"]
+    dt = MATERIAL["dt"]
+    yes = lambda b: "yes" if b else "**no**"
+    lines = [
+        "# dV/dmu of steady chute flow: estimators against paired finite differences",
+        "",
+        "Written by `python experiments/flow_rule_gradients.py` (issue 16; resumes from its cache). Scene: "
+        f"{cfg['lx']:g} x {cfg['ly']:g} d box, rough base, Hooke grains with diameters uniform in "
+        f"[{1 - cfg['polydispersity']:g}, {1 + cfg['polydispersity']:g}], k_n = {MATERIAL['k_n']:g}, "
+        f"gamma_n = {MATERIAL['gamma_n']:g}, k_t = 2/7 k_n, gamma_t = 0, dt = {dt:g} tau (t_c/20 for the smallest "
+        "pair), float32, one core shared with other work (wall times are upper bounds).",
+        f"Steady states: per point {len(cfg['seeds'])} piles (seeds {cfg['seeds']}) tilted from rest and run "
+        f"{cfg['spin_tau']:g} tau, then {cfg['snap_tau']:g} tau with a start every tau.",
+        f"**FD (reference)**: paired central differences at mu +- {cfg['rel_delta']:g} mu from the starts every "
+        f"{cfg['block_tau']:g} tau of each seed ({len(cfg['seeds'])} x {int(cfg['snap_tau'] // cfg['block_tau'])} "
+        f"members), V averaged over {cfg['relax_tau']:g}-{cfg['relax_tau'] + cfg['average_tau']:g} tau "
+        "after the change; error: standard error over members.",
+        "**Implicit AD**: -(dA/dmu)/(dA/dV) over W steps from every start (forward mode; dA/dV by scaling the flowing "
+        "grains' velocities and spins by 1 + eps); error: jackknife over the FD members' blocks "
+        f"(seed x {cfg['block_tau']:g} tau). W = {cfg['window']} steps ({cfg['window'] * dt:g} tau, as the note's "
+        "prototype) was chosen before any measurement; the other W are a sweep.",
+        f"**Paired implicit**: the same ratio with both partials from paired central differences (mu +- "
+        f"{cfg['rel_delta']:g} mu; velocities x (1 +- {cfg['eps']:g})) of V averaged over T = "
+        f"{cfg['paired_window_tau']:g} tau, from a start every {cfg['paired_every']} tau; added after the first "
+        "point's implicit AD failed (T chosen then, before its result); jackknife as above.",
+        "**Direct AD** (baseline): d/dmu of the window mean of V (not an estimate of dV/dmu).",
+        "Acceptance per point: the FD's sign, |est - FD| <= 2 sqrt(se^2 + se_FD^2) and <= 25% of |FD|.",
+        "",
+        "| theta | h | mu | grains | V | estimator | dV/dmu | FD dV/dmu | z | rel. diff | sign | 2 sigma | 25% | "
+        "passed | tau | particle-steps | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p in summary["points"]:
+        lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {p['n_mobile']} | {p['V']:.3f} | **paired FD "
+                     f"(reference)** | {p['fd']:.3f} +- {p['fd_se']:.3f} | | | | | | | | {p['fd_cost']['tau']:.4g} | "
+                     f"{p['fd_cost']['particle_steps']:.3g} | {p['fd_cost']['wall_s']:.0f} |")
+        for e in p["estimators"]:
+            v, c = e["verdict"], e["cost"]
+            checks = (f"{v['z']:.2f} | {100 * v['rel_diff']:+.0f}% | {yes(v['sign'])} | {yes(v['within_2sigma'])} | "
+                      f"{yes(v['within_25pct'])} | {yes(v['passed'])}") if e["method"] != "windowed" else \
+                "| | | | | (not an estimate)"
+            lines.append(f"| | | | | | {e['estimator']} | {e['value']:.4g} +- {e['se']:.2g} | | {checks} | "
+                         f"{c['tau']:.3g} | {c['particle_steps']:.3g} | {c['wall_s']:.1f} |")
+    lines += ["", "Passed at every point: " + "; ".join(f"{k}: **{'yes' if v else 'no'}**"
+                                                     for k, v in summary["passed_everywhere"].items()) + ".", "",
+              "Cost columns: simulated tau summed over members (an AD window counts its W steps once: the tangents "
+              "ride along), mobile particle-steps, wall seconds including compilation. The steady states every "
+              "estimate starts from are shared and listed below.", "",
+              "## Checks", "",
+              "FD relaxation: member mean of (V+ - V-)/(2 delta) over windows of tau after the change of mu "
+              "(a converged reference is flat over the last windows).", "",
+              "| theta | h | mu | V(mu - delta), V(mu + delta) | " + " | ".join(
+                  f"{lo:g}-{hi:g}" for lo, hi, _, _ in summary["points"][0]["fd_relaxation"]) + " |",
+              "|---|---|---|---|" + "---|" * len(summary["points"][0]["fd_relaxation"])]
+    for p in summary["points"]:
+        lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {p['V_minus']:.3f}, {p['V_plus']:.3f} | " +
+                     " | ".join(f"{m:.2f} +- {se:.2f}" for _, _, m, se in p["fd_relaxation"]) + " |")
+    lines += ["", "Implicit AD's parts against W (ensemble means): dA/dmu and dA/dV (1/tau; -1/dA/dV is a "
+              "relaxation time), and the paired implicit ratio against T:", "",
+              "| theta | h | mu | dA/dmu by W | dA/dV by W | paired implicit by T (tau) | steady starts: V per seed "
+              "over the start window (drift over it, 95%) | steady states: tau, particle-steps, wall s |",
+              "|---|---|---|---|---|---|---|---|"]
+    for p in summary["points"]:
+        a = ", ".join(f"{w}: {x:.3f}" for w, x in p["dA_dmu_by_window"].items())
+        b = ", ".join(f"{w}: {x:.3f}" for w, x in p["dA_dV_by_window"].items())
+        c = ", ".join(f"{int(w) * dt:g}: {x[0]:.2f} +- {x[1]:.2f}" for w, x in p["paired_by_window"].items())
+        st = ", ".join(f"{vv:.3f} ({100 * d[0]:+.0f} +- {100 * d[1]:.0f}%)"
+                       for vv, d in zip(p["steady"]["V_start_window"], p["steady"]["drift"]))
+        q = p["prep"]
+        lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {a} | {b} | {c} | {st} | "
+                     f"{q['tau']:.4g}, {q['particle_steps']:.3g}, {q['wall_s']:.0f} |")
+    lines += ["", f"Total wall time of this invocation (cached stages count 0): {summary['wall_total_s']:.0f} s.", ""]
+    with open(path, "w") as f:
+        f.write("\n".join(lines))
+
+
+def plot(summary, cfg, results, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 3, figsize=(16, 4.8))
+    pts = summary["points"]
+    x = np.arange(len(pts))
+    labels = [f"{p['theta']:g}°, h={p['h']:g}\nmu={p['mu']:g}" for p in pts]
+    ax[0].errorbar(x - 0.2, [p["fd"] for p in pts], [2 * p["fd_se"] for p in pts], fmt="ks", label="paired FD")
+    shown = [(k, e["estimator"]) for k, e in enumerate(pts[0]["estimators"]) if e["method"] != "windowed"]
+    for j, (k, label) in enumerate(shown):
+        ax[0].errorbar(x - 0.1 + 0.3 * j / max(len(shown) - 1, 1), [p["estimators"][k]["value"] for p in pts],
+                       [2 * p["estimators"][k]["se"] for p in pts], fmt="o", color=f"C{j}", ms=4, label=label)
+    ax[0].axhline(0, color="0.7", lw=0.8)
+    ax[0].set_ylim(-8, 2)
+    ax[0].set_xticks(x, labels, fontsize=8)
+    ax[0].set_ylabel("dV/dmu (d/tau), bars: 2 se (clipped)")
+    ax[0].legend(fontsize=6)
+    ax[0].set_title("estimates at each operating point")
+    for k, r in enumerate(results):
+        fd = r["fd"]["members"]
+        d = (np.asarray(fd["series_plus"]) - np.asarray(fd["series_minus"])) / (2 * r["fd"]["settings"]["delta"])
+        ax[1].plot(fd["t"], d.mean(axis=0), color=f"C{k}", lw=1, label=labels[k].replace("\n", " "))
+    ax[1].axvspan(cfg["relax_tau"], cfg["relax_tau"] + cfg["average_tau"], color="0.9")
+    ax[1].set_xlabel("tau after the change of mu")
+    ax[1].set_ylabel("(V+ - V-)/(2 delta), member mean")
+    ax[1].set_title("FD relaxation (grey: averaging window)")
+    ax[1].legend(fontsize=7)
+    for k, p in enumerate(pts):
+        ws = sorted(int(w) for w in p["dA_dmu_by_window"])
+        ratio = [-p["dA_dmu_by_window"][w] / p["dA_dV_by_window"][w] for w in ws]
+        ax[2].plot(np.asarray(ws) * MATERIAL["dt"], ratio, "o-", color=f"C{k}", ms=3)
+        tw = sorted(int(w) for w in p["paired_by_window"])
+        ax[2].plot(np.asarray(tw) * MATERIAL["dt"], [p["paired_by_window"][w][0] for w in tw], "^--", color=f"C{k}", ms=4)
+        ax[2].axhline(p["fd"], color=f"C{k}", ls=":", lw=0.8)
+    ax[2].set_xscale("log")
+    ax[2].set_ylim(-8, 2)
+    ax[2].set_xlabel("window (tau)")
+    ax[2].set_ylabel("dV/dmu")
+    ax[2].set_title("implicit ratio against window: AD (o), paired (^); dotted: FD")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny end-to-end run (not a validation)")
+    ap.add_argument("--points", type=int, nargs="*", help="indices into the point list (default: all)")
+    args = ap.parse_args()
+    cfg = QUICK if args.quick else FULL
+    cache = os.path.join(RESULTS, "cache", "flow_rule_gradients", "quick" if args.quick else "full")
+    os.makedirs(cache, exist_ok=True)
+    out = os.path.join("/tmp", "flow_rule_gradients_quick") if args.quick else os.path.join(RESULTS, "flow_rule_gradients")
+    points = [cfg["points"][i] for i in args.points] if args.points else cfg["points"]
+    t0 = time.perf_counter()
+    results = []
+    for point in points:
+        t1 = time.perf_counter()
+        results.append(estimate_point(cfg, cache, point))
+        print(f"{tag(point)}: done in {time.perf_counter() - t1:.0f} s", flush=True)
+    summary = summarize(cfg, results, time.perf_counter() - t0)
+    with open(out + ".json", "w") as f:
+        json.dump(summary, f, indent=1)
+    write_markdown(summary, out + ".md")
+    plot(summary, cfg, results, out + ".png")
+    print(open(out + ".md").read())
+
+
+if __name__ == "__main__":
+    main()
