@@ -40,10 +40,12 @@ MATERIAL = dict(k_n=2e4, gamma_n=50.0, mu=0.5, dt=6.25e-4)
 POINTS = [(24.0, 8.0, 0.5), (25.0, 8.0, 0.5), (23.0, 8.0, 0.3), (24.0, 10.0, 0.5), (25.0, 10.0, 0.5)]
 FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, snap_tau=32.0, block_tau=8.0, relax_tau=25.0,
             average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
-            paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS)
+            paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS,
+            long_points=[POINTS[0], POINTS[1]], long_relax_tau=50.0, long_average_tau=50.0)
 QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0, relax_tau=0.5,
              average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
-             paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)])
+             paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)],
+             long_points=[(26.0, 4.0, 0.5)], long_relax_tau=1.0, long_average_tau=1.0)
 SAMPLE_TAU = 0.25
 
 
@@ -166,48 +168,79 @@ def subset(tree, idx):
     return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
 
 
-def paired_implicit(cfg, cache, point, scene, params, state, info):
-    """The paired implicit estimate of a point from a start every `paired_every` tau (cached)."""
+def paired_implicit(cfg, cache, point, starts):
+    """The paired implicit estimate of a point from a start every `paired_every` tau
+    (cached; `starts()` gives the point's (scene, params, state, info))."""
     from calibrate import flow_gradients as FG
-    dt = MATERIAL["dt"]
-    groups = np.asarray(info["groups"])
-    idx = np.arange(0, len(groups), cfg["paired_every"])
-    return cached(os.path.join(cache, f"paired_implicit_{tag(point)}.json"), lambda: FG.paired_implicit_gradient(
-        scene, subset(params, idx), subset(state, idx), "mu", delta=cfg["rel_delta"] * point[2], eps=cfg["eps"],
-        window_steps=steps_of(cfg["paired_window_tau"], dt), sample_every=steps_of(SAMPLE_TAU, dt),
-        windows=[steps_of(x, dt) for x in cfg["paired_windows_tau"]], groups=groups[idx]))
+
+    def compute():
+        scene, params, state, info = starts()
+        groups = np.asarray(info["groups"])
+        idx = np.arange(0, len(groups), cfg["paired_every"])
+        return FG.paired_implicit_gradient(
+            scene, subset(params, idx), subset(state, idx), "mu", delta=cfg["rel_delta"] * point[2], eps=cfg["eps"],
+            window_steps=steps_of(cfg["paired_window_tau"], MATERIAL["dt"]),
+            sample_every=steps_of(SAMPLE_TAU, MATERIAL["dt"]),
+            windows=[steps_of(x, MATERIAL["dt"]) for x in cfg["paired_windows_tau"]], groups=groups[idx])
+
+    return cached(os.path.join(cache, f"paired_implicit_{tag(point)}.json"), compute)
+
+
+def reference(cfg, cache, point, starts, relax_tau, average_tau, name):
+    """The paired FD of a point from its FD members (cached as `name`)."""
+    from calibrate import flow_gradients as FG
+
+    def compute():
+        scene, params, state, info = starts()
+        idx = info["fd_members"]
+        return FG.paired_difference(
+            scene, subset(params, idx), subset(state, idx), "mu", delta=cfg["rel_delta"] * point[2],
+            relax_steps=steps_of(relax_tau, MATERIAL["dt"]), average_steps=steps_of(average_tau, MATERIAL["dt"]),
+            sample_every=steps_of(SAMPLE_TAU, MATERIAL["dt"]))
+
+    return cached(os.path.join(cache, f"{name}_{tag(point)}.json"), compute)
 
 
 def estimate_point(cfg, cache, point):
+    """Every estimate of a point (cached stages are read, not recomputed; the steady
+    starts are loaded only when a stage needs them)."""
     from calibrate import flow_gradients as FG
-    scene, params, state, info = steady_starts(cfg, cache, point)
+    loaded = {}
+
+    def starts():
+        if not loaded:
+            loaded["starts"] = steady_starts(cfg, cache, point)
+        return loaded["starts"]
+
+    info_path = os.path.join(cache, f"starts_{tag(point)}.json")
+    if os.path.exists(info_path) and os.path.exists(info_path[:-5] + ".h5"):
+        with open(info_path) as f:
+            info = json.load(f)
+    else:
+        info = starts()[3]
     dt = MATERIAL["dt"]
-    theta, h, mu = point
     fd_idx = info["fd_members"]
     groups = np.asarray(info["groups"])
     out = dict(point=point, info=info)
-    delta = cfg["rel_delta"] * mu
     out["implicit"] = {}
     for w in cfg["windows"]:
         out["implicit"][w] = cached(os.path.join(cache, f"implicit_W{w}_{tag(point)}.json"),
-                                    lambda: FG.implicit_gradient(scene, params, state, ("mu",), w, groups=groups))
+                                    lambda: FG.implicit_gradient(*starts()[:3], ("mu",), w, groups=groups))
     out["windowed"] = cached(os.path.join(cache, f"windowed_W{cfg['window']}_{tag(point)}.json"),
-                             lambda: FG.windowed_gradient(scene, params, state, ("mu",), cfg["window"], groups=groups))
+                             lambda: FG.windowed_gradient(*starts()[:3], ("mu",), cfg["window"], groups=groups))
     long_w = steps_of(cfg["long_window_tau"], dt)
     out["windowed_long"] = cached(os.path.join(cache, f"windowed_W{long_w}_{tag(point)}.json"),
-                                  lambda: FG.windowed_gradient(scene, subset(params, fd_idx), subset(state, fd_idx),
-                                                               ("mu",), long_w))
+                                  lambda: FG.windowed_gradient(starts()[0], subset(starts()[1], fd_idx),
+                                                               subset(starts()[2], fd_idx), ("mu",), long_w))
     est = out["implicit"][cfg["window"]]
     print(f"{tag(point)}: implicit {est['value']['mu']:.3f} +- {est['sem']['mu']:.3f}, direct AD "
           f"{out['windowed']['value']['mu']:.3g}; {long_w} steps {out['windowed_long']['value']['mu']:.3g}", flush=True)
-    out["paired_implicit"] = paired_implicit(cfg, cache, point, scene, params, state, info)
-    pi = out["paired_implicit"]
+    out["paired_implicit"] = pi = paired_implicit(cfg, cache, point, starts)
     print(f"{tag(point)}: paired implicit {pi['value']['mu']:.3f} +- {pi['sem']['mu']:.3f}", flush=True)
-    out["fd"] = cached(os.path.join(cache, f"fd_{tag(point)}.json"), lambda: FG.paired_difference(
-        scene, subset(params, fd_idx), subset(state, fd_idx), "mu", delta=delta,
-        relax_steps=steps_of(cfg["relax_tau"], dt), average_steps=steps_of(cfg["average_tau"], dt),
-        sample_every=steps_of(SAMPLE_TAU, dt)))
+    out["fd"] = reference(cfg, cache, point, starts, cfg["relax_tau"], cfg["average_tau"], "fd")
     print(f"{tag(point)}: FD {out['fd']['value']['mu']:.3f} +- {out['fd']['sem']['mu']:.3f}", flush=True)
+    if tuple(point) in [tuple(q) for q in cfg["long_points"]]:
+        out["fd_long"] = reference(cfg, cache, point, starts, cfg["long_relax_tau"], cfg["long_average_tau"], "fd_long")
     return out
 
 
@@ -259,7 +292,17 @@ def summarize(cfg, results, wall_total):
                                            wall_s=g["wall_s"]), settings=g["settings"]))
         lam = [-float(np.mean(r["implicit"][w]["members"]["dA_dV"])) for w in cfg["windows"]]
         edges = [0, 5, 10, 15, 20, 25] + [cfg["relax_tau"] + cfg["average_tau"] / 2, cfg["relax_tau"] + cfg["average_tau"]]
-        points.append(dict(theta=theta, h=h, mu=mu, n_mobile=r["info"]["n_mobile"],
+        long = None
+        if "fd_long" in r:
+            fl = r["fd_long"]
+            lf, lse = fl["value"]["mu"], fl["sem"]["mu"]
+            end = fl["settings"]["relax_tau"] + fl["settings"]["average_tau"]
+            long = dict(fd=lf, fd_se=lse, settings=fl["settings"],
+                        cost=dict(tau=fl["simulated_tau"], particle_steps=fl["particle_steps"], wall_s=fl["wall_s"]),
+                        relaxation=fd_windows(fl, list(np.linspace(0, end, 11))),
+                        verdicts={e["estimator"]: verdict(e["value"], e["se"], lf, lse)
+                                  for e in est_rows if e["method"] != "windowed"})
+        points.append(dict(theta=theta, h=h, mu=mu, n_mobile=r["info"]["n_mobile"], fd_long=long,
                            V=float(np.mean(r["implicit"][cfg["window"]]["members"]["V0"])),
                            V_plus=float(np.mean(fd["members"]["V_plus"])), V_minus=float(np.mean(fd["members"]["V_minus"])),
                            fd=f, fd_se=se_f, fd_settings=fd["settings"],
@@ -356,6 +399,24 @@ def write_markdown(summary, path):
         q = p["prep"]
         lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {a} | {b} | {c} | {st} | "
                      f"{q['tau']:.4g}, {q['particle_steps']:.3g}, {q['wall_s']:.0f} |")
+    for p in summary["points"]:
+        lg = p["fd_long"]
+        if lg is None:
+            continue
+        st = lg["settings"]
+        lines += ["", f"## Long reference at theta = {p['theta']:g}, h = {p['h']:g}, mu = {p['mu']:g}", "",
+                  f"The same paired FD from the same {st['members']} members, V averaged over "
+                  f"{st['relax_tau']:g}-{st['relax_tau'] + st['average_tau']:g} tau after the change: "
+                  f"**{lg['fd']:.3f} +- {lg['fd_se']:.3f}** ({lg['cost']['tau']:.4g} tau, "
+                  f"{lg['cost']['particle_steps']:.3g} particle-steps, {lg['cost']['wall_s']:.0f} s). Member mean of "
+                  "(V+ - V-)/(2 delta) per window of tau:", "",
+                  "| " + " | ".join(f"{lo:g}-{hi:g}" for lo, hi, _, _ in lg["relaxation"]) + " |",
+                  "|" + "---|" * len(lg["relaxation"]),
+                  "| " + " | ".join(f"{m:.2f} +- {se:.2f}" for _, _, m, se in lg["relaxation"]) + " |", "",
+                  "| estimator | z | rel. diff | sign | 2 sigma | 25% | passed |", "|---|---|---|---|---|---|---|"]
+        for name, v in lg["verdicts"].items():
+            lines.append(f"| {name} | {v['z']:.2f} | {100 * v['rel_diff']:+.0f}% | {yes(v['sign'])} | "
+                         f"{yes(v['within_2sigma'])} | {yes(v['within_25pct'])} | {yes(v['passed'])} |")
     lines += ["", f"Total wall time of this invocation (cached stages count 0): {summary['wall_total_s']:.0f} s.", ""]
     with open(path, "w") as f:
         f.write("\n".join(lines))
@@ -384,6 +445,10 @@ def plot(summary, cfg, results, path):
         fd = r["fd"]["members"]
         d = (np.asarray(fd["series_plus"]) - np.asarray(fd["series_minus"])) / (2 * r["fd"]["settings"]["delta"])
         ax[1].plot(fd["t"], d.mean(axis=0), color=f"C{k}", lw=1, label=labels[k].replace("\n", " "))
+        if "fd_long" in r:
+            fl = r["fd_long"]["members"]
+            dl = (np.asarray(fl["series_plus"]) - np.asarray(fl["series_minus"])) / (2 * r["fd_long"]["settings"]["delta"])
+            ax[1].plot(fl["t"], dl.mean(axis=0), color=f"C{k}", lw=0.8, ls="--", label="same, long run")
     ax[1].axvspan(cfg["relax_tau"], cfg["relax_tau"] + cfg["average_tau"], color="0.9")
     ax[1].set_xlabel("tau after the change of mu")
     ax[1].set_ylabel("(V+ - V-)/(2 delta), member mean")

@@ -2,8 +2,9 @@
 
 Fast: the forward-mode responses the estimators are made of against central finite
 differences of the same window quantities (float64, small steps), NaN-free gradients,
-and the jackknife against the standard error of a mean. Slow: the implicit estimator
-against paired ensemble finite differences of steady V on a small chute.
+and the jackknife against the standard error of a mean. No estimator of dV/dmu passed
+its validation against paired finite differences of steady V
+(experiments/results/flow_rule_gradients.md), so none is asserted against one here.
 """
 import dataclasses
 import functools
@@ -106,3 +107,4 @@ def test_with_parameters_refuses_unknown_names(flowing):
         FG.with_parameters(params, {"friction": 0.3})
     with pytest.raises(ValueError, match="no rolling"):
         FG.parameter(params, "mu_roll")
+
