@@ -5,22 +5,26 @@ anything is fitted with them (issue 16).
 Scene: 10 x 5 d box, rough base, diameters uniform in [0.85, 1.15] (a monodisperse pile
 of this box at 24 deg, h = 8 flowed steadily at V ~ 0.6 for one seed and kept
 accelerating to V = 2.4 after 130 tau for the other), Hooke grains k_n = 2e4, gamma_n = 50,
-k_t = 2/7 k_n, gamma_t = 0, dt = 6.25e-4 (t_c / 25), float32. Operating points
-(theta, h, mu): two angles x two heights at mu = 0.5, and one point at mu = 0.3.
-Per point (every stage cached in experiments/results/cache/flow_rule_gradients/):
-1. piles: one settled pile per (h, seed), `SEEDS` seeds;
-2. steady states: each pile tilted, mu set, run SPIN_TAU from rest, then SNAP_TAU more
-   with a snapshot every tau (the starts; V sampled every 0.25 tau);
-3. reference: `paired_difference` from the starts at every BLOCK_TAU of each seed
-   (FD members), runs at mu +- delta for RELAX_TAU, then averaged over AVERAGE_TAU;
-4. estimator: `implicit_gradient` at the pre-registered window W = 48 steps (0.03 tau,
-   as the note's prototype) from every start, jackknife over the FD members' blocks
-   (groups: seed x block of BLOCK_TAU); the W sweep; the baseline `windowed_gradient`
-   at W = 48 steps (all starts) and at 1 tau (the FD members' starts).
+k_t = 2/7 k_n, gamma_t = 0, dt = 6.25e-4 (t_c/25 for unit grains, t_c/20 for the smallest
+pair), float32. Operating points (theta, h, mu) in POINTS: two angles x two heights at
+mu = 0.5, and one point at mu = 0.3. Per point (settings in FULL; every stage cached in
+experiments/results/cache/flow_rule_gradients/full/, so a rerun resumes):
+1. piles: one settled pile per (h, seed);
+2. steady starts: each pile tilted, mu set, run spin_tau from rest, then snap_tau more
+   with a start every tau (V sampled every 0.25 tau);
+3. estimators from the starts: `implicit_gradient` at W = 48 steps (0.03 tau, as the
+   note's prototype; chosen before any measurement) and a W sweep, jackknife over the FD
+   members' blocks (groups: seed x block_tau); `paired_implicit_gradient` at T = 4 tau
+   from a start every 4 tau (added after the first point's implicit AD failed); the
+   baseline `windowed_gradient` at W = 48 steps (all starts) and at 1 tau (FD members);
+4. reference: `paired_difference` from the starts every block_tau of each seed (the FD
+   members) at mu +- 0.2 mu, averaged over relax_tau..relax_tau + average_tau after the
+   change; at `long_points` also over 50-100 tau (the same members, run twice as long).
 Acceptance (per point): the estimate has the FD's sign, and |est - FD| <= 2 sqrt(se_est^2
 + se_FD^2) and <= 0.25 |FD|. Writes experiments/results/flow_rule_gradients.{md,json,png}.
 
     python experiments/flow_rule_gradients.py            # everything (resumes from the cache)
+    python experiments/flow_rule_gradients.py --points 0 1   # only these points of POINTS
     python experiments/flow_rule_gradients.py --quick    # a tiny end-to-end check (cache/.../quick, /tmp output)
 """
 from __future__ import annotations
@@ -354,7 +358,12 @@ def write_markdown(summary, path):
         f"{cfg['paired_window_tau']:g} tau, from a start every {cfg['paired_every']} tau; added after the first "
         "point's implicit AD failed (T chosen then, before its result); jackknife as above.",
         "**Direct AD** (baseline): d/dmu of the window mean of V (not an estimate of dV/dmu).",
-        "Acceptance per point: the FD's sign, |est - FD| <= 2 sqrt(se^2 + se_FD^2) and <= 25% of |FD|.",
+        "Acceptance per point: the FD's sign, |est - FD| <= 2 sqrt(se^2 + se_FD^2) and <= 25% of |FD|; "
+        "z = |est - FD| / sqrt(se^2 + se_FD^2), rel. diff = (est - FD)/|FD|.",
+        "",
+        "Points of the plan not in this table (not run): " + (", ".join(
+            f"theta = {t:g}, h = {h:g}, mu = {m:g}" for t, h, m in cfg["points"]
+            if (t, h, m) not in [(p["theta"], p["h"], p["mu"]) for p in summary["points"]]) or "none") + ".",
         "",
         "| theta | h | mu | grains | V | estimator | dV/dmu | FD dV/dmu | z | rel. diff | sign | 2 sigma | 25% | "
         "passed | tau | particle-steps | wall s |",
@@ -371,7 +380,7 @@ def write_markdown(summary, path):
                 "| | | | | (not an estimate)"
             lines.append(f"| | | | | | {e['estimator']} | {e['value']:.4g} +- {e['se']:.2g} | | {checks} | "
                          f"{c['tau']:.3g} | {c['particle_steps']:.3g} | {c['wall_s']:.1f} |")
-    lines += ["", "Passed at every point: " + "; ".join(f"{k}: **{'yes' if v else 'no'}**"
+    lines += ["", "Passed at every point in this table: " + "; ".join(f"{k}: **{'yes' if v else 'no'}**"
                                                      for k, v in summary["passed_everywhere"].items()) + ".", "",
               "Cost columns: simulated tau summed over members (an AD window counts its W steps once: the tangents "
               "ride along), mobile particle-steps, wall seconds including compilation. The steady states every "
@@ -430,7 +439,13 @@ def plot(summary, cfg, results, path):
     pts = summary["points"]
     x = np.arange(len(pts))
     labels = [f"{p['theta']:g}°, h={p['h']:g}\nmu={p['mu']:g}" for p in pts]
-    ax[0].errorbar(x - 0.2, [p["fd"] for p in pts], [2 * p["fd_se"] for p in pts], fmt="ks", label="paired FD")
+    ax[0].errorbar(x - 0.2, [p["fd"] for p in pts], [2 * p["fd_se"] for p in pts], fmt="ks",
+                   label=f"paired FD, {cfg['relax_tau']:g}-{cfg['relax_tau'] + cfg['average_tau']:g} tau")
+    lg = [(k, p["fd_long"]) for k, p in enumerate(pts) if p["fd_long"] is not None]
+    if lg:
+        ax[0].errorbar([k - 0.27 for k, _ in lg], [q["fd"] for _, q in lg], [2 * q["fd_se"] for _, q in lg], fmt="kD",
+                       mfc="w", label=f"paired FD, {cfg['long_relax_tau']:g}-"
+                                      f"{cfg['long_relax_tau'] + cfg['long_average_tau']:g} tau")
     shown = [(k, e["estimator"]) for k, e in enumerate(pts[0]["estimators"]) if e["method"] != "windowed"]
     for j, (k, label) in enumerate(shown):
         ax[0].errorbar(x - 0.1 + 0.3 * j / max(len(shown) - 1, 1), [p["estimators"][k]["value"] for p in pts],
