@@ -45,7 +45,7 @@ POINTS = [(24.0, 8.0, 0.5), (25.0, 8.0, 0.5), (23.0, 8.0, 0.3), (24.0, 10.0, 0.5
 FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, snap_tau=32.0, block_tau=8.0, relax_tau=25.0,
             average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
             paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS,
-            long_points=[POINTS[0], POINTS[1]], long_relax_tau=50.0, long_average_tau=50.0)
+            long_points=[POINTS[0], POINTS[1], POINTS[2]], long_relax_tau=50.0, long_average_tau=50.0)
 QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0, relax_tau=0.5,
              average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
              paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)],

@@ -108,3 +108,17 @@ def test_with_parameters_refuses_unknown_names(flowing):
     with pytest.raises(ValueError, match="no rolling"):
         FG.parameter(params, "mu_roll")
 
+
+
+def test_paired_implicit_numerator_is_the_paired_difference(flowing):
+    """The paired implicit estimate's numerator from the runs at mu +- delta over (0, T]
+    is the paired FD with no relaxation averaged over the same T (the same runs), and
+    its estimate is -<num>/<den>."""
+    scene, params, state = flowing
+    est = FG.paired_implicit_gradient(scene, params, state, "mu", delta=0.05, eps=0.1, window_steps=400,
+                                      sample_every=100)
+    fd = FG.paired_difference(scene, params, state, "mu", delta=0.05, relax_steps=0, average_steps=400,
+                              sample_every=100)
+    np.testing.assert_allclose(est.members["num"], (fd.members["V_plus"] - fd.members["V_minus"]) / 0.1, rtol=1e-9)
+    np.testing.assert_allclose(est.value["mu"], -est.members["num"].mean() / est.members["den"].mean(), rtol=1e-12)
+    assert np.all(np.isfinite(est.members["den"]))
