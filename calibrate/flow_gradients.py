@@ -171,7 +171,7 @@ class FlowGradient:
     """An ensemble estimate of dV/dp (d/tau per unit of p).
 
     Attributes:
-      method: "implicit", "windowed" or "paired_fd".
+      method: "implicit", "paired_implicit", "windowed" or "paired_fd".
       names: the parameters; value, sem: dicts name -> estimate and one standard error.
       members: per-member arrays (numpy) the estimate is made of.
       steps: time steps simulated per member (all evaluations; forward-mode tangents
