@@ -73,6 +73,10 @@ class Scene:
         unequal radii or masses.
       frozen_grains: the scene may hold frozen grains (rough walls). False compiles out
         the frozen masks (init_state refuses frozen grains).
+      frozen_mass: how frozen grains act in contacts: "infinite" (default; as LAMMPS's
+        `fix freeze`: m_eff = m of the mobile grain) or "own" (their own finite mass,
+        m_eff = m_i m_j / (m_i + m_j), as a LAMMPS group that is not integrated and not
+        frozen). Either way they are not integrated and frozen pairs do not interact.
       skin: neighbour-list skin in d; the list is rebuilt when a grain moved > skin/2.
       neighbor_method: "cell" (cell list, O(N)) or "all_pairs" (O(N^2), small N).
       integrator: "lammps" is velocity Verlet exactly as LAMMPS `fix nve/sphere`
@@ -101,6 +105,7 @@ class Scene:
     max_diameter: float = 1.0
     monodisperse: bool = False
     frozen_grains: bool = True
+    frozen_mass: Literal["infinite", "own"] = "infinite"
     skin: float = 0.1
     neighbor_method: Literal["cell", "all_pairs"] = "cell"
     integrator: Integrator = "extrapolated"
@@ -124,6 +129,8 @@ class Scene:
             raise ValueError(f"Scene.contact_edges must be one of {_CONTACT_EDGES}, got {self.contact_edges!r}")
         if self.contact_edges == "window" and self.integrator != "extrapolated":
             raise ValueError("Scene.contact_edges='window' needs integrator='extrapolated'")
+        if self.frozen_mass not in ("infinite", "own"):
+            raise ValueError(f"Scene.frozen_mass must be 'infinite' or 'own', got {self.frozen_mass!r}")
         if self.neighbor_method not in _NEIGHBOR_METHODS:
             raise ValueError(
                 f"Scene.neighbor_method must be one of {_NEIGHBOR_METHODS}, got {self.neighbor_method!r}")

@@ -142,6 +142,9 @@ def check_time_step(scene, params, mass, radius, frozen, force: bool = False, im
         return None
     m_min = m[mobile].min()
     m_eff = m_min / 2 if mobile.sum() > 1 else m_min  # lightest pair: shortest t_c
+    if scene.frozen_mass == "own" and not mobile.all():  # a frozen partner acts with its own mass
+        m_frozen = m[~mobile].min()
+        m_eff = min(m_eff, m_min * m_frozen / (m_min + m_frozen))
     r_min = float(np.min(_concrete(radius)))
     t_c = float(np.min(contact_time(scene, k_n, gamma_n, m_eff, r_eff=r_min / 2,
                                     impact_speed=impact_speed or HERTZ_IMPACT_SPEED)))

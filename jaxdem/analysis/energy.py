@@ -37,15 +37,15 @@ def gravitational_energy(params: Params, state):
     return -jnp.sum(_mobile_mass(state) * (state.position @ params.gravity))
 
 
-def _kin(state):
+def _kin(scene, state):
     v, w = state.velocity, state.angular_velocity
-    return kinematics(state.position, v, v, w, w, state.radius, state.mass, state.frozen)
+    return kinematics(state.position, v, v, w, w, state.radius, state.mass, state.frozen, scene.frozen_mass)
 
 
 def pair_energies(scene: Scene, params: Params, state):
     """Elastic energy of each grain-grain contact per neighbour slot (N, K) (mg d): every
     pair appears in both of its grains' rows, each with half its energy."""
-    kin = _kin(state)
+    kin = _kin(scene, state)
     _, geom, _ = pair_geometry(scene, params, kin, state.neighbor.idx)
     return 0.5 * C.stored_energy(scene.contact, params, geom, components(state.history, scene.contact))
 
@@ -54,7 +54,7 @@ def contact_energy(scene: Scene, params: Params, state):
     """Elastic energy stored in all contacts, grain-grain and grain-wall (mg d)."""
     e = jnp.sum(pair_energies(scene, params, state)) if state.neighbor is not None else 0.0
     if scene.walls:
-        geom, _ = wall_geometry(scene, params, _kin(state))
+        geom, _ = wall_geometry(scene, params, _kin(scene, state))
         e = e + jnp.sum(C.stored_energy(scene.contact, params, geom, components(state.wall_history, scene.contact)))
     return e
 

@@ -223,6 +223,9 @@ def _chute_arguments(c):
     c.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough", help="chute base")
     c.add_argument("--polydispersity", type=_real(0.0, 0.5, high_open=True), default=0.0,
                    help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
+    c.add_argument("--frozen-mass", choices=["infinite", "own"], default="infinite",
+                   help="how the rough or ordered base's frozen grains act in contacts: infinite mass (LAMMPS fix "
+                        "freeze) or their own (a LAMMPS group that is not integrated)")
     _material_arguments(c, None)
     c.add_argument("--settle-steps", type=_whole(0), default=100_000,
                    help="bound on the settling run before tilting (a pile still moving then is warned about)")
@@ -448,7 +451,7 @@ def _build(args, material, theta, seed):
         print(f"building chute: h = {config.height:g} d, {config.lx:g} x {config.ly:g} d box, {config.base} base, "
               f"polydispersity {config.polydispersity:g}, seed {seed}", file=sys.stderr)
     return CH.build(config, **material, normal=args.model, settle_steps=args.settle_steps, force_dt=args.force,
-                    progress=not args.quiet)
+                    progress=not args.quiet, frozen_mass=args.frozen_mass)
 
 
 def _run_chute_job(args, material, thetas=None, seeds=(0,)):

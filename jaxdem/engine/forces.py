@@ -66,8 +66,10 @@ def components(history, model):
     return None if history is None else tuple(history[..., h] for h in range(model.history_size))
 
 
-def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen) -> Kinematics:
-    inv_mass = 1.0 / mass if frozen is None else jnp.where(frozen, 0.0, 1.0 / mass)
+def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen, frozen_mass="infinite") -> Kinematics:
+    """The contact law's per-grain inputs; frozen grains act with infinite mass
+    (`Scene.frozen_mass` "infinite", inverse mass 0) or their own ("own")."""
+    inv_mass = 1.0 / mass if frozen is None or frozen_mass == "own" else jnp.where(frozen, 0.0, 1.0 / mass)
     sp = lambda a: None if a is None else _split(a)
     return Kinematics(_split(position), _split(v_step), _split(v_damp), sp(w_step), sp(w_damp),
                       radius, inv_mass, frozen)
@@ -147,6 +149,8 @@ def pair_geometry(scene: Scene, params: Params, kin: Kinematics, idx):
     # every listed pair closer than the contact distance plus the pre-contact margin
     reach = rsum + PRECONTACT_MARGIN * scene.max_diameter
     real = valid & (r2 > 0) & (r2 < reach * reach) & (inv_m_sum > 0)
+    if scene.frozen_mass == "own" and kin.frozen is not None:  # frozen-frozen pairs: no contact
+        real = real & ~(col(kin.frozen) & g(kin.frozen))
     r = C.safe_sqrt(r2, real)
     inv_r = jnp.where(real, 1.0 / jnp.where(real, r, 1.0), 0.0)
     n = C.scale(inv_r, d)

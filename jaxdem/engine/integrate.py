@@ -99,7 +99,7 @@ def kick(scene: Scene, params: Params, state):
     else:
         v_damp, w_damp = v_half, w_half
     kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass,
-                     _frozen(scene, state))
+                     _frozen(scene, state), scene.frozen_mass)
     f = total_forces(scene, params, kin, state.neighbor, state.history, state.wall_history)
     force = f.force + state.mass[:, None] * params.gravity[None, :]
     changes = dict(force=force, velocity=v_half + half * force * inv_m, history=f.history,

@@ -138,7 +138,7 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
     """Fills `force`/`torque` at the current positions (history unchanged). Jitted
     (once per scene): evaluated op by op, each primitive compiled on a first call."""
     kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
-                     state.angular_velocity, state.radius, state.mass, state.frozen)
+                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass)
     # Zero dt: forces of the current contacts without integrating their slip again.
     f = total_forces(scene, params.replace(dt=jnp.zeros_like(params.dt)), kin, state.neighbor,
                      state.history, state.wall_history)
