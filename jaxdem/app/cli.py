@@ -240,6 +240,11 @@ def _chute_arguments(c):
     c.add_argument("--plot", action="store_true", help="also write the PNG figures (jaxdem plot)")
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.add_argument("--force", action="store_true", help="accept dt > t_c/5 (and a dashpot step beyond its limit)")
+    c.add_argument("--from-data", default=None, metavar="FILE",
+                   help="start from a LAMMPS atom_style sphere data file instead of building a pile (box, grains, "
+                        "velocities from the file; --height, --lx, --ly, --preset do not apply)")
+    c.add_argument("--frozen-type", type=_whole(1), default=None,
+                   help="with --from-data: the atom type of the frozen base grains")
     c.add_argument("--resume", default=None, metavar="FILE",
                    help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
 
@@ -376,6 +381,24 @@ def _check_run_file(path, option):
 def _chute_checks(args, job):
     """Options of a new chute/sweep run that are wrong together, before any work; fills
     the preset and defaults. Returns the contact law's keyword arguments."""
+    if args.from_data is not None:
+        for option in ("height", "lx", "ly", "preset"):
+            if getattr(args, option) is not None:
+                raise UsageError(f"--{option} has no effect with --from-data (the file gives the pile)")
+        if args.frozen_type is None:
+            raise UsageError("--from-data needs --frozen-type (the atom type of the frozen base)")
+        from ..io import read_lammps_data
+        types = sorted(set(read_lammps_data(args.from_data)["type"].tolist())) if os.path.isfile(args.from_data) \
+            else None
+        if types is None:
+            raise UsageError(f"--from-data {args.from_data}: no such file")
+        if args.frozen_type not in types:
+            raise UsageError(f"--frozen-type {args.frozen_type}: no atom of that type in {args.from_data} "
+                             f"(its types: {types})")
+        if job == "sweep" and len(args.seeds) > 1:
+            raise UsageError("--seeds has no effect with --from-data (the file is one pile)")
+    elif args.frozen_type is not None:
+        raise UsageError("--frozen-type needs --from-data")
     for key, value in {**CHUTE_DEFAULTS, **PRESETS.get(args.preset or "", {})}.items():
         if key != "theta" or job == "chute":
             if getattr(args, key) is None:
@@ -443,8 +466,13 @@ def _collide(args):
 
 
 def _build(args, material, theta, seed):
-    """The settled, tilted chute of the options."""
+    """The settled, tilted chute of the options (or the LAMMPS data file's, tilted)."""
     from ..scenes import chute as CH
+    if args.from_data is not None:
+        if not args.quiet:
+            print(f"reading chute from {args.from_data} (frozen type {args.frozen_type})", file=sys.stderr)
+        return CH.from_lammps_data(args.from_data, args.frozen_type, theta, **material, normal=args.model,
+                                   force_dt=args.force, frozen_mass=args.frozen_mass)
     config = CH.ChuteConfig(theta=theta, height=args.height, lx=args.lx, ly=args.ly, base=args.base,
                             polydispersity=args.polydispersity, seed=seed)
     if not args.quiet:

@@ -210,6 +210,56 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
                  state.replace(step=jnp.zeros_like(state.step)), z_base, settled_in, settled)
 
 
+def from_lammps_data(path, frozen_type: int, theta: float = 24.0, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
+                     mu=0.5, dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
+                     force_dt=False, dtype=None, rolling=None, twisting=None, resistance=None,
+                     frozen_mass="infinite") -> Chute:
+    """A chute from a LAMMPS `atom_style sphere` data file (`io.read_lammps_data`), tilted
+    to theta (degrees): x and y periodic over the file's x, y bounds (shifted to start at
+    0), z free; the atoms of type `frozen_type` are the frozen base; masses, velocities and
+    spins as in the file (material as `build`). The base surface z_base is the mean top
+    (z + R) of the frozen grains within one largest diameter of the highest; the config's
+    height is the mobile grains' volume over Lx Ly PHI_NOMINAL; settled: translational
+    kinetic energy per mobile grain below SETTLE_KE."""
+    from ..io import read_lammps_data
+    from .packing import translational_energy_per_grain
+    data = read_lammps_data(path)
+    frozen = data["type"] == int(frozen_type)
+    types = sorted(set(data["type"].tolist()))
+    if not frozen.any():
+        raise ValueError(f"{path}: no atom of type {frozen_type} (--frozen-type): a chute needs a frozen base; "
+                         f"the file's types are {types}")
+    if frozen.all():
+        raise ValueError(f"{path}: every atom is of the frozen type {frozen_type}: no grain to flow")
+    box = data["box"]
+    lx, ly = float(box[0, 1] - box[0, 0]), float(box[1, 1] - box[1, 0])
+    position = data["position"] - np.array([box[0, 0], box[1, 0], 0.0])
+    position[:, :2] = np.mod(position[:, :2], [lx, ly])
+    radius, mass = data["radius"], data["mass"]
+    p = float(max(2 * radius.max() - 1.0, 1.0 - 2 * radius.min(), 0.0))
+    if p >= 0.5:
+        raise ValueError(f"{path}: diameters {2 * radius.min():.3g}..{2 * radius.max():.3g} d: this chute takes "
+                         "diameters within [0.5, 1.5) (d = 1, LAMMPS units lj)")
+    top = position[frozen, 2] + radius[frozen]
+    z_base = float(np.mean(top[top > top.max() - (1.0 + p)]))
+    volume = float(np.sum(np.pi / 6.0 * (2 * radius[~frozen]) ** 3))
+    config = ChuteConfig(theta=float(theta), height=volume / (lx * ly * PHI_NOMINAL), lx=lx, ly=ly, base="rough",
+                         polydispersity=p)
+    box_z = float(np.ceil(max(position[:, 2].max() + 2.0, 4.0 * (config.max_diameter + 0.2))))
+    scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
+                   rolling, twisting, frozen_mass)
+    if p == 0 and np.ptp(mass[~frozen]) > 0:
+        scene = scene.replace(monodisperse=False)  # equal sizes, unequal densities
+    params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
+                         gravity=tuple(float(g) for g in np.asarray(gravity(theta))), dtype=dtype,
+                         **(resistance or {}))
+    state = init_state(scene, params, position, radius, mass=mass, velocity=data["velocity"],
+                       angular_velocity=data["angular_velocity"] if scene.rotation else None, frozen=frozen,
+                       force_dt=force_dt, dtype=dtype)
+    settled = translational_energy_per_grain(state) < SETTLE_KE
+    return Chute(config, scene, params, state, z_base, 0, bool(settled))
+
+
 def tilt(chute: Chute, theta) -> Chute:
     """The same chute at another tilt angle (degrees); its flow time restarts at 0
     unless the angle is unchanged."""
