@@ -132,19 +132,20 @@ def ordered_base(lx, ly):
 
 
 def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator, limit_damping, box_z,
-           rolling=None, twisting=None):
+           rolling=None, twisting=None, frozen_mass="infinite"):
     walls = (PlaneWall(),) if config.base == "smooth" else ()
     return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
                  friction=friction, tangential_damping=tangential_damping, rotation=friction,
                  limit_damping=limit_damping, walls=walls, max_diameter=config.max_diameter,
                  integrator=integrator, monodisperse=config.polydispersity == 0,
-                 frozen_grains=config.base != "smooth", rolling=rolling, twisting=twisting)
+                 frozen_grains=config.base != "smooth", rolling=rolling, twisting=twisting,
+                 frozen_mass=frozen_mass)
 
 
 def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
           dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
           settle_steps=100_000, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
-          resistance=None) -> Chute:
+          resistance=None, frozen_mass="infinite") -> Chute:
     """Builds a chute: base, random fill, settling under normal gravity, tilt.
 
     Material defaults are the Silbert reference grain (k_n = 2e5 mg/d, gamma_n = 50/tau,
@@ -157,6 +158,7 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     settling run (it stops earlier once the translational kinetic energy per grain is
     below SETTLE_KE); a pile still moving then is built with a warning that says how far
     it is from settled, and `Chute.settled` False. `progress`: a bar for the settling.
+    `frozen_mass`: how the base grains act in contacts (`Scene.frozen_mass`).
     """
     p = config.polydispersity
     mean_d3 = 1.0 + p * p if p > 0 else 1.0  # <d^3> for d uniform in [1-p, 1+p]
@@ -166,7 +168,7 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     per_layer = int(config.lx // spacing) * int(config.ly // spacing)
     box_z = float(np.ceil(max(2.0 + spacing * (1 + -(-n_flow // per_layer)), 4.0 * (config.max_diameter + 0.2))))
     scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
-                   rolling, twisting)
+                   rolling, twisting, frozen_mass)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, -1.0), dtype=dtype, **(resistance or {}))  # checks the material
     if settle_steps < 0:
@@ -206,6 +208,56 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
                       "it is tilted as it is (raise settle_steps, CLI: --settle-steps)", stacklevel=2)
     return Chute(config, scene, params.replace(gravity=gravity(config.theta).astype(params.gravity.dtype)),
                  state.replace(step=jnp.zeros_like(state.step)), z_base, settled_in, settled)
+
+
+def from_lammps_data(path, frozen_type: int, theta: float = 24.0, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
+                     mu=0.5, dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
+                     force_dt=False, dtype=None, rolling=None, twisting=None, resistance=None,
+                     frozen_mass="infinite") -> Chute:
+    """A chute from a LAMMPS `atom_style sphere` data file (`io.read_lammps_data`), tilted
+    to theta (degrees): x and y periodic over the file's x, y bounds (shifted to start at
+    0), z free; the atoms of type `frozen_type` are the frozen base; masses, velocities and
+    spins as in the file (material as `build`). The base surface z_base is the mean top
+    (z + R) of the frozen grains within one largest diameter of the highest; the config's
+    height is the mobile grains' volume over Lx Ly PHI_NOMINAL; settled: translational
+    kinetic energy per mobile grain below SETTLE_KE."""
+    from ..io import read_lammps_data
+    from .packing import translational_energy_per_grain
+    data = read_lammps_data(path)
+    frozen = data["type"] == int(frozen_type)
+    types = sorted(set(data["type"].tolist()))
+    if not frozen.any():
+        raise ValueError(f"{path}: no atom of type {frozen_type} (--frozen-type): a chute needs a frozen base; "
+                         f"the file's types are {types}")
+    if frozen.all():
+        raise ValueError(f"{path}: every atom is of the frozen type {frozen_type}: no grain to flow")
+    box = data["box"]
+    lx, ly = float(box[0, 1] - box[0, 0]), float(box[1, 1] - box[1, 0])
+    position = data["position"] - np.array([box[0, 0], box[1, 0], 0.0])
+    position[:, :2] = np.mod(position[:, :2], [lx, ly])
+    radius, mass = data["radius"], data["mass"]
+    p = float(max(2 * radius.max() - 1.0, 1.0 - 2 * radius.min(), 0.0))
+    if p >= 0.5:
+        raise ValueError(f"{path}: diameters {2 * radius.min():.3g}..{2 * radius.max():.3g} d: this chute takes "
+                         "diameters within [0.5, 1.5) (d = 1, LAMMPS units lj)")
+    top = position[frozen, 2] + radius[frozen]
+    z_base = float(np.mean(top[top > top.max() - (1.0 + p)]))
+    volume = float(np.sum(np.pi / 6.0 * (2 * radius[~frozen]) ** 3))
+    config = ChuteConfig(theta=float(theta), height=volume / (lx * ly * PHI_NOMINAL), lx=lx, ly=ly, base="rough",
+                         polydispersity=p)
+    box_z = float(np.ceil(max(position[:, 2].max() + 2.0, 4.0 * (config.max_diameter + 0.2))))
+    scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
+                   rolling, twisting, frozen_mass)
+    if p == 0 and np.ptp(mass[~frozen]) > 0:
+        scene = scene.replace(monodisperse=False)  # equal sizes, unequal densities
+    params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
+                         gravity=tuple(float(g) for g in np.asarray(gravity(theta))), dtype=dtype,
+                         **(resistance or {}))
+    state = init_state(scene, params, position, radius, mass=mass, velocity=data["velocity"],
+                       angular_velocity=data["angular_velocity"] if scene.rotation else None, frozen=frozen,
+                       force_dt=force_dt, dtype=dtype)
+    settled = translational_energy_per_grain(state) < SETTLE_KE
+    return Chute(config, scene, params, state, z_base, 0, bool(settled))
 
 
 def tilt(chute: Chute, theta) -> Chute:
