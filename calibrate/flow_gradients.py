@@ -2,7 +2,8 @@
 
 V is the mean x velocity of the flowing (mobile) grains in steady flow (d/tau), a long-time
 average of a chaotic flow: the derivative of one long trajectory does not estimate dV/dp
-(`../shared/notes/flow-rule-gradients.md`). Four functions of an ensemble of steady
+(its tangent grows exponentially, and contact onset makes the step map non-smooth;
+README, "Measured: gradients of steady chute flow"). Four functions of an ensemble of steady
 states (M members of one scene: params and state with a leading member axis, as
 `jaxdem.scenes.chute.ensemble` stacks them; each member one compiled `lax.map` iteration):
 

@@ -256,3 +256,20 @@ def table(header, rows):
         return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
 
     return [line(header), "|" + "---|" * len(header)] + [line(row) for row in rows]
+
+
+def run_lammps_thermo(script, name="in.lammps", timeout=300):
+    """Runs a LAMMPS input `script` in a temporary folder; its screen output (str), or
+    None when `lmp` is not on PATH."""
+    import shutil
+    import subprocess
+    import tempfile
+    lmp = shutil.which("lmp")
+    if lmp is None:
+        return None
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, name)
+        with open(path, "w") as f:
+            f.write(script)
+        return subprocess.run([lmp, "-in", path, "-log", "none"], capture_output=True, text=True, cwd=d,
+                              timeout=timeout, check=True).stdout

@@ -19,10 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import shutil
-import subprocess
 import sys
-import tempfile
 
 import jax
 
@@ -33,7 +30,7 @@ import numpy as np  # noqa: E402
 import jaxdem as jd  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, results_path, table, write_text  # noqa: E402
+from harness import RESULTS, results_path, run_lammps_thermo, table, write_text  # noqa: E402
 
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU = 2e5, 50.0, 0.5
@@ -82,15 +79,9 @@ run {STEPS}
 
 
 def run_lammps(case):
-    lmp = shutil.which("lmp")
-    if lmp is None:
+    out = run_lammps_thermo(lammps_input(case), "in.resistance")
+    if out is None:
         return None
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, "in.resistance")
-        with open(path, "w") as f:
-            f.write(lammps_input(case))
-        out = subprocess.run([lmp, "-in", path, "-log", "none"], capture_output=True, text=True, cwd=d,
-                             timeout=300, check=True).stdout
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+\s+\S+\s+\S+\s+\S+\s*$", line)]
     thermo = np.array([[float(v) for v in r] for r in rows])
     return {"v_x": thermo[:, 1], "w_y": thermo[:, 2], "w_z": thermo[:, 3]}

@@ -16,10 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import shutil
-import subprocess
 import sys
-import tempfile
 
 import jax
 
@@ -30,7 +27,7 @@ import numpy as np  # noqa: E402
 import jaxdem as jd  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, results_path, table, write_text  # noqa: E402
+from harness import RESULTS, results_path, run_lammps_thermo, table, write_text  # noqa: E402
 
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU, RADIUS = 2e5, 50.0, 0.5, 3.0
@@ -69,15 +66,9 @@ run {STEPS}
 
 
 def run_lammps():
-    lmp = shutil.which("lmp")
-    if lmp is None:
+    out = run_lammps_thermo(lammps_input(), "in.cylinder")
+    if out is None:
         return None
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, "in.cylinder")
-        with open(path, "w") as f:
-            f.write(lammps_input())
-        out = subprocess.run([lmp, "-in", path, "-log", "none"], capture_output=True, text=True, cwd=d,
-                             timeout=300, check=True).stdout
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+(\s+\S+){5}\s*$", line)]
     table = np.array([[float(v) for v in r] for r in rows])
     return {c: table[:, k + 1] for k, c in enumerate(COLUMNS)}
