@@ -234,12 +234,14 @@ def test_trend_blocks_and_inertia_helpers():
 @pytest.mark.slow
 def test_short_real_run_is_not_called_steady(chute):
     """5 tau of flow after tilting the settled test pile to 24 deg: its last three window
-    means agree within 10% (a start-up plateau the window rule alone would call steady),
+    means agree within 15% (a start-up plateau the window rule alone would call steady),
     but a steady flow of this 8 d pile needs hundreds of tau: transient, and the reason
-    says how long to run."""
+    says how long to run. (The plateau's spread is a property of one chaotic trajectory,
+    which depends on the CPU's floating-point code paths: 10.5% on an AMD EPYC Zen 3
+    with AVX2, under 10% where this test was written.)"""
     res = CR.run_chute(chute, 50_000, sample_every=1000)
     v = res["series"]["mean_vx"]
-    assert M.flow_regime(v, len(v) // 5, rtol=0.10) == "steady", M.window_means(v, len(v) // 5)
+    assert M.flow_regime(v, len(v) // 5, rtol=0.15) == "steady", M.window_means(v, len(v) // 5)
     assert res["regime"] == "transient" and "flow times h/<v_x>" in res["regime_reason"], res["regime_reason"]
     assert "run at least" in res["regime_reason"] and res["flow_time"] == pytest.approx(5.0)
 
