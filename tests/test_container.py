@@ -53,12 +53,39 @@ def test_silo_pack_stopped_early_is_not_settled():
     assert m["time_tau"] == pytest.approx(1.0) and math.isfinite(m["z_mean"])
 
 
+def test_poured_silo_settles_inside_at_the_rate():
+    """80 grains poured at 40 grains/tau, with a downward speed, into a silo of 4 d: all
+    poured (none left parked), settled by the criterion, inside the wall, shallow
+    overlaps; the pour took at least n / rate. Stopped during the pour it is not settled
+    and says why; the grains still waiting are parked, not lost."""
+    config = P.PackConfig("cylinder", n=80, diameter=4.0, pour_rate=40.0, pour_velocity=(-0.2, 0.2, -0.2, 0.2, -1.0))
+    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=40_000)
+    m = P.measure(pack)
+    x, r = np.asarray(pack.state.position), np.asarray(pack.state.radius)
+    assert m["settled"], m["settled_reason"]
+    assert not np.asarray(pack.state.frozen).any() and m["pour_rate"] == 40.0 and sum(m["pz"]) == 80
+    centre = np.asarray(pack.scene.walls[1].center)
+    assert np.all(np.hypot(*(x[:, :2] - centre).T) <= 2.0 - 0.5 + 0.01) and np.all(x[:, 2] > 0.5 - 0.01)
+    assert _max_overlap(x, r) < 0.01
+    assert m["time_tau"] >= 80 / 40.0
+    early = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=1000)  # 0.5 tau: ~20 poured
+    frozen = np.asarray(early.state.frozen)
+    assert not early.settled and "not yet poured" in early.reason and 0 < frozen.sum() < 80
+    assert f"{frozen.sum()} of 80 grains not yet poured" in early.reason
+    assert np.all(np.asarray(early.state.position)[frozen, 2] < -40)  # parked below, out of the flow
+
+
 def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
     for argv, message in ((["--n", "0"], "--n must be a whole number >= 1"),
                           (["--container", "box", "--diameter", "5"], "--diameter has no effect with --container box"),
                           (["--container", "cylinder", "--lx", "5"], "--lx has no effect"),
                           (["--diameter", "2", "--container", "cylinder"], "--diameter must be >= 3"),
-                          (["--dt", "0.01"], "dt must be <= t_c/5")):
+                          (["--dt", "0.01"], "dt must be <= t_c/5"),
+                          (["--pour-velocity", "0,0,0,0,-1"], "--pour-velocity needs --pour-rate"),
+                          (["--pour-rate", "-1"], "--pour-rate must be > 0"),
+                          (["--container", "box", "--orifice", "3"], "--orifice has no effect"),
+                          (["--container", "hopper", "--diameter", "6", "--orifice", "6"], "--orifice must be < "
+                                                                                            "--diameter = 6")):
         assert main(["pack", *argv, "--out", str(tmp_path / "p.h5")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], (argv, err)

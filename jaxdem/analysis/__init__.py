@@ -1,7 +1,8 @@
 """Measurements: slab profiles and stresses (`profiles`), the flow regime, the
 steady-flow criterion and the Bagnold fit (`flow`), statistics of correlated series
 (`statistics`), energies (`energy`), packing geometry and contact statistics
-(`packing`)."""
+(`packing`), discharge rates and the Beverloo fit (`discharge`)."""
+from .discharge import beverloo_fit, clogged, discharge_rate, rate_window_start
 from .energy import contact_energy, gravitational_energy, kinetic_energy, pair_energies, total_energy
 from .flow import (STEADY_BALANCE, STEADY_BLOCKS, STEADY_DRIFT, STEADY_FLOW_TIMES, STEADY_MIN_BLOCKS, Regime,
                    bagnold_fit, block_bounds, bulk_series, flow_regime, inertia_above, steady_flow, steady_state,
@@ -13,10 +14,11 @@ from .profiles import (add_sums, branch_fractions, bulk_slice, contact_branch_z,
 from .statistics import linear_trend, mean_and_error, relative_drift, statistical_inefficiency, t95
 
 __all__ = ["ISOSTATIC_Z", "PLASTIC_TOL", "Regime", "STEADY_BALANCE", "STEADY_BLOCKS", "STEADY_DRIFT",
-           "STEADY_FLOW_TIMES", "STEADY_MIN_BLOCKS", "add_sums", "bagnold_fit", "block_bounds", "branch_fractions",
-           "bulk_series", "bulk_slice", "contact_branch_z", "contact_energy", "contact_network",
-           "contact_stress_terms", "coordination", "flow_regime", "force_distribution", "grain_volume",
-           "gravitational_energy", "inertia_above", "isostaticity", "kinetic_energy", "linear_trend",
-           "mean_and_error", "mobilisation", "pair_energies", "pile_extent", "profiles", "radial_distribution",
-           "relative_drift", "slab_mass_momentum", "slab_packing_fraction", "slab_sums", "statistical_inefficiency",
-           "steady_flow", "steady_state", "t95", "total_energy", "window_means"]
+           "STEADY_FLOW_TIMES", "STEADY_MIN_BLOCKS", "add_sums", "bagnold_fit", "beverloo_fit", "block_bounds",
+           "branch_fractions", "bulk_series", "bulk_slice", "clogged", "contact_branch_z", "contact_energy",
+           "contact_network", "contact_stress_terms", "coordination", "discharge_rate", "flow_regime",
+           "force_distribution", "grain_volume", "gravitational_energy", "inertia_above", "isostaticity",
+           "kinetic_energy", "linear_trend", "mean_and_error", "mobilisation", "pair_energies", "pile_extent",
+           "profiles", "radial_distribution", "rate_window_start", "relative_drift", "slab_mass_momentum",
+           "slab_packing_fraction", "slab_sums", "statistical_inefficiency", "steady_flow", "steady_state", "t95",
+           "total_energy", "window_means"]

@@ -177,6 +177,46 @@ def _material_arguments(c, dt_default):
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
+def _pour_velocity(text):
+    """argparse type of --pour-velocity: vx_lo,vx_hi,vy_lo,vy_hi,vz (finite, lo <= hi)."""
+    form = "must be vx_lo,vx_hi,vy_lo,vy_hi,vz: 5 numbers (d/tau) with vx_lo <= vx_hi and vy_lo <= vy_hi"
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{form}, got {text!r}") from None
+    if len(v) != 5 or not all(map(math.isfinite, v)) or v[0] > v[1] or v[2] > v[3]:
+        raise argparse.ArgumentTypeError(f"{form}, got {text!r}")
+    return tuple(v)
+
+
+def _hopper_arguments(c, default):
+    c.add_argument("--orifice", type=_real(1.0), default=default,
+                   help="hopper orifice diameter (d), >= 1 and < --diameter" + (" (default: 4; hopper only)"
+                                                                              if default is None else ""))
+    c.add_argument("--half-angle", type=_real(10.0, 80.0), default=None,
+                   help="hopper cone half-angle from the vertical (degrees), in [10, 80] (default: 30)")
+
+
+def _pour_arguments(c, out):
+    """Options of the fill and settling every packing job shares, and its output."""
+    c.add_argument("--polydispersity", type=_real(0.0, 0.5, high_open=True), default=0.0,
+                   help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
+    c.add_argument("--seed", type=_whole(0), default=0, help="fill seed")
+    c.add_argument("--pour-rate", type=_real(0.0, low_open=True), default=None,
+                   help="pour the grains at this rate (grains/tau), > 0, from a 3 d layer above the loose fill's "
+                        "top (LAMMPS fix pour); default: all at once on a loose lattice")
+    c.add_argument("--pour-velocity", type=_pour_velocity, default=None,
+                   help="velocities of poured grains, uniform: vx_lo,vx_hi,vy_lo,vy_hi,vz (d/tau; LAMMPS fix pour "
+                        "vel; default 0,0,0,0,0)")
+    _material_arguments(c, 1e-4)
+    c.add_argument("--max-steps", type=_whole(0), default=200_000,
+                   help="bound on the pour and settling run (it stops once settled)")
+    c.add_argument("--out", default=out, help="HDF5 run file (refused if it exists, unless --overwrite)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--force", action="store_true", help="accept dt > t_c/5 (and a dashpot step beyond its limit)")
+
+
 def _material(args) -> dict:
     """Keyword arguments of the contact law from the options (MATERIAL's values where not
     given). Refuses tangential options with --frictionless."""
@@ -287,29 +327,41 @@ def build_parser():
     _chute_arguments(c)
     c.set_defaults(func=_sweep)
 
-    c = sub.add_parser("pack", help="grains poured into a box or a silo and settled: packing fraction, "
+    c = sub.add_parser("pack", help="grains poured into a box, a silo or a hopper and settled: packing fraction, "
                                     "coordination, rattlers, plastic contacts")
-    c.add_argument("--container", choices=["box", "cylinder"], default="box",
-                   help="box: periodic in x, y over a floor; cylinder: a silo of --diameter over a floor")
+    c.add_argument("--container", choices=["box", "cylinder", "hopper"], default="box",
+                   help="box: periodic in x, y over a floor; cylinder: a silo of --diameter over a floor; hopper: "
+                        "the silo over a cone down to a closed orifice of --orifice")
     c.add_argument("--n", type=_whole(1), default=2000, help="number of grains, >= 1")
     c.add_argument("--lx", type=_real(3.5), default=None, help="box length (d), >= 3.5 (default: 10; box only)")
     c.add_argument("--ly", type=_real(3.5), default=None, help="box width (d), >= 3.5 (default: 10; box only)")
     c.add_argument("--diameter", type=_real(3.0), default=None,
-                   help="silo inner diameter (d), >= 3 (default: 10; cylinder only)")
-    c.add_argument("--polydispersity", type=_real(0.0, 0.5, high_open=True), default=0.0,
-                   help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
-    c.add_argument("--seed", type=_whole(0), default=0, help="fill seed")
-    _material_arguments(c, 1e-4)
-    c.add_argument("--max-steps", type=_whole(0), default=200_000,
-                   help="bound on the settling run (it stops once settled)")
-    c.add_argument("--out", default="pack.h5", help="HDF5 run file (refused if it exists, unless --overwrite)")
-    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    c.add_argument("--quiet", action="store_true", help="no progress bar")
-    c.add_argument("--force", action="store_true", help="accept dt > t_c/5 (and a dashpot step beyond its limit)")
+                   help="silo inner diameter (d), >= 3 (default: 10; cylinder and hopper)")
+    _hopper_arguments(c, default=None)
+    _pour_arguments(c, "pack.h5")
     c.set_defaults(func=_pack)
 
-    c = sub.add_parser("plot", help="PNG figures of a chute or sweep HDF5 file (or a saved calibration result)")
-    c.add_argument("file", help="run file of jaxdem chute or sweep, or a --out file of jaxdem calibrate")
+    c = sub.add_parser("discharge", help="a hopper filled, settled, opened: discharge rate through the orifice "
+                                         "(grains recycled to the top or removed)")
+    c.add_argument("--n", type=_whole(2), default=1000, help="number of grains, >= 2")
+    c.add_argument("--diameter", type=_real(3.0), default=10.0, help="silo inner diameter (d), >= 3")
+    _hopper_arguments(c, default=4.0)
+    c.add_argument("--time", type=_real(0.0, low_open=True), default=30.0,
+                   help="discharge time after opening (tau), > 0")
+    c.add_argument("--interval", type=_real(0.0, low_open=True), default=0.1,
+                   help="time between counts (tau), > 0: grains that left are counted and moved at these times")
+    c.add_argument("--mode", choices=["recycle", "remove"], default="recycle",
+                   help="recycle: discharged grains go back on top at rest (steady fill); remove: parked out of "
+                        "the flow")
+    c.add_argument("--transient", type=_real(0.0, 1.0, high_open=True), default=0.2,
+                   help="fraction of the discharge skipped before the rate is measured, in [0, 1)")
+    _pour_arguments(c, "discharge.h5")
+    c.set_defaults(func=_discharge)
+
+    c = sub.add_parser("plot", help="PNG figures of a chute, sweep, pack or discharge HDF5 file (or a saved "
+                                    "calibration result)")
+    c.add_argument("file", help="run file of jaxdem chute, sweep, pack or discharge, or a --out file of "
+                                "jaxdem calibrate")
     c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     c.set_defaults(func=_plot)
@@ -346,8 +398,8 @@ def _check_out(path, overwrite, resumable=True):
                          + (f" (or --resume {path} to continue an interrupted run)" if resumable else ""))
 
 
-def _check_run_file(path, option):
-    """A jaxdem chute/sweep run file whose datasets can all be read. Returns its job,
+def _check_run_file(path, option, jobs=("chute", "sweep")):
+    """A jaxdem run file of one of `jobs` whose datasets can all be read. Returns its job,
     scene and params attributes, whether it has a checkpoint, and the finished run's
     summary (None if unfinished)."""
     import h5py
@@ -373,8 +425,8 @@ def _check_run_file(path, option):
                     f[name].visititems(read)
     except (OSError, RuntimeError, KeyError, ValueError) as err:
         raise UsageError(f"{what}: unreadable HDF5 file (truncated or corrupt: {err})") from None
-    if attrs.get("job") not in ("chute", "sweep") or "scene" not in attrs:
-        raise UsageError(f"{what}: not a jaxdem chute or sweep run file (job = {attrs.get('job')!r})")
+    if attrs.get("job") not in jobs or "scene" not in attrs:
+        raise UsageError(f"{what}: not a jaxdem {' or '.join(jobs)} run file (job = {attrs.get('job')!r})")
     return attrs
 
 
@@ -564,24 +616,44 @@ def _sweep(args):
           f"wrote {out['out']}")
 
 
+def _pack_config(args, container):
+    """The fill of a pack or discharge job (`scenes.container.PackConfig`), its options
+    checked against each other first."""
+    shape = {"box": ("lx", "ly"), "cylinder": ("diameter",), "hopper": ("diameter", "orifice", "half_angle")}
+    for option in ("lx", "ly", "diameter", "orifice", "half_angle"):
+        if getattr(args, option, None) is not None and option not in shape[container]:
+            raise UsageError(f"--{option.replace('_', '-')} has no effect with --container {container}")
+    diameter = args.diameter or 10.0
+    orifice = getattr(args, "orifice", None) or 4.0
+    if container == "hopper" and not orifice < diameter:
+        raise UsageError(f"--orifice must be < --diameter = {diameter:g} d, got {orifice:g}")
+    if args.pour_velocity is not None and args.pour_rate is None:
+        raise UsageError("--pour-velocity needs --pour-rate (the all-at-once fill starts at rest)")
+    return dict(container=container, n=args.n, lx=getattr(args, "lx", None) or 10.0,
+                ly=getattr(args, "ly", None) or 10.0, diameter=diameter, orifice=orifice,
+                half_angle=args.half_angle or 30.0 if container == "hopper" else 30.0,
+                polydispersity=args.polydispersity, seed=args.seed, pour_rate=args.pour_rate,
+                pour_velocity=args.pour_velocity or (0.0,) * 5)
+
+
+def _build_pack(args, config, material):
+    from ..scenes import container as P
+    config = P.PackConfig(**config)
+    return P, P.build(config, **material, normal=args.model, max_steps=args.max_steps, force_dt=args.force,
+                      progress=not args.quiet)
+
+
 def _pack(args):
     """Fill, settle and measure a packing (`scenes.container`); writes the run file."""
-    shape = {"box": ("lx", "ly"), "cylinder": ("diameter",)}
-    for option in ("lx", "ly", "diameter"):
-        if getattr(args, option) is not None and option not in shape[args.container]:
-            raise UsageError(f"--{option} has no effect with --container {args.container}")
+    config = _pack_config(args, args.container)
     material = _material(args)
     _check_out(args.out, args.overwrite, resumable=False)
     _x64(args)
     _check_time_step(args, material)
     from .. import io
-    from ..scenes import container as P
-    config = P.PackConfig(args.container, n=args.n, lx=args.lx or 10.0, ly=args.ly or 10.0,
-                          diameter=args.diameter or 10.0, polydispersity=args.polydispersity, seed=args.seed)
-    pack = P.build(config, **material, normal=args.model, max_steps=args.max_steps, force_dt=args.force,
-                   progress=not args.quiet)
+    P, pack = _build_pack(args, config, material)
     out = io.jsonable(P.measure(pack))
-    meta = dict(job="pack", config=json.dumps(dataclasses.asdict(config)), float64=bool(args.float64))
+    meta = dict(job="pack", config=json.dumps(dataclasses.asdict(pack.config)), float64=bool(args.float64))
     with io.RunFile(args.out, pack.scene, pack.params, meta=meta) as writer:
         writer.write_checkpoint(pack.state)
         writer.write_final({}, out)
@@ -596,13 +668,68 @@ def _pack(args):
           f"{_number(out['plastic_fraction'], '.3f')}; wrote {out['out']}")
 
 
+def _discharge(args):
+    """Fill and settle a hopper, open it, count the discharge (`scenes.discharge`); writes
+    the run file (final state, the cumulative count series, the summary)."""
+    config = _pack_config(args, "hopper")
+    material = _material(args)
+    if args.interval < args.dt:
+        raise UsageError(f"--interval must be >= --dt = {args.dt:g} tau, got {args.interval:g}")
+    if args.time < 2 * 8 * args.interval / (1.0 - args.transient):
+        raise UsageError(f"--time must be >= {2 * 8 * args.interval / (1.0 - args.transient):.4g} tau "
+                         "(16 counts after the transient: 8 blocks of 2 for the rate's error), "
+                         f"got {args.time:g}")
+    _check_out(args.out, args.overwrite, resumable=False)
+    _x64(args)
+    _check_time_step(args, material)
+    from .. import io
+    from ..scenes import discharge as D
+    _, pack = _build_pack(args, config, material)
+    if not pack.settled:
+        warnings.warn(f"the hopper was opened unsettled: {pack.reason}", stacklevel=1)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=args.time, desc="discharge", dynamic_ncols=True,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.4g}/{total:.4g} tau "
+                              "[{elapsed}<{remaining}{postfix}]")
+
+    def progress(t, n):
+        if bar is not None:
+            bar.set_postfix_str(f"{n} discharged")
+            bar.update(t - bar.n)
+    try:
+        run = D.discharge(pack, args.time, interval=args.interval, mode=args.mode, seed=args.seed,
+                          progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    out = io.jsonable(D.measure(run, transient=args.transient))
+    out.update(settled=pack.settled, settled_reason=pack.reason)
+    meta = dict(job="discharge", config=json.dumps(dataclasses.asdict(pack.config)), mode=args.mode,
+                float64=bool(args.float64))
+    with io.RunFile(args.out, run.scene, run.params, meta=meta) as writer:
+        writer.append_series(dict(time=run.time, discharged=run.discharged, discharged_mass=run.discharged_mass),
+                             dict(time="tau", discharged="grains", discharged_mass="m"))
+        writer.write_checkpoint(run.state)
+        writer.write_final({}, out)
+    out["out"] = os.path.abspath(args.out)
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f"{out['n_discharged']} grains discharged in {out['time_tau']:g} tau through an orifice of "
+          f"{out['orifice']:g} d ({out['mode']}; {out['n_inside']} inside at the end): rate = "
+          f"{_number(out['rate'], '.4g')} +- {_number(out['rate_sem'], '.2g')} grains/tau after the first "
+          f"{out['transient']:g} of the run; wrote {out['out']}")
+
+
 def _plot(args):
     for plot in _plugins("jaxdem.plotters"):  # files of installed packages (calibration results)
         paths = plot(args.file, args.out_dir)
         if paths is not None:
             break
     else:
-        _check_run_file(args.file, "")
+        _check_run_file(args.file, "", jobs=("chute", "sweep", "pack", "discharge"))
         if args.out_dir is not None and os.path.exists(args.out_dir) and not os.path.isdir(args.out_dir):
             raise UsageError(f"--out-dir {args.out_dir} is not a directory")
         from .plot import plot_file

@@ -1,8 +1,11 @@
 """Packings poured into a container and settled under gravity (Silbert et al. 2002).
 
 Containers: "box", a periodic box in x and y over a flat floor at z = 0; "cylinder", a
-vertical cylinder of diameter D (`walls.CylinderWall`) over the same floor. The grains
-start all at once on a loose jittered lattice filling the container from the floor up
+vertical cylinder of diameter D (`walls.CylinderWall`) over the same floor; "hopper",
+that cylinder above a cone (`walls.ConeWall`, half-angle a from the vertical) narrowing
+to a circular orifice of diameter d_o at z = 0, closed by the floor (the shutter that
+`scenes.discharge` opens). The cone meets the cylinder at z_1 = (D - d_o)/(2 tan a).
+The grains start all at once on a loose jittered lattice filling the container from the floor up
 (packing fraction ~0.45, no overlaps) and settle under g = (0, 0, -1) until the
 translational kinetic energy per grain is below `SETTLE_KE` (rotation is reported, not
 judged: an isolated grain spinning about the vertical never stops without twisting
@@ -14,38 +17,49 @@ coordination with and without rattlers, P(z), plastic contacts, kinetic energies
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import math
+from typing import Literal, Optional
 
 import jax.numpy as jnp
 import numpy as np
 
 from .. import analysis as A
 from .. import validate as V
-from ..engine.rollout import init_state
+from ..engine.rollout import init_state, run
 from ..params import Params, make_params
 from ..scene import Scene
 from ..state import State
-from ..walls import CylinderWall, PlaneWall
+from ..walls import ConeWall, CylinderWall, PlaneWall
+from . import insertion as I
 from .packing import FILL_SPACING, SETTLE_KE, settle
 
-Container = Literal["box", "cylinder"]
-CONTAINERS = ("box", "cylinder")
+Container = Literal["box", "cylinder", "hopper"]
+CONTAINERS = ("box", "cylinder", "hopper")
 BULK_MARGIN = 2.0  # d: the bulk slab starts this far above the floor and ends this far below the top
 TOP_QUANTILE = 0.98  # the pile's top: this quantile of the grain centres' heights
+POUR_LAYER = 3.0  # d: height of the pour's insertion region, 1 d above the all-at-once fill's top
+POUR_INTERVAL = 0.1  # tau between insertions
 
 
 @dataclasses.dataclass(frozen=True)
 class PackConfig:
-    """What is poured where: n grains, container "box" (lx x ly, periodic) or
-    "cylinder" (inner diameter), polydispersity p, seed."""
+    """What is poured where: n grains, container "box" (lx x ly, periodic), "cylinder"
+    (inner diameter) or "hopper" (diameter, orifice diameter, cone half_angle in degrees
+    from the vertical), polydispersity p, seed; all at once (pour_rate None) or poured
+    at pour_rate grains per tau with velocities uniform in pour_velocity = (vx_lo,
+    vx_hi, vy_lo, vy_hi, vz) (d/tau; LAMMPS `fix pour ... vel`)."""
 
     container: Container = "box"
     n: int = 2000
     lx: float = 10.0
     ly: float = 10.0
     diameter: float = 10.0
+    orifice: float = 4.0
+    half_angle: float = 30.0
     polydispersity: float = 0.0
     seed: int = 0
+    pour_rate: Optional[float] = None
+    pour_velocity: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
         if self.container not in CONTAINERS:
@@ -59,11 +73,41 @@ class PackConfig:
             raise ValueError(f"diameter must be >= 3 d, got {self.diameter}")
         if not 0.0 <= self.polydispersity < 0.5:
             raise ValueError(f"polydispersity must be in [0, 0.5), got {self.polydispersity}")
+        if self.pour_rate is not None and not (math.isfinite(self.pour_rate) and self.pour_rate > 0):
+            raise ValueError(f"pour_rate must be > 0 grains per tau (or None: all at once), got {self.pour_rate}")
+        v = tuple(float(c) for c in self.pour_velocity)
+        if len(v) != 5 or not all(map(math.isfinite, v)) or v[0] > v[1] or v[2] > v[3]:
+            raise ValueError("pour_velocity must be 5 finite numbers vx_lo <= vx_hi, vy_lo <= vy_hi, vz, got "
+                             f"{self.pour_velocity}")
+        object.__setattr__(self, "pour_velocity", v)
+        if self.container == "hopper":
+            if not 1.0 <= self.orifice < self.diameter:
+                raise ValueError(f"orifice must be in [1, diameter = {self.diameter:g}) d, got {self.orifice}")
+            if not 10.0 <= self.half_angle <= 80.0:
+                raise ValueError(f"half_angle must be in [10, 80] degrees, got {self.half_angle}")
 
     @property
     def area(self) -> float:
-        """Footprint (d^2)."""
+        """Footprint of the part with vertical walls (d^2)."""
         return self.lx * self.ly if self.container == "box" else np.pi * self.diameter ** 2 / 4.0
+
+    @property
+    def cone_top(self) -> float:
+        """z_1 (d): where a hopper's cone meets its cylinder; 0 for the other containers."""
+        if self.container != "hopper":
+            return 0.0
+        return 0.5 * (self.diameter - self.orifice) / np.tan(np.radians(self.half_angle))
+
+    def inner_radius(self, z, clearance):
+        """Radius (d) within which a grain centre at height z stays `clearance` from the
+        round walls (cylinder, cone); None for the box."""
+        if self.container == "box":
+            return None
+        r = 0.5 * self.diameter - clearance
+        if self.container == "hopper":
+            a = np.radians(self.half_angle)
+            r = min(r, 0.5 * self.orifice + z * np.tan(a) - clearance / np.cos(a))
+        return r
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,24 +128,29 @@ def _sites(config: PackConfig, rng, spacing):
     """n jittered sites of a loose simple-cubic lattice inside the container, layer by
     layer from the floor, in random order within each layer; and the fill's top (d)."""
     d_max = 1.0 + config.polydispersity
+    clearance = 0.5 * d_max + 0.5 * (spacing - d_max) + 1e-9  # jittered sites keep clear of the round walls
     if config.container == "box":
         nx, ny = int(config.lx // spacing), int(config.ly // spacing)
         i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-        layer = np.stack([(i.ravel() + 0.5) * config.lx / nx, (j.ravel() + 0.5) * config.ly / ny], 1)
+        grid = np.stack([(i.ravel() + 0.5) * config.lx / nx, (j.ravel() + 0.5) * config.ly / ny], 1)
     else:
-        r, c = 0.5 * config.diameter, 0.5 * config.diameter + 1.0
-        k = np.arange(-int(r // spacing) - 1, int(r // spacing) + 2) * spacing
+        c = 0.5 * config.diameter + 1.0
+        k = np.arange(-int(0.5 * config.diameter // spacing) - 1, int(0.5 * config.diameter // spacing) + 2) * spacing
         i, j = np.meshgrid(k, k, indexing="ij")
-        keep = np.hypot(i, j) <= r - 0.5 * d_max - 0.5 * (spacing - d_max) - 1e-9
-        layer = np.stack([i[keep] + c, j[keep] + c], 1)
-    if len(layer) == 0:
-        raise ValueError("the container is narrower than one lattice spacing")
-    n_layers = -(-config.n // len(layer))
-    z = 0.5 * d_max + 0.05 + spacing * np.arange(n_layers)
-    sites = np.concatenate([np.column_stack([layer, np.full(len(layer), zk)]) for zk in z])
+        grid = np.stack([i.ravel(), j.ravel()], 1)
+    layers, count, z = [], 0, 0.5 * d_max + 0.05
+    while count < config.n:
+        r = config.inner_radius(z, clearance)
+        layer = grid if r is None else grid[np.hypot(*grid.T) <= r] + c
+        if len(layer) == 0 and (r is None or r >= 0.5 * config.diameter - clearance):
+            raise ValueError("the container is narrower than one lattice spacing")
+        layers.append(np.column_stack([layer, np.full(len(layer), z)]))
+        count += len(layer)
+        z += spacing
+    sites = np.concatenate(layers)
     sites = sites[np.lexsort((rng.random(len(sites)), sites[:, 2]))][:config.n]
     jitter = 0.5 * (spacing - d_max)
-    return sites + rng.uniform(-jitter, jitter, sites.shape) * np.array([1.0, 1.0, 0.0]), z[-1] + 0.5 * d_max
+    return sites + rng.uniform(-jitter, jitter, sites.shape) * np.array([1.0, 1.0, 0.0]), z - spacing + 0.5 * d_max
 
 
 def _scene(config, box_z, normal, friction, tangential_damping, integrator, limit_damping, rolling, twisting):
@@ -112,8 +161,10 @@ def _scene(config, box_z, normal, friction, tangential_damping, integrator, limi
     if config.container == "box":
         return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", walls=(PlaneWall(),), **common), [0.0]
     c = 0.5 * config.diameter + 1.0
-    return (Scene(box=(2 * c, 2 * c, box_z), boundary="free", walls=(PlaneWall(), CylinderWall((c, c))), **common),
-            [0.0, 0.5 * config.diameter])
+    walls, offsets = (PlaneWall(), CylinderWall((c, c))), [0.0, 0.5 * config.diameter]
+    if config.container == "hopper":
+        walls, offsets = walls + (ConeWall((c, c), 0.0, config.half_angle),), offsets + [0.5 * config.orifice]
+    return Scene(box=(2 * c, 2 * c, box_z), boundary="free", walls=walls, **common), offsets
 
 
 def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5, dt=1e-4,
@@ -121,49 +172,121 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
           ke=SETTLE_KE, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
           resistance=None) -> Pack:
     """Fills the container and settles it (material as `chute.build`; parameters and the
-    time step checked before any work). Settling stops once the translational kinetic
-    energy per grain is below `ke` (mg d, checked every 2000 steps) or after max_steps."""
+    time step checked before any work). The fill: all at once on the loose lattice, or
+    poured (config.pour_rate: `_pour`, from a region just above the top of that lattice).
+    Settling stops once the translational kinetic energy per grain is below `ke` (mg d,
+    checked every 2000 steps) or after max_steps (pour included)."""
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a whole number >= 0, got {max_steps}")
     p = config.polydispersity
     spacing = FILL_SPACING * (1.0 + p)
     rng = np.random.default_rng([config.seed, 3])
     position, top = _sites(config, rng, spacing)
-    scene, offsets = _scene(config, float(np.ceil(top + 2.0)), normal, friction,
+    box_z = top + 2.0 if config.pour_rate is None else top + 2.0 + POUR_LAYER
+    scene, offsets = _scene(config, float(np.ceil(box_z)), normal, friction,
                             bool(np.any(np.asarray(gamma_t) != 0)), integrator, limit_damping, rolling, twisting)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, -1.0), wall_offset=offsets, dtype=dtype, **(resistance or {}))
     extremes = np.array([1.0 - p, 1.0 + p])
     V.check_time_step(scene, params, extremes ** 3, 0.5 * extremes, np.zeros(2, bool), force=force_dt)
     diam = rng.uniform(1.0 - p, 1.0 + p, config.n) if p > 0 else np.ones(config.n)
-    state = init_state(scene, params, position, 0.5 * diam, mass=diam ** 3, force_dt=force_dt, dtype=dtype)
-    state, steps, energy = settle(scene, params, state, int(max_steps), ke=ke, progress=progress)
+    poured = config.pour_rate is not None
+    if poured:
+        scene = dataclasses.replace(scene, frozen_grains=True)  # grains not yet poured wait parked
+        position = I.park_sites(scene, 0, config.n)
+    state = init_state(scene, params, position, 0.5 * diam, mass=diam ** 3, frozen=np.full(config.n, poured),
+                       force_dt=force_dt, dtype=dtype)
+    pour_steps, waiting = 0, 0
+    if poured:
+        state, pour_steps, waiting = _pour(config, scene, params, state, rng, top + 1.0, int(max_steps), progress)
+    state, steps, energy = settle(scene, params, state, int(max_steps) - pour_steps, ke=ke, progress=progress)
+    steps += pour_steps
     escaped = _escaped(config, scene, params, state)
     if escaped:
         raise RuntimeError(f"{escaped} grains left the {config.container} while settling: the time step is too "
                            "large for the contacts (overlaps blew up)")
-    settled = energy < ke
+    settled = energy < ke and not waiting
     reason = (f"translational kinetic energy per grain {energy:.3g} mg d < {ke:g} after {steps} steps"
               if settled else
+              f"the pour was still going after max_steps = {steps}: {waiting} of {config.n} grains not yet "
+              "poured (raise max_steps or pour_rate)" if waiting else
               "no settling step ran (max_steps = 0)" if not steps else
               f"translational kinetic energy per grain {energy:.3g} mg d is still {energy / ke:.3g} x the "
               f"threshold {ke:g} after {steps} steps (raise max_steps)")
     return Pack(config, scene, params, state.replace(step=jnp.zeros_like(state.step)), steps, bool(settled), reason)
 
 
+def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
+    """Pours the parked grains: every POUR_INTERVAL tau, rate x elapsed time of them (in
+    index order) are put at free spots of the insertion region (the container's
+    cross-section, z_low to z_low + POUR_LAYER; `insertion.free_spots`) with velocities
+    drawn from config.pour_velocity; those that find no spot wait for the next interval.
+    Returns (state, steps run, grains still waiting at max_steps)."""
+    n, dt = config.n, float(params.dt)
+    every = max(1, int(round(POUR_INTERVAL / dt)))
+    vx_lo, vx_hi, vy_lo, vy_hi, vz = config.pour_velocity
+    r = np.asarray(state.radius)
+    c = 0.5 * config.diameter + 1.0
+
+    def sample(rng, radius):
+        if config.container == "box":  # periodic: clear of the edges, so inserted grains never overlap across
+            xy = radius + rng.random(2) * (np.array([config.lx, config.ly]) - 2 * radius)
+        else:
+            rho = (0.5 * config.diameter - radius - I.CLEARANCE) * np.sqrt(rng.random())
+            phi = 2 * np.pi * rng.random()
+            xy = np.array([c + rho * np.cos(phi), c + rho * np.sin(phi)])
+        return np.array([xy[0], xy[1], z_low + radius + rng.random() * (POUR_LAYER - 2 * radius)])
+
+    inserted, steps = 0, 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc="pouring", unit="grain", dynamic_ncols=True)
+    try:
+        while inserted < n and steps < max_steps:
+            due = min(n, int(config.pour_rate * (steps + every) * dt)) - inserted
+            if due > 0:
+                x = np.asarray(state.position)
+                present = np.arange(n) < inserted
+                spots = I.free_spots(rng, sample, x, r, present, r[inserted:inserted + due],
+                                     wrap=(config.lx, config.ly) if config.container == "box" else None)
+                k = len(spots)
+                if k:
+                    moved = (np.arange(n) >= inserted) & (np.arange(n) < inserted + k)
+                    x = x.copy()
+                    x[moved] = spots
+                    v = np.zeros((n, 3))
+                    v[moved] = np.column_stack([rng.uniform(vx_lo, vx_hi, k), rng.uniform(vy_lo, vy_hi, k),
+                                                np.full(k, vz)])
+                    state = I.teleport(scene, params, state, moved, x, np.arange(n) >= inserted + k, v)
+                    inserted += k
+                    if bar is not None:
+                        bar.update(k)
+            m = min(every, max_steps - steps)
+            state, _, _ = run(scene, params, state, m, chunk=m)
+            steps += m
+    finally:
+        if bar is not None:
+            bar.close()
+    return state, steps, n - inserted
+
+
 def _escaped(config, scene, params, state) -> int:
-    """Grains outside the closed container (below the floor, outside the cylinder)."""
-    x = np.asarray(state.position)
+    """Grains outside the closed container (below the floor, outside the round walls;
+    parked grains of an unfinished pour not counted)."""
+    x = np.asarray(state.position)[~np.asarray(state.frozen)]
     out = x[:, 2] < 0.0
-    if config.container == "cylinder":
+    if config.container != "box":
         c = np.asarray(scene.walls[1].center)
-        out |= np.hypot(x[:, 0] - c[0], x[:, 1] - c[1]) > float(params.wall_offset[1])
+        rho = np.hypot(x[:, 0] - c[0], x[:, 1] - c[1])
+        out |= rho > np.array([config.inner_radius(max(z, 0.0), 0.0) for z in x[:, 2]])
     return int(out.sum())
 
 
 def measure(pack: Pack) -> dict:
-    """The packing's numbers (JSON-ready): n, phi (bulk slab BULK_MARGIN above the floor
-    to BULK_MARGIN below the top, the TOP_QUANTILE of centre heights, over the whole
+    """The packing's numbers (JSON-ready): n, container, pour_rate (None: all at once),
+    phi (bulk slab BULK_MARGIN above the floor, or above a hopper's cone top z_1, to
+    BULK_MARGIN below the top, the TOP_QUANTILE of centre heights, over the whole
     footprint; NaN if the pile is thinner), z_mean, z_mean_no_rattlers, rattler_fraction
     and k_min (4 frictionless, 2 frictional), pz, plastic_fraction (NaN frictionless),
     isostatic_z, ke_per_grain {translational, rotational} (mg d), settled and
@@ -179,12 +302,13 @@ def measure(pack: Pack) -> dict:
         _, plastic = A.mobilisation(f_t, f_n, float(params.tangential.mu))
     z = np.asarray(state.position)[:, 2]
     z_top = float(np.quantile(z, TOP_QUANTILE))
-    lo, hi = BULK_MARGIN, z_top - BULK_MARGIN
+    lo, hi = pack.config.cone_top + BULK_MARGIN, z_top - BULK_MARGIN
     phi = A.slab_packing_fraction(state.position, state.radius, lo, hi, pack.config.area) if hi > lo else float("nan")
     trans, rot = (float(e) / pack.config.n for e in A.kinetic_energy(state))
-    return dict(n=pack.config.n, container=pack.config.container, phi=phi, z_mean=co["z_mean"],
-                z_mean_no_rattlers=co["z_mean_no_rattlers"], rattler_fraction=co["rattler_fraction"],
-                k_min=co["k_min"], pz=co["pz"].tolist(), plastic_fraction=plastic,
+    return dict(n=pack.config.n, container=pack.config.container, pour_rate=pack.config.pour_rate, phi=phi,
+                z_mean=co["z_mean"], z_mean_no_rattlers=co["z_mean_no_rattlers"],
+                rattler_fraction=co["rattler_fraction"], k_min=co["k_min"], pz=co["pz"].tolist(),
+                plastic_fraction=plastic,
                 isostatic_z=A.ISOSTATIC_Z[bool(frictional)],
                 ke_per_grain=dict(translational=trans, rotational=rot),
                 settled=pack.settled, settled_reason=pack.reason, time_tau=pack.steps * float(params.dt),
