@@ -1,0 +1,173 @@
+"""Packings poured under gravity against friction, restitution and hardness (Silbert et
+al. 2002, "Geometry of frictionless and frictional sphere packings").
+
+N = 500 unit grains filled all at once (`jaxdem pack`'s loose lattice) into a periodic
+7 x 7 d box over a floor and settled (translational kinetic energy per grain < 1e-5
+mg d) for the talk's sets (mu, e_n) = (0.5, 0.88), (0.5, 0.5), (0.5, 0.26), (10, 0.26)
+and frictionless (mu = 0, no tangential force), at k_n = 2e5; and, at e_n = 0.88, the
+frictional (mu = 0.5) and frictionless grain at k_n = 2e3, 2e4, 2e5, 2e6 (three decades).
+gamma_n from e_n by the Hooke closed form for m_eff = 1/2 (omega_0^2 = 2 k_n):
+gamma_n = 2 omega_0 L / sqrt(pi^2 + L^2), L = -ln e_n; k_t = 2/7 k_n, gamma_t = 0;
+dt = t_c / 40 with t_c = pi / sqrt(omega_0^2 - gamma_n^2 / 4).
+
+Each packing: bulk phi, z with and without rattlers (k_min 4 frictionless, 2
+frictional), P(z), g(r), P(f / <f>), the mobilisation zeta = |F_t| / (mu F_n) and the
+plastic fraction (`analysis.packing`). The trends the talk reports, checked in the
+markdown: z -> 6 for frictionless hard grains; z above 4 for mu = 0.5, nearer 4 for
+mu = 10; P(f) of frictionless grains peaked near f/<f> ~ 0.5; zeta <= 1 in every static
+packing (to 1e-6: the analysis re-evaluates the damping with the full-step velocities,
+the cap saw the step's own), the plastic contacts (zeta > 1 - 1e-6) a fraction.
+
+Packings are cached (experiments/results/cache/silbert2002_*.json): an interrupted run
+resumes. Writes experiments/results/silbert2002.{json,md} and silbert2002_*.png.
+
+Run: python experiments/silbert2002.py [--n 500] [--results DIR]   (~40 min on 2 cores;
+the stiffest grain, k_n = 2e6, takes a third of it)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import CACHE, machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+
+from jaxdem import analysis as A  # noqa: E402
+from jaxdem.scenes import container as P  # noqa: E402
+
+SETS = [(0.5, 0.88), (0.5, 0.5), (0.5, 0.26), (10.0, 0.26), (0.0, 0.88)]
+HARDNESS = [2e3, 2e4, 2e5, 2e6]
+LX = 7.0
+
+
+def damping(k_n, e_n):
+    """gamma_n (1/tau) giving restitution e_n to a Hooke pair of unit grains (m_eff = 1/2),
+    and the contact time t_c."""
+    w0 = math.sqrt(2.0 * k_n)
+    L = -math.log(e_n)
+    gamma = 2.0 * w0 * L / math.sqrt(math.pi ** 2 + L ** 2)
+    return gamma, math.pi / math.sqrt(w0 ** 2 - gamma ** 2 / 4.0)
+
+
+def one(n, mu, e_n, k_n, cache):
+    path = os.path.join(cache, f"silbert2002_n{n}_mu{mu:g}_e{e_n:g}_k{k_n:g}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    gamma_n, t_c = damping(k_n, e_n)
+    dt = t_c / 40.0
+    t0 = time.time()
+    pack = P.build(P.PackConfig("box", n=n, lx=LX, ly=LX), k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt,
+                   friction=mu > 0, max_steps=int(round(60.0 / dt)))
+    m = P.measure(pack)
+    net = A.contact_network(pack.scene, pack.params, pack.state)
+    f_n = np.concatenate([net["pair_fn"], net["wall_fn"]])
+    fc, pf = A.force_distribution(f_n)
+    x = np.asarray(pack.state.position)
+    bulk = (x[:, 2] > 2.0) & (x[:, 2] < m["z_top"] - 2.0)
+    area = LX * LX
+    r, g = A.radial_distribution(x, pack.scene.box, pack.scene.periodic, r_max=3.5, dr=0.025, reference=bulk,
+                                 density=n / (area * m["z_top"]))
+    out = dict(m, mu=mu, e_n=e_n, k_n=k_n, gamma_n=gamma_n, dt=dt, wall_s=time.time() - t0,
+               pf=dict(f=fc.tolist(), p=pf.tolist()), gr=dict(r=r.tolist(), g=g.tolist()),
+               f_peak=float(fc[np.argmax(pf)]))
+    if mu > 0:
+        zeta, _ = A.mobilisation(np.concatenate([net["pair_ft"], net["wall_ft"]]), f_n, mu)
+        out["zeta_max"] = float(np.max(zeta[np.isfinite(zeta)]))
+        out["zeta_hist"] = np.histogram(np.clip(zeta, 0, 1.2), bins=24, range=(0, 1.2))[0].tolist()
+    write_json(path, out)
+    with open(path) as f:
+        return json.load(f)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=500, help="grains per packing")
+    ap.add_argument("--results", default=None, help="folder for the results (default experiments/results)")
+    args = ap.parse_args()
+    machine = machine_info()
+    cache = os.path.join(args.results, "cache") if args.results else CACHE
+    os.makedirs(cache, exist_ok=True)
+    cases = [(mu, e, 2e5) for mu, e in SETS] + [(mu, 0.88, k) for mu in (0.5, 0.0) for k in HARDNESS if k != 2e5]
+    runs = []
+    for mu, e, k in cases:
+        runs.append(one(args.n, mu, e, k, cache))
+        r = runs[-1]
+        print(f"mu {mu:g}, e_n {e:g}, k_n {k:g}: z {r['z_mean_no_rattlers']:.3f}, phi {r['phi']:.4f}, "
+              f"settled {r['settled']}, {r['wall_s']:.0f} s", flush=True)
+    write_json(results_path("silbert2002.json", args.results), dict(machine=machine, n=args.n, lx=LX, runs=runs))
+
+    def row(r):
+        return [f"{r['mu']:g}", f"{r['e_n']:g}", f"{r['k_n']:g}", f"{r['dt']:.3g}", f"{r['phi']:.4f}",
+                f"{r['z_mean']:.3f}", f"{r['z_mean_no_rattlers']:.3f}", f"{r['rattler_fraction']:.3f}",
+                "n/a" if r["mu"] == 0 else f"{r['plastic_fraction']:.3f}",
+                "n/a" if r["mu"] == 0 else f"{r['zeta_max']:.6f}", f"{r['f_peak']:.2f}",
+                "yes" if r["settled"] else "NO", f"{r['time_tau']:.3g}", f"{r['wall_s']:.0f}"]
+
+    header = ["mu", "e_n", "k_n", "dt", "phi", "z", "z no rattlers", "rattlers", "plastic", "max zeta",
+              "P(f) peak f/<f>", "settled", "tau", "wall s"]
+    by = {(r["mu"], r["e_n"], r["k_n"]): r for r in runs}
+    frictionless = [by[(0.0, 0.88, k)] for k in HARDNESS]
+    frictional = [by[(0.5, 0.88, k)] for k in HARDNESS]
+    checks = [
+        ("frictionless z (no rattlers) rises toward 6 as k_n grows",
+         all(a["z_mean_no_rattlers"] <= b["z_mean_no_rattlers"] + 0.05 for a, b in zip(frictionless, frictionless[1:]))
+         and frictionless[-1]["z_mean_no_rattlers"] > 5.5,
+         ", ".join(f"{r['z_mean_no_rattlers']:.3f}" for r in frictionless)),
+        ("z (no rattlers) above 4 for mu = 0.5 at every k_n", all(r["z_mean_no_rattlers"] > 4 for r in frictional),
+         ", ".join(f"{r['z_mean_no_rattlers']:.3f}" for r in frictional)),
+        ("z (no rattlers) at mu = 10 below mu = 0.5 (e_n = 0.26)",
+         by[(10.0, 0.26, 2e5)]["z_mean_no_rattlers"] < by[(0.5, 0.26, 2e5)]["z_mean_no_rattlers"],
+         f"{by[(10.0, 0.26, 2e5)]['z_mean_no_rattlers']:.3f} vs {by[(0.5, 0.26, 2e5)]['z_mean_no_rattlers']:.3f}"),
+        ("frictionless P(f/<f>) peaks below f/<f> = 1", by[(0.0, 0.88, 2e5)]["f_peak"] < 1.0,
+         f"peak at {by[(0.0, 0.88, 2e5)]['f_peak']:.2f}"),
+        ("no zeta above 1 + 1e-6 in any frictional packing (the Coulomb cap; the forces are re-evaluated with the "
+         "full-step velocities, the cap saw the step's own)",
+         all(r["zeta_max"] <= 1 + 1e-6 for r in runs if r["mu"] > 0),
+         f"max {max(r['zeta_max'] for r in runs if r['mu'] > 0):.9f}"),
+        ("every packing settled", all(r["settled"] for r in runs), f"{sum(r['settled'] for r in runs)}/{len(runs)}"),
+    ]
+    lines = ["# Packings against friction, restitution and hardness (Silbert et al. 2002)", "",
+             f"N = {args.n} unit grains filled all at once into a periodic {LX:g} x {LX:g} d box over a floor and "
+             "settled (translational KE per grain < 1e-5 mg d, at most 60 tau); Hooke, gamma_n from e_n "
+             "(closed form), k_t = 2/7 k_n, dt = t_c/40. phi: bulk slab 2 d from the floor and the top. "
+             "`python experiments/silbert2002.py` regenerates this file.", "", *machine_lines(machine), ""]
+    lines += table(header, [row(r) for r in runs])
+    lines += ["", "The talk's trends, checked on these packings:", ""]
+    lines += table(["trend", "holds", "numbers"], [[c, "yes" if ok else "NO", s] for c, ok, s in checks])
+    print(write_text(results_path("silbert2002.md", args.results), "\n".join(lines) + "\n"))
+
+    from jaxdem.app.plot import pyplot
+    plt = pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4))
+    for r in runs[:len(SETS)]:
+        label = "frictionless" if r["mu"] == 0 else f"mu {r['mu']:g}, e_n {r['e_n']:g}"
+        pz = np.asarray(r["pz"], float)
+        ax[0].plot(np.arange(len(pz)), pz / pz.sum(), ".-", label=label)
+        ax[1].plot(r["gr"]["r"], r["gr"]["g"], "-", lw=0.8, label=label)
+        ax[2].semilogy(r["pf"]["f"], np.where(np.asarray(r["pf"]["p"]) > 0, r["pf"]["p"], np.nan), ".-", label=label)
+    ax[0].set(xlabel="z", ylabel="P(z)")
+    ax[1].set(xlabel="r (d)", ylabel="g(r) (bulk grains)", xlim=(0.8, 3.5))
+    ax[2].set(xlabel="f / <f>", ylabel="P(f / <f>)")
+    ax[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(results_path("silbert2002_sets.png", args.results), dpi=120)
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.semilogx(HARDNESS, [r["z_mean_no_rattlers"] for r in frictionless], "ko-", label="frictionless")
+    ax.semilogx(HARDNESS, [r["z_mean_no_rattlers"] for r in frictional], "bs-", label="mu = 0.5")
+    ax.axhline(6, color="k", ls=":")
+    ax.axhline(4, color="b", ls=":")
+    ax.set(xlabel="k_n (mg/d)", ylabel="z without rattlers")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(results_path("silbert2002_hardness.png", args.results), dpi=120)
+
+
+if __name__ == "__main__":
+    main()

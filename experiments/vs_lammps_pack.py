@@ -1,0 +1,157 @@
+"""A packing settled under gravity side by side with LAMMPS, from the same start.
+
+The all-at-once fill of `jaxdem pack` (a loose jittered lattice, phi ~ 0.45) of N = 1000
+unit grains in a periodic 8 x 8 d box over a flat floor, written as a LAMMPS data file
+(`io.write_lammps_data`), then settled for the same 150,000 steps (15 tau) by both
+codes: the Silbert grain (Hooke k_n = 2e5, gamma_n = 50, k_t = 2/7 k_n, gamma_t = 0,
+mu = 0.5, dt = 1e-4) with gravity (0, 0, -1). LAMMPS: `pair_style gran/hooke/history`,
+`fix wall/gran hooke/history ... zplane 0 NULL`, `fix nve/sphere`, `fix gravity`;
+jaxdem: the same law with `integrator="lammps"` (LAMMPS's velocity Verlet), float64.
+Both final states are measured by the same code (`scenes.container.measure`: bulk phi,
+coordination with and without rattlers, rattler fraction, translational kinetic energy
+per grain); the LAMMPS state is read back from its dump (`io.read_lammps_dump`) with
+zero contact history, so its plastic fraction is not comparable and not shown. The
+trajectories are chaotic, so the comparison is statistical: several fills (seeds) per
+code, each code's mean and spread next to each other.
+
+Writes experiments/results/vs_lammps_pack.{json,md}. Without `lmp` it says so and stops.
+
+Run: python experiments/vs_lammps_pack.py [--seeds 3] [--results DIR]   (~15 min on 2 cores)
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import jaxdem as jd  # noqa: E402
+from jaxdem import io  # noqa: E402
+from jaxdem.scenes import container as P  # noqa: E402
+from jaxdem.scenes.packing import SETTLE_KE, translational_energy_per_grain  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+
+N, LX, STEPS = 1000, 8.0, 150_000
+K_N, GAMMA_N, MU, DT = 2e5, 50.0, 0.5, 1e-4
+KEYS = ("phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction")
+
+
+def lammps_input(steps):
+    return f"""units lj
+atom_style sphere
+atom_modify map array
+boundary p p fm
+newton off
+comm_modify vel yes
+read_data pack.data
+pair_style gran/hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1
+pair_coeff * *
+neighbor 0.1 bin
+neigh_modify delay 0 every 1 check yes
+fix integrate all nve/sphere
+fix g all gravity 1.0 vector 0.0 0.0 -1.0
+fix floor all wall/gran hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1 zplane 0.0 NULL
+timestep {DT!r}
+thermo 10000
+run {steps}
+write_dump all custom final.dump id type radius x y z vx vy vz omegax omegay omegaz modify sort id
+"""
+
+
+def measured(pack, state, steps):
+    ke = translational_energy_per_grain(state)
+    settled = ke < SETTLE_KE
+    reason = f"translational kinetic energy per grain {ke:.3g} mg d after {steps} steps"
+    return P.measure(dataclasses.replace(pack, state=state, steps=steps, settled=settled, reason=reason))
+
+
+def one(seed, lmp):
+    start = P.build(P.PackConfig("box", n=N, lx=LX, ly=LX, seed=seed), k_n=K_N, gamma_n=GAMMA_N, mu=MU, dt=DT,
+                    integrator="lammps", max_steps=0, dtype=jax.numpy.float64)
+    t0 = time.perf_counter()
+    state, _, _ = jd.run(start.scene, start.params, start.state, STEPS, chunk=10_000)
+    jax_s = time.perf_counter() - t0
+    ours = measured(start, state, STEPS)
+    with tempfile.TemporaryDirectory() as tmp:
+        io.write_lammps_data(os.path.join(tmp, "pack.data"), start.state, start.scene)
+        with open(os.path.join(tmp, "in.pack"), "w") as f:
+            f.write(lammps_input(STEPS))
+        t0 = time.perf_counter()
+        proc = subprocess.run([lmp, "-in", "in.pack", "-log", "log.lammps", "-screen", "none"], cwd=tmp,
+                              capture_output=True, text=True)
+        lmp_s = time.perf_counter() - t0
+        if proc.returncode != 0:
+            log = open(os.path.join(tmp, "log.lammps")).read() if os.path.exists(os.path.join(tmp, "log.lammps")) \
+                else ""
+            raise RuntimeError(f"LAMMPS failed:\n{log[-2000:]}\n{proc.stderr[-2000:]}")
+        frame = io.read_lammps_dump(os.path.join(tmp, "final.dump"))[-1]
+    x = np.column_stack([frame["x"], frame["y"], frame["z"]])
+    v = np.column_stack([frame["vx"], frame["vy"], frame["vz"]])
+    w = np.column_stack([frame["omegax"], frame["omegay"], frame["omegaz"]])
+    lstate = jd.init_state(start.scene, start.params, x, frame["radius"], mass=np.ones(N), velocity=v,
+                           angular_velocity=w, dtype=jax.numpy.float64)
+    theirs = measured(start, lstate, STEPS)
+    return dict(seed=seed, jaxdem=ours, lammps=theirs, jaxdem_s=jax_s, lammps_s=lmp_s)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=3, help="fills per code (>= 2)")
+    ap.add_argument("--results", default=None, help="folder for the results (default experiments/results)")
+    args = ap.parse_args()
+    if args.seeds < 2:
+        ap.error("--seeds must be >= 2 (a spread needs two fills)")
+    lmp = shutil.which("lmp")
+    if lmp is None:
+        print("LAMMPS (lmp) not found: nothing to compare (apt-get install lammps)")
+        return
+    machine = machine_info()
+    runs = []
+    for seed in range(args.seeds):
+        runs.append(one(seed, lmp))
+        r = runs[-1]
+        print(f"seed {seed}: " + ", ".join(f"{k} {r['jaxdem'][k]:.4f} / {r['lammps'][k]:.4f}" for k in KEYS)
+              + f" (jaxdem / LAMMPS; {r['jaxdem_s']:.0f} s / {r['lammps_s']:.0f} s)", flush=True)
+    stats = {}
+    for code in ("jaxdem", "lammps"):
+        for k in KEYS + ("ke",):
+            vals = np.array([r[code]["ke_per_grain"]["translational"] if k == "ke" else r[code][k] for r in runs])
+            stats[f"{code}_{k}"] = (float(vals.mean()), float(vals.std(ddof=1)))
+    write_json(results_path("vs_lammps_pack.json", args.results),
+               dict(machine=machine, n=N, lx=LX, steps=STEPS, material=dict(k_n=K_N, gamma_n=GAMMA_N, mu=MU, dt=DT),
+                    runs=runs, stats=stats))
+    rows = []
+    for k in KEYS + ("ke",):
+        (mj, sj), (ml, sl) = stats[f"jaxdem_{k}"], stats[f"lammps_{k}"]
+        se = np.sqrt((sj ** 2 + sl ** 2) / args.seeds)
+        rows.append([k if k != "ke" else "translational KE per grain (mg d)", f"{mj:.4g} +- {sj:.2g}",
+                     f"{ml:.4g} +- {sl:.2g}", f"{mj - ml:+.2g}", f"{se:.2g}"])
+    lines = ["# A settled packing against LAMMPS, from the same start", "",
+             f"N = {N} unit grains, periodic {LX:g} x {LX:g} d box over a floor, the all-at-once loose fill of "
+             f"`jaxdem pack`, {STEPS} steps of dt = {DT:g} (15 tau) in both codes; Hooke k_n = {K_N:g}, "
+             f"gamma_n = {GAMMA_N:g}, mu = {MU:g}; {args.seeds} fills (seeds 0..{args.seeds - 1}) per code, "
+             "mean +- standard deviation over the fills; both final states measured by "
+             "`scenes.container.measure`. `python experiments/vs_lammps_pack.py` regenerates this file.", "",
+             *machine_lines(machine), ""]
+    lines += table(["quantity", "jaxdem", "LAMMPS", "difference", "its standard error"], rows)
+    lines += ["", "Per fill (jaxdem / LAMMPS):", ""]
+    lines += table(["seed", *KEYS, "wall s"],
+                   [[r["seed"], *(f"{r['jaxdem'][k]:.4f} / {r['lammps'][k]:.4f}" for k in KEYS),
+                     f"{r['jaxdem_s']:.0f} / {r['lammps_s']:.0f}"] for r in runs])
+    print(write_text(results_path("vs_lammps_pack.md", args.results), "\n".join(lines) + "\n"))
+
+
+if __name__ == "__main__":
+    main()
