@@ -111,6 +111,40 @@ def test_discharge_conserves_grains(hopper, mode):
     assert gaps[np.ix_(live, live)].min() > -0.05  # no deep overlap, recycled grains included
 
 
+def test_lining_touches_the_walls_without_overlap():
+    for config in (P.PackConfig("cylinder", n=10, diameter=7.0, rough=True),
+                   P.PackConfig("hopper", n=10, diameter=9.0, orifice=4.0, half_angle=35.0, rough=True)):
+        w = P.lining(config, 12.0)
+        gaps = np.linalg.norm(w[:, None] - w[None], axis=-1) + 1e9 * np.eye(len(w))
+        assert gaps.min() >= 1.0 - 1e-9  # unit grains, none overlapping
+        c = 0.5 * config.diameter + 1.0
+        rho, z = np.hypot(w[:, 0] - c, w[:, 1] - c), w[:, 2]
+        a = np.radians(config.half_angle)
+        on_cylinder = np.isclose(rho, 0.5 * config.diameter - 0.5)
+        if config.container == "hopper":  # the rest on the cone: centre 1/2 from its surface, inside
+            cone = (rho - 0.5 * config.orifice) * np.cos(a) - z * np.sin(a)
+            assert np.allclose(cone[~on_cylinder], -0.5) and (~on_cylinder).sum() > 20
+            assert config.free_orifice == pytest.approx(4.0 - 1.0 - np.cos(a))
+        else:
+            assert on_cylinder.all()
+        assert z.max() <= 12.0 and z.min() >= 0.5 * np.sin(a) - 1e-12
+        # no gap a unit grain could pass through to the wall: neighbours along a ring within 1.5 d
+        ring = on_cylinder & np.isclose(z, z[on_cylinder].max())
+        phi = np.sort(np.arctan2(w[ring, 1] - c, w[ring, 0] - c))
+        assert np.max(np.diff(np.append(phi, phi[0] + 2 * np.pi))) * (0.5 * config.diameter - 0.5) < 1.5
+
+
+def test_rough_hopper_holds_its_lining_and_conserves_grains():
+    pack = P.build(P.PackConfig("hopper", n=100, diameter=7.0, orifice=5.0, rough=True), **SOFT, max_steps=20_000)
+    lining = np.asarray(pack.state.frozen)
+    assert lining.sum() > 50 and not lining[:100].any()  # the mobile grains first, the lining after
+    run = D.discharge(pack, 3.0, mode="remove")
+    m = D.measure(run)
+    assert m["conserved"] and m["n_inside"] + m["n_removed"] == 100 and m["rough"]
+    np.testing.assert_array_equal(np.asarray(run.state.position)[lining], np.asarray(pack.state.position)[lining])
+    assert np.array_equal(np.asarray(run.state.frozen), lining | run.parked) and not (run.parked & lining).any()
+
+
 def test_discharge_cli_and_refusals(tmp_path, capsys):
     out = tmp_path / "d.h5"
     assert main(["discharge", "--n", "100", "--diameter", "5", "--orifice", "3.5", "--k-n", "2e4", "--gamma-n", "200",

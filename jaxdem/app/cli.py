@@ -195,6 +195,9 @@ def _hopper_arguments(c, default):
                                                                               if default is None else ""))
     c.add_argument("--half-angle", type=_real(10.0, 80.0), default=None,
                    help="hopper cone half-angle from the vertical (degrees), in [10, 80] (default: 30)")
+    c.add_argument("--rough", action="store_true",
+                   help="line the round walls with frozen unit grains (a rough hopper's free orifice is "
+                        "--orifice - 1 - cos(half-angle))")
 
 
 def _pour_arguments(c, out):
@@ -627,12 +630,14 @@ def _pack_config(args, container):
     orifice = getattr(args, "orifice", None) or 4.0
     if container == "hopper" and not orifice < diameter:
         raise UsageError(f"--orifice must be < --diameter = {diameter:g} d, got {orifice:g}")
+    if args.rough and container == "box":
+        raise UsageError("--rough has no effect with --container box (it lines round walls)")
     if args.pour_velocity is not None and args.pour_rate is None:
         raise UsageError("--pour-velocity needs --pour-rate (the all-at-once fill starts at rest)")
     return dict(container=container, n=args.n, lx=getattr(args, "lx", None) or 10.0,
                 ly=getattr(args, "ly", None) or 10.0, diameter=diameter, orifice=orifice,
                 half_angle=args.half_angle or 30.0 if container == "hopper" else 30.0,
-                polydispersity=args.polydispersity, seed=args.seed, pour_rate=args.pour_rate,
+                polydispersity=args.polydispersity, seed=args.seed, pour_rate=args.pour_rate, rough=args.rough,
                 pour_velocity=args.pour_velocity or (0.0,) * 5)
 
 

@@ -39,6 +39,40 @@ BULK_MARGIN = 2.0  # d: the bulk slab starts this far above the floor and ends t
 TOP_QUANTILE = 0.98  # the pile's top: this quantile of the grain centres' heights
 POUR_LAYER = 3.0  # d: height of the pour's insertion region, 1 d above the all-at-once fill's top
 POUR_INTERVAL = 0.1  # tau between insertions
+LINING = 1.0  # d: diameter of the frozen grains lining rough walls, and their spacing
+
+
+def lining(config, top):
+    """Centres (M, 3) of the frozen unit grains lining a rough container's round walls up
+    to height `top`, each touching its wall: rings LINING apart (in angle at least LINING
+    apart, every other ring turned by half a step) on the cylinder at radius D/2 - 1/2,
+    and for a hopper also on the cone, LINING apart along its slant from the rim up
+    (centre 1/2 inside the funnel: rho = d_o/2 + s sin a - cos a / 2, z = s cos a +
+    sin a / 2), the cylinder's rings starting LINING clear of the cone's last. The
+    lowest cone ring sits on the rim, so the free orifice is d_o - 1 - cos a wide."""
+    c = 0.5 * config.diameter + 1.0
+    rings = []  # (rho, z)
+    z_start = 0.5
+    if config.container == "hopper":
+        a = np.radians(config.half_angle)
+        s = 0.0
+        while True:
+            rho, z = 0.5 * config.orifice + s * np.sin(a) - 0.5 * np.cos(a), s * np.cos(a) + 0.5 * np.sin(a)
+            if rho > 0.5 * config.diameter - 0.5 or z > top:
+                break
+            rings.append((rho, z))
+            s += LINING
+        if rings:
+            rho, z = rings[-1]
+            gap = 0.5 * config.diameter - 0.5 - rho
+            z_start = z + np.sqrt(max(0.0, LINING ** 2 - gap ** 2))
+    rings += [(0.5 * config.diameter - 0.5, z) for z in np.arange(z_start, top + 1e-9, LINING)]
+    out = []
+    for k, (rho, z) in enumerate(rings):
+        m = int(np.floor(2 * np.pi * rho / LINING)) if rho >= 0.5 * LINING else 1
+        phi = 2 * np.pi * (np.arange(m) + 0.5 * (k % 2)) / m
+        out.append(np.column_stack([c + rho * np.cos(phi), c + rho * np.sin(phi), np.full(m, z)]))
+    return np.concatenate(out) if out else np.zeros((0, 3))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +81,8 @@ class PackConfig:
     (inner diameter) or "hopper" (diameter, orifice diameter, cone half_angle in degrees
     from the vertical), polydispersity p, seed; all at once (pour_rate None) or poured
     at pour_rate grains per tau with velocities uniform in pour_velocity = (vx_lo,
-    vx_hi, vy_lo, vy_hi, vz) (d/tau; LAMMPS `fix pour ... vel`)."""
+    vx_hi, vy_lo, vy_hi, vz) (d/tau; LAMMPS `fix pour ... vel`); round walls flat, or
+    rough: lined with frozen unit grains (`lining`)."""
 
     container: Container = "box"
     n: int = 2000
@@ -60,6 +95,7 @@ class PackConfig:
     seed: int = 0
     pour_rate: Optional[float] = None
     pour_velocity: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    rough: bool = False
 
     def __post_init__(self):
         if self.container not in CONTAINERS:
@@ -80,6 +116,8 @@ class PackConfig:
             raise ValueError("pour_velocity must be 5 finite numbers vx_lo <= vx_hi, vy_lo <= vy_hi, vz, got "
                              f"{self.pour_velocity}")
         object.__setattr__(self, "pour_velocity", v)
+        if self.rough and self.container == "box":
+            raise ValueError("rough walls line a cylinder or hopper (the box has no round wall)")
         if self.container == "hopper":
             if not 1.0 <= self.orifice < self.diameter:
                 raise ValueError(f"orifice must be in [1, diameter = {self.diameter:g}) d, got {self.orifice}")
@@ -92,17 +130,25 @@ class PackConfig:
         return self.lx * self.ly if self.container == "box" else np.pi * self.diameter ** 2 / 4.0
 
     @property
+    def free_orifice(self) -> float:
+        """Width (d) of a hopper's opening between the walls, or between the lowest ring
+        of a rough hopper's lining (`lining`): d_o - 1 - cos a."""
+        return self.orifice - (LINING * (1.0 + np.cos(np.radians(self.half_angle))) if self.rough else 0.0)
+
+    @property
     def cone_top(self) -> float:
         """z_1 (d): where a hopper's cone meets its cylinder; 0 for the other containers."""
         if self.container != "hopper":
             return 0.0
         return 0.5 * (self.diameter - self.orifice) / np.tan(np.radians(self.half_angle))
 
-    def inner_radius(self, z, clearance):
+    def inner_radius(self, z, clearance, lined=True):
         """Radius (d) within which a grain centre at height z stays `clearance` from the
-        round walls (cylinder, cone); None for the box."""
+        round walls (cylinder, cone), or from their lining (rough walls, `lined`: one
+        diameter further in); None for the box."""
         if self.container == "box":
             return None
+        clearance = clearance + (LINING if self.rough and lined else 0.0)
         r = 0.5 * self.diameter - clearance
         if self.container == "hopper":
             a = np.radians(self.half_angle)
@@ -192,9 +238,13 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     diam = rng.uniform(1.0 - p, 1.0 + p, config.n) if p > 0 else np.ones(config.n)
     poured = config.pour_rate is not None
     if poured:
-        scene = dataclasses.replace(scene, frozen_grains=True)  # grains not yet poured wait parked
-        position = I.park_sites(scene, 0, config.n)
-    state = init_state(scene, params, position, 0.5 * diam, mass=diam ** 3, frozen=np.full(config.n, poured),
+        position = I.park_sites(scene, 0, config.n)  # grains not yet poured wait parked
+    wall = lining(config, top + 1.0) if config.rough else np.zeros((0, 3))
+    if poured or config.rough:
+        scene = dataclasses.replace(scene, frozen_grains=True)
+    frozen = np.concatenate([np.full(config.n, poured), np.ones(len(wall), bool)])
+    diam = np.concatenate([diam, np.full(len(wall), LINING)])
+    state = init_state(scene, params, np.concatenate([position, wall]), 0.5 * diam, mass=diam ** 3, frozen=frozen,
                        force_dt=force_dt, dtype=dtype)
     pour_steps, waiting = 0, 0
     if poured:
@@ -227,12 +277,13 @@ def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
     vx_lo, vx_hi, vy_lo, vy_hi, vz = config.pour_velocity
     r = np.asarray(state.radius)
     c = 0.5 * config.diameter + 1.0
+    index = np.arange(len(r))  # the pour's n grains first, then the lining (frozen throughout)
 
     def sample(rng, radius):
         if config.container == "box":  # periodic: clear of the edges, so inserted grains never overlap across
             xy = radius + rng.random(2) * (np.array([config.lx, config.ly]) - 2 * radius)
         else:
-            rho = (0.5 * config.diameter - radius - I.CLEARANCE) * np.sqrt(rng.random())
+            rho = config.inner_radius(z_low + POUR_LAYER, radius + I.CLEARANCE) * np.sqrt(rng.random())
             phi = 2 * np.pi * rng.random()
             xy = np.array([c + rho * np.cos(phi), c + rho * np.sin(phi)])
         return np.array([xy[0], xy[1], z_low + radius + rng.random() * (POUR_LAYER - 2 * radius)])
@@ -247,18 +298,18 @@ def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
             due = min(n, int(config.pour_rate * (steps + every) * dt)) - inserted
             if due > 0:
                 x = np.asarray(state.position)
-                present = np.arange(n) < inserted
+                present = (index < inserted) | (index >= n)
                 spots = I.free_spots(rng, sample, x, r, present, r[inserted:inserted + due],
                                      wrap=(config.lx, config.ly) if config.container == "box" else None)
                 k = len(spots)
                 if k:
-                    moved = (np.arange(n) >= inserted) & (np.arange(n) < inserted + k)
+                    moved = (index >= inserted) & (index < inserted + k)
                     x = x.copy()
                     x[moved] = spots
-                    v = np.zeros((n, 3))
+                    v = np.zeros((len(r), 3))
                     v[moved] = np.column_stack([rng.uniform(vx_lo, vx_hi, k), rng.uniform(vy_lo, vy_hi, k),
                                                 np.full(k, vz)])
-                    state = I.teleport(scene, params, state, moved, x, np.arange(n) >= inserted + k, v)
+                    state = I.teleport(scene, params, state, moved, x, index >= inserted + k, v)
                     inserted += k
                     if bar is not None:
                         bar.update(k)
@@ -279,18 +330,19 @@ def _escaped(config, scene, params, state) -> int:
     if config.container != "box":
         c = np.asarray(scene.walls[1].center)
         rho = np.hypot(x[:, 0] - c[0], x[:, 1] - c[1])
-        out |= rho > np.array([config.inner_radius(max(z, 0.0), 0.0) for z in x[:, 2]])
+        out |= rho > np.array([config.inner_radius(max(z, 0.0), 0.0, lined=False) for z in x[:, 2]])
     return int(out.sum())
 
 
 def measure(pack: Pack) -> dict:
     """The packing's numbers (JSON-ready): n, container, pour_rate (None: all at once),
     phi (bulk slab BULK_MARGIN above the floor, or above a hopper's cone top z_1, to
-    BULK_MARGIN below the top, the TOP_QUANTILE of centre heights, over the whole
-    footprint; NaN if the pile is thinner), z_mean, z_mean_no_rattlers, rattler_fraction
-    and k_min (4 frictionless, 2 frictional), pz, plastic_fraction (NaN frictionless),
-    isostatic_z, ke_per_grain {translational, rotational} (mg d), settled and
-    settled_reason, time_tau (settling time), z_top."""
+    BULK_MARGIN below the top, the TOP_QUANTILE of the mobile grains' centre heights,
+    over the whole footprint, a rough wall's lining included; NaN if the pile is
+    thinner), z_mean, z_mean_no_rattlers, rattler_fraction and k_min (4 frictionless, 2
+    frictional), pz, plastic_fraction (NaN frictionless), isostatic_z, ke_per_grain
+    {translational, rotational} (mg d), settled and settled_reason, time_tau (settling
+    time), z_top."""
     scene, params, state = pack.scene, pack.params, pack.state
     net = A.contact_network(scene, params, state)
     frictional = scene.friction
@@ -300,8 +352,8 @@ def measure(pack: Pack) -> dict:
         f_n = np.concatenate([net["pair_fn"], net["wall_fn"]])
         f_t = np.concatenate([net["pair_ft"], net["wall_ft"]])
         _, plastic = A.mobilisation(f_t, f_n, float(params.tangential.mu))
-    z = np.asarray(state.position)[:, 2]
-    z_top = float(np.quantile(z, TOP_QUANTILE))
+    z = np.asarray(state.position)[~np.asarray(state.frozen), 2]
+    z_top = float(np.quantile(z, TOP_QUANTILE)) if len(z) else float("nan")
     lo, hi = pack.config.cone_top + BULK_MARGIN, z_top - BULK_MARGIN
     phi = A.slab_packing_fraction(state.position, state.radius, lo, hi, pack.config.area) if hi > lo else float("nan")
     trans, rot = (float(e) / pack.config.n for e in A.kinetic_energy(state))

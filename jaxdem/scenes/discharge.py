@@ -63,12 +63,13 @@ def open_orifice(params):
 
 def _top_sampler(config, x, present):
     """Candidate spots on top of the pile: uniform over the cylinder's cross-section
-    (CLEARANCE from the wall), 1 + p to 2 + p d above the highest present grain."""
+    (CLEARANCE from the wall or its lining), 1 + p to 2 + p d above the highest present
+    grain."""
     c = 0.5 * config.diameter + 1.0
     z = (x[present, 2].max() if present.any() else 0.0) + 1.0 + config.polydispersity
 
     def sample(rng, radius):
-        rho = (0.5 * config.diameter - radius - I.CLEARANCE) * np.sqrt(rng.random())
+        rho = config.inner_radius(z, radius + I.CLEARANCE) * np.sqrt(rng.random())
         phi = 2 * np.pi * rng.random()
         return np.array([c + rho * np.cos(phi), c + rho * np.sin(phi), z + rng.random()])
     return sample
@@ -93,18 +94,20 @@ def discharge(pack: Pack, time: float, interval: float = 0.1, mode: Mode = "recy
     params = open_orifice(pack.params)
     rng = np.random.default_rng([seed, 7])
     state = initial_forces(scene, params, pack.state)  # without the shutter
-    parked = np.zeros(config.n, bool)
+    lining = np.asarray(pack.state.frozen)  # a rough hopper's wall grains
+    parked = np.zeros(len(lining), bool)
     r, mass = np.asarray(state.radius), np.asarray(state.mass)
     times, counts, masses, total, total_mass = [], [], [], 0, 0.0
     for i in range(intervals):
         state, _, _ = run(scene, params, state, steps, chunk=steps)
         x = np.asarray(state.position)
-        out = (x[:, 2] < -EXIT_DEPTH) & ~parked
+        out = (x[:, 2] < -EXIT_DEPTH) & ~parked & ~lining
         if out.any():
             total, total_mass = total + int(out.sum()), total_mass + float(mass[out].sum())
             x = x.copy()
             if mode == "recycle":
-                spots = I.free_spots(rng, _top_sampler(config, x, ~out), x, r, ~out, r[out], attempts=10_000)
+                spots = I.free_spots(rng, _top_sampler(config, x, ~out & ~lining), x, r, ~out, r[out],
+                                     attempts=10_000)
                 if len(spots) < out.sum():
                     raise RuntimeError(f"no free spot on top of the pile for {out.sum() - len(spots)} recycled "
                                        "grains (the silo is full to its top?)")
@@ -112,7 +115,7 @@ def discharge(pack: Pack, time: float, interval: float = 0.1, mode: Mode = "recy
             else:
                 x[out] = I.park_sites(scene, int(parked.sum()), int(out.sum()))
                 parked = parked | out
-            state = I.teleport(scene, params, state, out, x, parked)
+            state = I.teleport(scene, params, state, out, x, parked | lining)
         times.append((i + 1) * steps * dt)
         counts.append(total)
         masses.append(total_mass)
@@ -124,10 +127,12 @@ def discharge(pack: Pack, time: float, interval: float = 0.1, mode: Mode = "recy
 
 def counts(run: Discharge) -> dict:
     """Grains by where they are, from the positions: inside (above the exit height, in
-    the hopper or falling through the orifice), parked (removed), recycled (discharged
-    and put back), and whether in = out + inside holds."""
+    the hopper or falling through the orifice; a rough wall's lining not counted),
+    parked (removed), recycled (discharged and put back), and whether in = out + inside
+    holds."""
     x, parked = np.asarray(run.state.position), run.parked
-    inside = int(np.sum((x[:, 2] >= -EXIT_DEPTH) & ~parked))
+    lining = np.asarray(run.state.frozen) & ~parked
+    inside = int(np.sum((x[:, 2] >= -EXIT_DEPTH) & ~parked & ~lining))
     n_discharged = int(run.discharged[-1]) if len(run.discharged) else 0
     removed = int(parked.sum())
     recycled = n_discharged - removed
@@ -141,8 +146,9 @@ def measure(run: Discharge, transient: float = TRANSIENT, blocks: int = BLOCKS) 
     first `transient` fraction of the rest (`analysis.discharge_rate`) over rate_window
     (tau); n_discharged; clogged (`analysis.clogged`: nothing left during the last
     CLOG_TIME tau; None for runs shorter than 2 CLOG_TIME); series (time and
-    cumulative discharged grains per interval); the counts; the orifice, diameter and
-    half-angle; time_tau; mode; and phi_bulk of the pack before opening."""
+    cumulative discharged grains per interval); the counts; the orifice (and
+    free_orifice, narrower with a rough lining), rough, diameter and half-angle;
+    time_tau; mode; and phi_bulk of the pack before opening."""
     rate, sem = A.discharge_rate(run.time, run.discharged, transient, blocks)
     mass_rate, mass_sem = A.discharge_rate(run.time, run.discharged_mass, transient, blocks)
     c = run.pack.config
@@ -153,5 +159,6 @@ def measure(run: Discharge, transient: float = TRANSIENT, blocks: int = BLOCKS) 
                 clogged=A.clogged(np.concatenate([[0.0], run.time]), np.concatenate([[0], run.discharged]),
                                   CLOG_TIME),
                 series=dict(time=run.time.tolist(), discharged=run.discharged.tolist()),
-                orifice=c.orifice, diameter=c.diameter, half_angle=c.half_angle, mode=run.mode,
+                orifice=c.orifice, free_orifice=c.free_orifice, rough=c.rough, diameter=c.diameter,
+                half_angle=c.half_angle, mode=run.mode,
                 time_tau=float(run.time[-1]), transient=transient, phi_bulk=measure_pack(run.pack)["phi"])
