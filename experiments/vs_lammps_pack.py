@@ -9,8 +9,10 @@ mu = 0.5, dt = 1e-4) with gravity (0, 0, -1). LAMMPS: `pair_style gran/hooke/his
 jaxdem: the same law with `integrator="lammps"` (LAMMPS's velocity Verlet), float64.
 Both final states are measured by the same code (`scenes.container.measure`: bulk phi,
 coordination with and without rattlers, rattler fraction, translational kinetic energy
-per grain); the LAMMPS state is read back from its dump (`io.read_lammps_dump`) with
-zero contact history, so its plastic fraction is not comparable and not shown. The
+per grain); the LAMMPS state is read back from its dump (`io.read_lammps_dump`; written
+with 17 significant digits: LAMMPS's default 6 would move grains by 1e-4 d, more than
+the overlaps of a settled pile, and the contacts counted would be wrong) with zero
+contact history, so its plastic fraction is not comparable and not shown. The
 trajectories are chaotic, so the comparison is statistical: several fills (seeds) per
 code, each code's mean and spread next to each other.
 
@@ -66,7 +68,7 @@ fix floor all wall/gran hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1 zpla
 timestep {DT!r}
 thermo 10000
 run {steps}
-write_dump all custom final.dump id type radius x y z vx vy vz omegax omegay omegaz modify sort id
+write_dump all custom final.dump id type radius x y z vx vy vz omegax omegay omegaz modify sort id format float %.17g
 """
 
 
