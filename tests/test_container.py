@@ -75,6 +75,22 @@ def test_poured_silo_settles_inside_at_the_rate():
     assert np.all(np.asarray(early.state.position)[frozen, 2] < -40)  # parked below, out of the flow
 
 
+def test_walled_box_poured_by_volume_fraction():
+    """A box closed by side walls, poured in batches at volume fraction 0.2 of the 4 x 4 x 3
+    d insertion layer (batch = int(0.2 x 48 / (pi/6)) = 18 grains, one per fall time
+    sqrt(6) tau from rest): every grain inside the walls, settled; the pour took at least
+    the batches' schedule, ceil(60/18) - 1 fall times."""
+    config = P.PackConfig("box", n=60, lx=4.0, ly=4.0, side_walls=True, pour_fraction=0.2)
+    assert int(0.2 * 48 / (np.pi / 6)) == 18
+    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=40_000)
+    m = P.measure(pack)
+    x = np.asarray(pack.state.position)
+    assert m["settled"], m["settled_reason"]
+    assert np.all((x[:, :2] >= 0.5 - 0.01) & (x[:, :2] <= 3.5 + 0.01)) and np.all(x[:, 2] > 0.5 - 0.01)
+    assert m["time_tau"] >= 3 * np.sqrt(6.0) and m["pour_fraction"] == 0.2
+    assert not pack.scene.periodic[0] and len(pack.scene.walls) == 5
+
+
 def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
     for argv, message in ((["--n", "0"], "--n must be a whole number >= 1"),
                           (["--container", "box", "--diameter", "5"], "--diameter has no effect with --container box"),
@@ -82,6 +98,9 @@ def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
                           (["--diameter", "2", "--container", "cylinder"], "--diameter must be >= 3"),
                           (["--dt", "0.01"], "dt must be <= t_c/5"),
                           (["--pour-velocity", "0,0,0,0,-1"], "--pour-velocity needs --pour-rate"),
+                          (["--pour-rate", "5", "--pour-fraction", "0.1"], "two ways to pour: give one"),
+                          (["--pour-fraction", "0.5"], "--pour-fraction must be in (0, 0.3]"),
+                          (["--container", "cylinder", "--side-walls"], "--side-walls has no effect"),
                           (["--pour-rate", "-1"], "--pour-rate must be > 0"),
                           (["--container", "box", "--orifice", "3"], "--orifice has no effect"),
                           (["--container", "hopper", "--diameter", "6", "--orifice", "6"], "--orifice must be < "

@@ -208,6 +208,9 @@ def _pour_arguments(c, out):
     c.add_argument("--pour-rate", type=_real(0.0, low_open=True), default=None,
                    help="pour the grains at this rate (grains/tau), > 0, from a 3 d layer above the loose fill's "
                         "top (LAMMPS fix pour); default: all at once on a loose lattice")
+    c.add_argument("--pour-fraction", type=_real(0.0, 0.3, low_open=True), default=None,
+                   help="pour in batches filling the insertion layer to this volume fraction, in (0, 0.3], one "
+                        "batch per fall time through it (LAMMPS fix pour vol); instead of --pour-rate")
     c.add_argument("--pour-velocity", type=_pour_velocity, default=None,
                    help="velocities of poured grains, uniform: vx_lo,vx_hi,vy_lo,vy_hi,vz (d/tau; LAMMPS fix pour "
                         "vel; default 0,0,0,0,0)")
@@ -338,6 +341,8 @@ def build_parser():
     c.add_argument("--n", type=_whole(1), default=2000, help="number of grains, >= 1")
     c.add_argument("--lx", type=_real(3.5), default=None, help="box length (d), >= 3.5 (default: 10; box only)")
     c.add_argument("--ly", type=_real(3.5), default=None, help="box width (d), >= 3.5 (default: 10; box only)")
+    c.add_argument("--side-walls", action="store_true",
+                   help="close the box with flat walls at x = 0, lx and y = 0, ly (default: periodic in x, y)")
     c.add_argument("--diameter", type=_real(3.0), default=None,
                    help="silo inner diameter (d), >= 3 (default: 10; cylinder and hopper)")
     _hopper_arguments(c, default=None)
@@ -632,12 +637,18 @@ def _pack_config(args, container):
         raise UsageError(f"--orifice must be < --diameter = {diameter:g} d, got {orifice:g}")
     if args.rough and container == "box":
         raise UsageError("--rough has no effect with --container box (it lines round walls)")
-    if args.pour_velocity is not None and args.pour_rate is None:
-        raise UsageError("--pour-velocity needs --pour-rate (the all-at-once fill starts at rest)")
+    side_walls = getattr(args, "side_walls", False)
+    if side_walls and container != "box":
+        raise UsageError(f"--side-walls has no effect with --container {container} (it closes a box)")
+    if args.pour_rate is not None and args.pour_fraction is not None:
+        raise UsageError("--pour-rate and --pour-fraction are two ways to pour: give one")
+    if args.pour_velocity is not None and args.pour_rate is None and args.pour_fraction is None:
+        raise UsageError("--pour-velocity needs --pour-rate or --pour-fraction (the all-at-once fill starts at rest)")
     return dict(container=container, n=args.n, lx=getattr(args, "lx", None) or 10.0,
                 ly=getattr(args, "ly", None) or 10.0, diameter=diameter, orifice=orifice,
                 half_angle=args.half_angle or 30.0 if container == "hopper" else 30.0,
                 polydispersity=args.polydispersity, seed=args.seed, pour_rate=args.pour_rate, rough=args.rough,
+                pour_fraction=args.pour_fraction, side_walls=side_walls,
                 pour_velocity=args.pour_velocity or (0.0,) * 5)
 
 

@@ -1,6 +1,7 @@
 """Packings poured into a container and settled under gravity (Silbert et al. 2002).
 
-Containers: "box", a periodic box in x and y over a flat floor at z = 0; "cylinder", a
+Containers: "box", a periodic box in x and y (or one closed by flat side walls) over a
+flat floor at z = 0; "cylinder", a
 vertical cylinder of diameter D (`walls.CylinderWall`) over the same floor; "hopper",
 that cylinder above a cone (`walls.ConeWall`, half-angle a from the vertical) narrowing
 to a circular orifice of diameter d_o at z = 0, closed by the floor (the shutter that
@@ -39,6 +40,7 @@ BULK_MARGIN = 2.0  # d: the bulk slab starts this far above the floor and ends t
 TOP_QUANTILE = 0.98  # the pile's top: this quantile of the grain centres' heights
 POUR_LAYER = 3.0  # d: height of the pour's insertion region, 1 d above the all-at-once fill's top
 POUR_INTERVAL = 0.1  # tau between insertions
+MAX_POUR_FRACTION = 0.3  # random sequential insertion fills space up to ~0.38; beyond 0.3 it slows down
 LINING = 1.0  # d: diameter of the frozen grains lining rough walls, and their spacing
 
 
@@ -79,10 +81,12 @@ def lining(config, top):
 class PackConfig:
     """What is poured where: n grains, container "box" (lx x ly, periodic), "cylinder"
     (inner diameter) or "hopper" (diameter, orifice diameter, cone half_angle in degrees
-    from the vertical), polydispersity p, seed; all at once (pour_rate None) or poured
-    at pour_rate grains per tau with velocities uniform in pour_velocity = (vx_lo,
-    vx_hi, vy_lo, vy_hi, vz) (d/tau; LAMMPS `fix pour ... vel`); round walls flat, or
-    rough: lined with frozen unit grains (`lining`)."""
+    from the vertical), polydispersity p, seed; all at once, or poured at pour_rate
+    grains per tau, or in batches filling the insertion region to pour_fraction (LAMMPS
+    `fix pour ... vol`), with velocities uniform in pour_velocity = (vx_lo, vx_hi,
+    vy_lo, vy_hi, vz) (d/tau; LAMMPS `vel`); round walls flat, or
+    rough: lined with frozen unit grains (`lining`); a box periodic in x and y, or closed
+    by flat side walls (side_walls: planes at x = 0, lx and y = 0, ly)."""
 
     container: Container = "box"
     n: int = 2000
@@ -94,8 +98,10 @@ class PackConfig:
     polydispersity: float = 0.0
     seed: int = 0
     pour_rate: Optional[float] = None
+    pour_fraction: Optional[float] = None
     pour_velocity: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
     rough: bool = False
+    side_walls: bool = False
 
     def __post_init__(self):
         if self.container not in CONTAINERS:
@@ -111,6 +117,11 @@ class PackConfig:
             raise ValueError(f"polydispersity must be in [0, 0.5), got {self.polydispersity}")
         if self.pour_rate is not None and not (math.isfinite(self.pour_rate) and self.pour_rate > 0):
             raise ValueError(f"pour_rate must be > 0 grains per tau (or None: all at once), got {self.pour_rate}")
+        if self.pour_fraction is not None:
+            if self.pour_rate is not None:
+                raise ValueError("give pour_rate or pour_fraction, not both")
+            if not 0.0 < self.pour_fraction <= MAX_POUR_FRACTION:
+                raise ValueError(f"pour_fraction must be in (0, {MAX_POUR_FRACTION:g}], got {self.pour_fraction}")
         v = tuple(float(c) for c in self.pour_velocity)
         if len(v) != 5 or not all(map(math.isfinite, v)) or v[0] > v[1] or v[2] > v[3]:
             raise ValueError("pour_velocity must be 5 finite numbers vx_lo <= vx_hi, vy_lo <= vy_hi, vz, got "
@@ -118,6 +129,8 @@ class PackConfig:
         object.__setattr__(self, "pour_velocity", v)
         if self.rough and self.container == "box":
             raise ValueError("rough walls line a cylinder or hopper (the box has no round wall)")
+        if self.side_walls and self.container != "box":
+            raise ValueError(f"side_walls close a box, not a {self.container}")
         if self.container == "hopper":
             if not 1.0 <= self.orifice < self.diameter:
                 raise ValueError(f"orifice must be in [1, diameter = {self.diameter:g}) d, got {self.orifice}")
@@ -204,6 +217,11 @@ def _scene(config, box_z, normal, friction, tangential_damping, integrator, limi
     common = dict(normal=normal, friction=friction, tangential_damping=tangential_damping, rotation=friction,
                   limit_damping=limit_damping, max_diameter=d_max, integrator=integrator,
                   monodisperse=config.polydispersity == 0, frozen_grains=False, rolling=rolling, twisting=twisting)
+    if config.container == "box" and config.side_walls:
+        walls = (PlaneWall(), PlaneWall((1.0, 0.0, 0.0)), PlaneWall((-1.0, 0.0, 0.0)), PlaneWall((0.0, 1.0, 0.0)),
+                 PlaneWall((0.0, -1.0, 0.0)))
+        return (Scene(box=(config.lx, config.ly, box_z), boundary="free", walls=walls, **common),
+                [0.0, 0.0, -config.lx, 0.0, -config.ly])
     if config.container == "box":
         return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", walls=(PlaneWall(),), **common), [0.0]
     c = 0.5 * config.diameter + 1.0
@@ -228,7 +246,7 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     spacing = FILL_SPACING * (1.0 + p)
     rng = np.random.default_rng([config.seed, 3])
     position, top = _sites(config, rng, spacing)
-    box_z = top + 2.0 if config.pour_rate is None else top + 2.0 + POUR_LAYER
+    box_z = top + 2.0 + (POUR_LAYER if config.pour_rate or config.pour_fraction else 0.0)
     scene, offsets = _scene(config, float(np.ceil(box_z)), normal, friction,
                             bool(np.any(np.asarray(gamma_t) != 0)), integrator, limit_damping, rolling, twisting)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
@@ -236,7 +254,7 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     extremes = np.array([1.0 - p, 1.0 + p])
     V.check_time_step(scene, params, extremes ** 3, 0.5 * extremes, np.zeros(2, bool), force=force_dt)
     diam = rng.uniform(1.0 - p, 1.0 + p, config.n) if p > 0 else np.ones(config.n)
-    poured = config.pour_rate is not None
+    poured = config.pour_rate is not None or config.pour_fraction is not None
     if poured:
         position = I.park_sites(scene, 0, config.n)  # grains not yet poured wait parked
     wall = lining(config, top + 1.0) if config.rough else np.zeros((0, 3))
@@ -267,21 +285,37 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
 
 
 def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
-    """Pours the parked grains: every POUR_INTERVAL tau, rate x elapsed time of them (in
-    index order) are put at free spots of the insertion region (the container's
-    cross-section, z_low to z_low + POUR_LAYER; `insertion.free_spots`) with velocities
-    drawn from config.pour_velocity; those that find no spot wait for the next interval.
-    Returns (state, steps run, grains still waiting at max_steps)."""
+    """Pours the parked grains (in index order) at free spots of the insertion region
+    (the container's cross-section, z_low to z_low + POUR_LAYER; `insertion.free_spots`)
+    with velocities drawn from config.pour_velocity. Every POUR_INTERVAL tau the grains
+    due are inserted: rate x the elapsed time, or (pour_fraction) batches of
+    pour_fraction x the region's volume / a grain's mean volume, one batch each time a
+    grain starting at vz falls the region's height under g (LAMMPS `fix pour`'s rule);
+    those that find no spot wait for the next interval. Returns (state, steps run,
+    grains still waiting at max_steps)."""
     n, dt = config.n, float(params.dt)
     every = max(1, int(round(POUR_INTERVAL / dt)))
     vx_lo, vx_hi, vy_lo, vy_hi, vz = config.pour_velocity
     r = np.asarray(state.radius)
     c = 0.5 * config.diameter + 1.0
     index = np.arange(len(r))  # the pour's n grains first, then the lining (frozen throughout)
+    if config.pour_fraction is not None:
+        inner = config.inner_radius(z_low, 0.0)
+        area = config.lx * config.ly if inner is None else np.pi * inner ** 2
+        grain = np.pi / 6.0 * np.mean((2 * r[:n]) ** 3)
+        batch = max(1, int(config.pour_fraction * area * POUR_LAYER / grain))
+        fall = vz + np.sqrt(vz * vz + 2.0 * POUR_LAYER)  # tau to fall the region's height from vz, g = 1
+
+        def due_by(t):
+            return batch * (1 + int(t / fall))
+    else:
+        def due_by(t):
+            return int(config.pour_rate * (t + every * dt))  # due by the end of this interval
 
     def sample(rng, radius):
-        if config.container == "box":  # periodic: clear of the edges, so inserted grains never overlap across
-            xy = radius + rng.random(2) * (np.array([config.lx, config.ly]) - 2 * radius)
+        if config.container == "box":  # clear of the edges: of the side walls, or (periodic) of the images
+            gap = radius + (I.CLEARANCE if config.side_walls else 0.0)
+            xy = gap + rng.random(2) * (np.array([config.lx, config.ly]) - 2 * gap)
         else:
             rho = config.inner_radius(z_low + POUR_LAYER, radius + I.CLEARANCE) * np.sqrt(rng.random())
             phi = 2 * np.pi * rng.random()
@@ -295,12 +329,12 @@ def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
         bar = tqdm(total=n, desc="pouring", unit="grain", dynamic_ncols=True)
     try:
         while inserted < n and steps < max_steps:
-            due = min(n, int(config.pour_rate * (steps + every) * dt)) - inserted
+            due = min(n, due_by(steps * dt)) - inserted
             if due > 0:
                 x = np.asarray(state.position)
                 present = (index < inserted) | (index >= n)
                 spots = I.free_spots(rng, sample, x, r, present, r[inserted:inserted + due],
-                                     wrap=(config.lx, config.ly) if config.container == "box" else None)
+                                     wrap=(config.lx, config.ly) if scene.periodic[0] else None)
                 k = len(spots)
                 if k:
                     moved = (index >= inserted) & (index < inserted + k)
@@ -327,6 +361,8 @@ def _escaped(config, scene, params, state) -> int:
     parked grains of an unfinished pour not counted)."""
     x = np.asarray(state.position)[~np.asarray(state.frozen)]
     out = x[:, 2] < 0.0
+    if config.side_walls:
+        out |= (x[:, 0] < 0) | (x[:, 0] > config.lx) | (x[:, 1] < 0) | (x[:, 1] > config.ly)
     if config.container != "box":
         c = np.asarray(scene.walls[1].center)
         rho = np.hypot(x[:, 0] - c[0], x[:, 1] - c[1])
@@ -335,7 +371,8 @@ def _escaped(config, scene, params, state) -> int:
 
 
 def measure(pack: Pack) -> dict:
-    """The packing's numbers (JSON-ready): n, container, pour_rate (None: all at once),
+    """The packing's numbers (JSON-ready): n, container, pour_rate and pour_fraction
+    (None: all at once),
     phi (bulk slab BULK_MARGIN above the floor, or above a hopper's cone top z_1, to
     BULK_MARGIN below the top, the TOP_QUANTILE of the mobile grains' centre heights,
     over the whole footprint, a rough wall's lining included; NaN if the pile is
@@ -357,7 +394,8 @@ def measure(pack: Pack) -> dict:
     lo, hi = pack.config.cone_top + BULK_MARGIN, z_top - BULK_MARGIN
     phi = A.slab_packing_fraction(state.position, state.radius, lo, hi, pack.config.area) if hi > lo else float("nan")
     trans, rot = (float(e) / pack.config.n for e in A.kinetic_energy(state))
-    return dict(n=pack.config.n, container=pack.config.container, pour_rate=pack.config.pour_rate, phi=phi,
+    return dict(n=pack.config.n, container=pack.config.container, pour_rate=pack.config.pour_rate,
+                pour_fraction=pack.config.pour_fraction, phi=phi,
                 z_mean=co["z_mean"], z_mean_no_rattlers=co["z_mean_no_rattlers"],
                 rattler_fraction=co["rattler_fraction"], k_min=co["k_min"], pz=co["pz"].tolist(),
                 plastic_fraction=plastic,
