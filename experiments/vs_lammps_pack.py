@@ -16,9 +16,14 @@ contact history, so its plastic fraction is not comparable and not shown. The
 trajectories are chaotic, so the comparison is statistical: several fills (seeds) per
 code, each code's mean and spread next to each other.
 
+Before the chaos: `--trajectory` runs both codes from the first fill for 2,000, 5,000,
+10,000 and 20,000 steps (the floor contacts start at ~3,000) and compares every grain's
+position, velocity and spin (experiments/results/vs_lammps_pack_trajectory.md).
+
 Writes experiments/results/vs_lammps_pack.{json,md}. Without `lmp` it says so and stops.
 
-Run: python experiments/vs_lammps_pack.py [--seeds 3] [--results DIR]   (~15 min on 2 cores)
+Run: python experiments/vs_lammps_pack.py [--seeds 3] [--trajectory] [--results DIR]
+(~15 min on 2 cores; --trajectory alone ~2 min)
 """
 from __future__ import annotations
 
@@ -79,29 +84,56 @@ def measured(pack, state, steps):
     return P.measure(dataclasses.replace(pack, state=state, steps=steps, settled=settled, reason=reason))
 
 
-def one(seed, lmp):
-    start = P.build(P.PackConfig("box", n=N, lx=LX, ly=LX, seed=seed), k_n=K_N, gamma_n=GAMMA_N, mu=MU, dt=DT,
-                    integrator="lammps", max_steps=0, dtype=jax.numpy.float64)
-    t0 = time.perf_counter()
-    state, _, _ = jd.run(start.scene, start.params, start.state, STEPS, chunk=10_000)
-    jax_s = time.perf_counter() - t0
-    ours = measured(start, state, STEPS)
+def start_of(seed):
+    return P.build(P.PackConfig("box", n=N, lx=LX, ly=LX, seed=seed), k_n=K_N, gamma_n=GAMMA_N, mu=MU, dt=DT,
+                   integrator="lammps", max_steps=0, dtype=jax.numpy.float64)
+
+
+def run_lammps(lmp, start, steps):
+    """LAMMPS from `start` for `steps`: (final dump frame, wall seconds)."""
     with tempfile.TemporaryDirectory() as tmp:
         io.write_lammps_data(os.path.join(tmp, "pack.data"), start.state, start.scene)
         with open(os.path.join(tmp, "in.pack"), "w") as f:
-            f.write(lammps_input(STEPS))
+            f.write(lammps_input(steps))
         t0 = time.perf_counter()
         proc = subprocess.run([lmp, "-in", "in.pack", "-log", "log.lammps", "-screen", "none"], cwd=tmp,
                               capture_output=True, text=True)
-        lmp_s = time.perf_counter() - t0
+        wall = time.perf_counter() - t0
         if proc.returncode != 0:
             log = open(os.path.join(tmp, "log.lammps")).read() if os.path.exists(os.path.join(tmp, "log.lammps")) \
                 else ""
             raise RuntimeError(f"LAMMPS failed:\n{log[-2000:]}\n{proc.stderr[-2000:]}")
-        frame = io.read_lammps_dump(os.path.join(tmp, "final.dump"))[-1]
-    x = np.column_stack([frame["x"], frame["y"], frame["z"]])
-    v = np.column_stack([frame["vx"], frame["vy"], frame["vz"]])
-    w = np.column_stack([frame["omegax"], frame["omegay"], frame["omegaz"]])
+        return io.read_lammps_dump(os.path.join(tmp, "final.dump"))[-1], wall
+
+
+def _arrays(frame):
+    return tuple(np.column_stack([frame[f"{p}{a}"] for a in "xyz"]) for p in ("", "v", "omega"))
+
+
+def trajectory(lmp, steps_list=(2000, 5000, 10_000, 20_000)):
+    """Largest per-grain differences of position (minimum image), velocity and spin
+    after each number of steps, both codes from the first fill."""
+    start = start_of(0)
+    rows = []
+    for steps in steps_list:
+        state, _, _ = jd.run(start.scene, start.params, start.state, steps, chunk=steps)
+        x, v, w = _arrays(run_lammps(lmp, start, steps)[0])
+        dx = np.asarray(state.position) - x
+        dx[:, :2] -= LX * np.round(dx[:, :2] / LX)
+        rows.append(dict(steps=steps, dx=float(np.abs(dx).max()),
+                         dv=float(np.abs(np.asarray(state.velocity) - v).max()),
+                         dw=float(np.abs(np.asarray(state.angular_velocity) - w).max()), z_min=float(x[:, 2].min())))
+    return rows
+
+
+def one(seed, lmp):
+    start = start_of(seed)
+    t0 = time.perf_counter()
+    state, _, _ = jd.run(start.scene, start.params, start.state, STEPS, chunk=10_000)
+    jax_s = time.perf_counter() - t0
+    ours = measured(start, state, STEPS)
+    frame, lmp_s = run_lammps(lmp, start, STEPS)
+    x, v, w = _arrays(frame)
     lstate = jd.init_state(start.scene, start.params, x, frame["radius"], mass=np.ones(N), velocity=v,
                            angular_velocity=w, dtype=jax.numpy.float64)
     theirs = measured(start, lstate, STEPS)
@@ -112,6 +144,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=3, help="fills per code (>= 2)")
     ap.add_argument("--results", default=None, help="folder for the results (default experiments/results)")
+    ap.add_argument("--trajectory", action="store_true", help="only the per-grain comparison of the first steps")
     args = ap.parse_args()
     if args.seeds < 2:
         ap.error("--seeds must be >= 2 (a spread needs two fills)")
@@ -120,6 +153,18 @@ def main():
         print("LAMMPS (lmp) not found: nothing to compare (apt-get install lammps)")
         return
     machine = machine_info()
+    if args.trajectory:
+        rows = trajectory(lmp)
+        lines = ["# A packing's first steps against LAMMPS, grain by grain", "",
+                 f"The first fill of `experiments/vs_lammps_pack.py` (N = {N}), both codes from the same start; the "
+                 "largest difference over the grains after each number of steps (the lowest layer reaches the floor "
+                 "after ~3,000). `python experiments/vs_lammps_pack.py --trajectory` regenerates this file.", "",
+                 *machine_lines(machine), ""]
+        lines += table(["steps", "max |dx| (d)", "max |dv| (d/tau)", "max |dw| (1/tau)", "lowest z (d)"],
+                       [[r["steps"], f"{r['dx']:.2g}", f"{r['dv']:.2g}", f"{r['dw']:.2g}", f"{r['z_min']:.4f}"]
+                        for r in rows])
+        print(write_text(results_path("vs_lammps_pack_trajectory.md", args.results), "\n".join(lines) + "\n"))
+        return
     runs = []
     for seed in range(args.seeds):
         runs.append(one(seed, lmp))
