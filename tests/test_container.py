@@ -41,6 +41,10 @@ def test_box_pack_settles_and_reports(tmp_path, capsys):
     assert 3.5 < res["z_mean_no_rattlers"] < 7 and 0.5 < res["phi"] < 0.66  # a loose frictional packing
     with h5py.File(out, "r") as f:
         assert f.attrs["job"] == "pack" and json.loads(f["final"].attrs["summary"])["settled"]
+    assert main(["plot", str(out), "--json"]) == 0  # P(z), g(r), P(f), P(zeta), phi(z) from the stored state
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["figures"]
+    assert [p.endswith("pack_pack.png") for p in figures] == [True]
+    assert open(figures[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 def test_silo_pack_stopped_early_is_not_settled():

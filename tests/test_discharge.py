@@ -155,6 +155,9 @@ def test_discharge_cli_and_refusals(tmp_path, capsys):
         assert key in res, key
     assert res["conserved"] and len(res["series"]["time"]) == 40
     assert res["series"]["discharged"][-1] == res["n_discharged"]
+    assert main(["plot", str(out), "--json"]) == 0  # discharged mass against time
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["figures"]
+    assert len(figures) == 1 and open(figures[0], "rb").read(4) == b"\x89PNG"
     for argv, message in ((["--orifice", "6"], "--orifice must be < --diameter = 5"),
                           (["--half-angle", "85"], "--half-angle must be in [10, 80]"),
                           (["--time", "1"], "--time must be >= 2"),
