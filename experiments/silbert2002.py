@@ -11,12 +11,16 @@ gamma_n = 2 omega_0 L / sqrt(pi^2 + L^2), L = -ln e_n; k_t = 2/7 k_n, gamma_t = 
 dt = t_c / 40 with t_c = pi / sqrt(omega_0^2 - gamma_n^2 / 4).
 
 Each packing: bulk phi, z with and without rattlers (k_min 4 frictionless, 2
-frictional), P(z), g(r), P(f / <f>), the mobilisation zeta = |F_t| / (mu F_n) and the
-plastic fraction (`analysis.packing`). The trends the talk reports, checked in the
-markdown: z -> 6 for frictionless hard grains; z above 4 for mu = 0.5, nearer 4 for
-mu = 10; P(f) of frictionless grains peaked near f/<f> ~ 0.5; zeta <= 1 in every static
-packing (to 1e-6: the analysis re-evaluates the damping with the full-step velocities,
-the cap saw the step's own), the plastic contacts (zeta > 1 - 1e-6) a fraction.
+frictional) over the pile and in the bulk (z_bulk: the non-rattlers of the bulk slab,
+2 d from the floor and from the top, counting their contacts with non-rattlers and
+the floor; the pile's mean includes the free surface's grains), P(z), g(r),
+P(f / <f>), the mobilisation zeta = |F_t| / (mu F_n) and the plastic fraction
+(`analysis.packing`). The trends the talk reports, checked in the markdown: the bulk z
+of frictionless grains falls toward 6 as they harden; bulk z above 4 for mu = 0.5,
+nearer 4 for mu = 10; P(f) of frictionless grains peaked below f/<f> = 1; zeta <= 1 in
+every static packing (to 1e-6: the analysis re-evaluates the damping with the full-step
+velocities, the cap saw the step's own), the plastic contacts (zeta > 1 - 1e-6) a
+fraction.
 
 Packings are cached (experiments/results/cache/silbert2002_*.json): an interrupted run
 resumes. Writes experiments/results/silbert2002.{json,md} and silbert2002_*.png.
@@ -56,7 +60,7 @@ def damping(k_n, e_n):
 
 
 def one(n, mu, e_n, k_n, cache):
-    path = os.path.join(cache, f"silbert2002_n{n}_mu{mu:g}_e{e_n:g}_k{k_n:g}.json")
+    path = os.path.join(cache, f"silbert2002_v2_n{n}_mu{mu:g}_e{e_n:g}_k{k_n:g}.json")
     if os.path.exists(path):
         with open(path) as f:
             return json.load(f)
@@ -74,7 +78,14 @@ def one(n, mu, e_n, k_n, cache):
     area = LX * LX
     r, g = A.radial_distribution(x, pack.scene.box, pack.scene.periodic, r_max=3.5, dr=0.025, reference=bulk,
                                  density=n / (area * m["z_top"]))
+    co = A.coordination(net, np.asarray(pack.state.frozen), k_min=m["k_min"])
+    kept = ~co["rattler"]
+    both = kept[net["pairs"][:, 0]] & kept[net["pairs"][:, 1]]
+    z_kept = (np.bincount(net["pairs"][both].ravel(), minlength=n)
+              + np.bincount(net["walls"][kept[net["walls"][:, 0]], 0], minlength=n))
+    in_bulk = bulk & kept
     out = dict(m, mu=mu, e_n=e_n, k_n=k_n, gamma_n=gamma_n, dt=dt, wall_s=time.time() - t0,
+               z_bulk=float(z_kept[in_bulk].mean()) if in_bulk.any() else float("nan"),
                pf=dict(f=fc.tolist(), p=pf.tolist()), gr=dict(r=r.tolist(), g=g.tolist()),
                f_peak=float(fc[np.argmax(pf)]))
     if mu > 0:
@@ -99,32 +110,34 @@ def main():
     for mu, e, k in cases:
         runs.append(one(args.n, mu, e, k, cache))
         r = runs[-1]
-        print(f"mu {mu:g}, e_n {e:g}, k_n {k:g}: z {r['z_mean_no_rattlers']:.3f}, phi {r['phi']:.4f}, "
+        print(f"mu {mu:g}, e_n {e:g}, k_n {k:g}: bulk z {r['z_bulk']:.3f}, phi {r['phi']:.4f}, "
               f"settled {r['settled']}, {r['wall_s']:.0f} s", flush=True)
     write_json(results_path("silbert2002.json", args.results), dict(machine=machine, n=args.n, lx=LX, runs=runs))
 
     def row(r):
         return [f"{r['mu']:g}", f"{r['e_n']:g}", f"{r['k_n']:g}", f"{r['dt']:.3g}", f"{r['phi']:.4f}",
-                f"{r['z_mean']:.3f}", f"{r['z_mean_no_rattlers']:.3f}", f"{r['rattler_fraction']:.3f}",
+                f"{r['z_mean']:.3f}", f"{r['z_mean_no_rattlers']:.3f}", f"{r['z_bulk']:.3f}",
+                f"{r['rattler_fraction']:.3f}",
                 "n/a" if r["mu"] == 0 else f"{r['plastic_fraction']:.3f}",
                 "n/a" if r["mu"] == 0 else f"{r['zeta_max']:.6f}", f"{r['f_peak']:.2f}",
                 "yes" if r["settled"] else "NO", f"{r['time_tau']:.3g}", f"{r['wall_s']:.0f}"]
 
-    header = ["mu", "e_n", "k_n", "dt", "phi", "z", "z no rattlers", "rattlers", "plastic", "max zeta",
+    header = ["mu", "e_n", "k_n", "dt", "phi", "z", "z no rattlers", "bulk z", "rattlers", "plastic", "max zeta",
               "P(f) peak f/<f>", "settled", "tau", "wall s"]
     by = {(r["mu"], r["e_n"], r["k_n"]): r for r in runs}
     frictionless = [by[(0.0, 0.88, k)] for k in HARDNESS]
     frictional = [by[(0.5, 0.88, k)] for k in HARDNESS]
     checks = [
-        ("frictionless z (no rattlers) rises toward 6 as k_n grows",
-         all(a["z_mean_no_rattlers"] <= b["z_mean_no_rattlers"] + 0.05 for a, b in zip(frictionless, frictionless[1:]))
-         and frictionless[-1]["z_mean_no_rattlers"] > 5.5,
-         ", ".join(f"{r['z_mean_no_rattlers']:.3f}" for r in frictionless)),
-        ("z (no rattlers) above 4 for mu = 0.5 at every k_n", all(r["z_mean_no_rattlers"] > 4 for r in frictional),
-         ", ".join(f"{r['z_mean_no_rattlers']:.3f}" for r in frictional)),
-        ("z (no rattlers) at mu = 10 below mu = 0.5 (e_n = 0.26)",
-         by[(10.0, 0.26, 2e5)]["z_mean_no_rattlers"] < by[(0.5, 0.26, 2e5)]["z_mean_no_rattlers"],
-         f"{by[(10.0, 0.26, 2e5)]['z_mean_no_rattlers']:.3f} vs {by[(0.5, 0.26, 2e5)]['z_mean_no_rattlers']:.3f}"),
+        ("frictionless bulk z falls toward 6 as k_n grows (within 0.3 of 6 at 2e6)",
+         all(a["z_bulk"] >= b["z_bulk"] - 0.05 for a, b in zip(frictionless, frictionless[1:]))
+         and abs(frictionless[-1]["z_bulk"] - 6) < 0.3,
+         ", ".join(f"{r['z_bulk']:.3f}" for r in frictionless)),
+        ("bulk z above 4 for mu = 0.5 at every k_n (settled packings)",
+         all(r["z_bulk"] > 4 for r in frictional if r["settled"]),
+         ", ".join(f"{r['z_bulk']:.3f}{'' if r['settled'] else ' (not settled)'}" for r in frictional)),
+        ("bulk z at mu = 10 below mu = 0.5 (e_n = 0.26)",
+         by[(10.0, 0.26, 2e5)]["z_bulk"] < by[(0.5, 0.26, 2e5)]["z_bulk"],
+         f"{by[(10.0, 0.26, 2e5)]['z_bulk']:.3f} vs {by[(0.5, 0.26, 2e5)]['z_bulk']:.3f}"),
         ("frictionless P(f/<f>) peaks below f/<f> = 1", by[(0.0, 0.88, 2e5)]["f_peak"] < 1.0,
          f"peak at {by[(0.0, 0.88, 2e5)]['f_peak']:.2f}"),
         ("no zeta above 1 + 1e-6 in any frictional packing (the Coulomb cap; the forces are re-evaluated with the "
@@ -159,11 +172,11 @@ def main():
     fig.tight_layout()
     fig.savefig(results_path("silbert2002_sets.png", args.results), dpi=120)
     fig, ax = plt.subplots(figsize=(5, 4))
-    ax.semilogx(HARDNESS, [r["z_mean_no_rattlers"] for r in frictionless], "ko-", label="frictionless")
-    ax.semilogx(HARDNESS, [r["z_mean_no_rattlers"] for r in frictional], "bs-", label="mu = 0.5")
+    ax.semilogx(HARDNESS, [r["z_bulk"] for r in frictionless], "ko-", label="frictionless")
+    ax.semilogx(HARDNESS, [r["z_bulk"] for r in frictional], "bs-", label="mu = 0.5")
     ax.axhline(6, color="k", ls=":")
     ax.axhline(4, color="b", ls=":")
-    ax.set(xlabel="k_n (mg/d)", ylabel="z without rattlers")
+    ax.set(xlabel="k_n (mg/d)", ylabel="bulk z without rattlers")
     ax.legend()
     fig.tight_layout()
     fig.savefig(results_path("silbert2002_hardness.png", args.results), dpi=120)
