@@ -659,6 +659,20 @@ def _build_pack(args, config, material):
                       progress=not args.quiet)
 
 
+def _write_fill_run(args, job, config, scene, params, state, summary, series=None, **meta):
+    """Writes the run file of a pack or discharge job (meta: job, the fill's config as
+    JSON, float64, extras; the series if any (data, units), the state as checkpoint, the
+    summary); returns the summary with "out", the file's absolute path."""
+    from .. import io
+    meta = dict(job=job, config=json.dumps(dataclasses.asdict(config)), **meta, float64=bool(args.float64))
+    with io.RunFile(args.out, scene, params, meta=meta) as writer:
+        if series is not None:
+            writer.append_series(*series)
+        writer.write_checkpoint(state)
+        writer.write_final({}, summary)
+    return dict(summary, out=os.path.abspath(args.out))
+
+
 def _pack(args):
     """Fill, settle and measure a packing (`scenes.container`); writes the run file."""
     config = _pack_config(args, args.container)
@@ -668,12 +682,7 @@ def _pack(args):
     _check_time_step(args, material)
     from .. import io
     P, pack = _build_pack(args, config, material)
-    out = io.jsonable(P.measure(pack))
-    meta = dict(job="pack", config=json.dumps(dataclasses.asdict(pack.config)), float64=bool(args.float64))
-    with io.RunFile(args.out, pack.scene, pack.params, meta=meta) as writer:
-        writer.write_checkpoint(pack.state)
-        writer.write_final({}, out)
-    out["out"] = os.path.abspath(args.out)
+    out = _write_fill_run(args, "pack", pack.config, pack.scene, pack.params, pack.state, io.jsonable(P.measure(pack)))
     if args.json:
         print(json.dumps(out))
         return
@@ -722,14 +731,9 @@ def _discharge(args):
             bar.close()
     out = io.jsonable(D.measure(run, transient=args.transient))
     out.update(settled=pack.settled, settled_reason=pack.reason)
-    meta = dict(job="discharge", config=json.dumps(dataclasses.asdict(pack.config)), mode=args.mode,
-                float64=bool(args.float64))
-    with io.RunFile(args.out, run.scene, run.params, meta=meta) as writer:
-        writer.append_series(dict(time=run.time, discharged=run.discharged, discharged_mass=run.discharged_mass),
-                             dict(time="tau", discharged="grains", discharged_mass="m"))
-        writer.write_checkpoint(run.state)
-        writer.write_final({}, out)
-    out["out"] = os.path.abspath(args.out)
+    out = _write_fill_run(args, "discharge", pack.config, run.scene, run.params, run.state, out,
+                          series=(dict(time=run.time, discharged=run.discharged, discharged_mass=run.discharged_mass),
+                                  dict(time="tau", discharged="grains", discharged_mass="m")), mode=args.mode)
     if args.json:
         print(json.dumps(out))
         return

@@ -155,6 +155,19 @@ class PackConfig:
             return 0.0
         return 0.5 * (self.diameter - self.orifice) / np.tan(np.radians(self.half_angle))
 
+    def section_point(self, rng, radius, z):
+        """A random (x, y) for a grain of `radius` at height z, uniform over the
+        container's cross-section, `insertion.CLEARANCE` clear of the round walls (or
+        their lining) and of side walls; in a periodic box clear of the edges, so that
+        grains placed this way never overlap across them."""
+        if self.container == "box":
+            gap = radius + (I.CLEARANCE if self.side_walls else 0.0)
+            return gap + rng.random(2) * (np.array([self.lx, self.ly]) - 2 * gap)
+        c = 0.5 * self.diameter + 1.0
+        rho = self.inner_radius(z, radius + I.CLEARANCE) * np.sqrt(rng.random())
+        phi = 2 * np.pi * rng.random()
+        return np.array([c + rho * np.cos(phi), c + rho * np.sin(phi)])
+
     def inner_radius(self, z, clearance, lined=True):
         """Radius (d) within which a grain centre at height z stays `clearance` from the
         round walls (cylinder, cone), or from their lining (rough walls, `lined`: one
@@ -297,7 +310,6 @@ def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
     every = max(1, int(round(POUR_INTERVAL / dt)))
     vx_lo, vx_hi, vy_lo, vy_hi, vz = config.pour_velocity
     r = np.asarray(state.radius)
-    c = 0.5 * config.diameter + 1.0
     index = np.arange(len(r))  # the pour's n grains first, then the lining (frozen throughout)
     if config.pour_fraction is not None:
         inner = config.inner_radius(z_low, 0.0)
@@ -313,14 +325,8 @@ def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
             return int(config.pour_rate * (t + every * dt))  # due by the end of this interval
 
     def sample(rng, radius):
-        if config.container == "box":  # clear of the edges: of the side walls, or (periodic) of the images
-            gap = radius + (I.CLEARANCE if config.side_walls else 0.0)
-            xy = gap + rng.random(2) * (np.array([config.lx, config.ly]) - 2 * gap)
-        else:
-            rho = config.inner_radius(z_low + POUR_LAYER, radius + I.CLEARANCE) * np.sqrt(rng.random())
-            phi = 2 * np.pi * rng.random()
-            xy = np.array([c + rho * np.cos(phi), c + rho * np.sin(phi)])
-        return np.array([xy[0], xy[1], z_low + radius + rng.random() * (POUR_LAYER - 2 * radius)])
+        x, y = config.section_point(rng, radius, z_low + POUR_LAYER)
+        return np.array([x, y, z_low + radius + rng.random() * (POUR_LAYER - 2 * radius)])
 
     inserted, steps = 0, 0
     bar = None

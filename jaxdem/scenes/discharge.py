@@ -28,6 +28,7 @@ from ..scene import Scene
 from ..state import State
 from . import insertion as I
 from .container import Pack
+from .container import measure as measure_pack
 
 Mode = Literal["recycle", "remove"]
 MODES = ("recycle", "remove")
@@ -63,15 +64,11 @@ def open_orifice(params):
 
 def _top_sampler(config, x, present):
     """Candidate spots on top of the pile: uniform over the cylinder's cross-section
-    (CLEARANCE from the wall or its lining), 1 + p to 2 + p d above the highest present
-    grain."""
-    c = 0.5 * config.diameter + 1.0
+    (`PackConfig.section_point`), 1 + p to 2 + p d above the highest present grain."""
     z = (x[present, 2].max() if present.any() else 0.0) + 1.0 + config.polydispersity
 
     def sample(rng, radius):
-        rho = config.inner_radius(z, radius + I.CLEARANCE) * np.sqrt(rng.random())
-        phi = 2 * np.pi * rng.random()
-        return np.array([c + rho * np.cos(phi), c + rho * np.sin(phi), z + rng.random()])
+        return np.array([*config.section_point(rng, radius, z), z + rng.random()])
     return sample
 
 
@@ -152,7 +149,6 @@ def measure(run: Discharge, transient: float = TRANSIENT, blocks: int = BLOCKS) 
     rate, sem = A.discharge_rate(run.time, run.discharged, transient, blocks)
     mass_rate, mass_sem = A.discharge_rate(run.time, run.discharged_mass, transient, blocks)
     c = run.pack.config
-    from .container import measure as measure_pack
     return dict(rate=rate, rate_sem=sem, mass_rate=mass_rate, mass_rate_sem=mass_sem,
                 rate_window=[A.rate_window_start(run.time, run.discharged, transient), float(run.time[-1])],
                 n_discharged=int(run.discharged[-1]), n=c.n, **counts(run),
