@@ -258,6 +258,23 @@ def table(header, rows):
     return [line(header), "|" + "---|" * len(header)] + [line(row) for row in rows]
 
 
+def lammps_hooke_pile(data_file, k_n, gamma_n, mu, processors=False):
+    """The opening of a LAMMPS input for a pile read from `data_file` (units lj, sphere
+    atoms, x and y periodic over a free z, `gran/hooke/history` with k_t = 2/7 k_n,
+    gamma_t = 0, damping on): lines up to `pair_coeff`, ending in a newline.
+    `processors * * 1` for 2-rank runs of a `boundary p p fm` box."""
+    return f"""units lj
+atom_style sphere
+atom_modify map array
+boundary p p fm
+newton off
+comm_modify vel yes
+{"processors * * 1" + chr(10) if processors else ""}read_data {data_file}
+pair_style gran/hooke/history {k_n!r} NULL {gamma_n!r} 0.0 {mu!r} 1
+pair_coeff * *
+"""
+
+
 def run_lammps_thermo(script, name="in.lammps", timeout=300):
     """Runs a LAMMPS input `script` in a temporary folder; its screen output (str), or
     None when `lmp` is not on PATH."""

@@ -27,22 +27,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, results_path, table, write_json, write_text  # noqa: E402
+from harness import RESULTS, lammps_hooke_pile, results_path, table, write_json, write_text  # noqa: E402
 
 
 def lammps_input(theta, steps, dump_every, k_n, gamma_n, mu, dt):
     th = np.deg2rad(theta)
-    return f"""units lj
-atom_style sphere
-atom_modify map array
-boundary p p fm
-newton off
-comm_modify vel yes
-processors * * 1
-read_data chute.data
-pair_style gran/hooke/history {k_n!r} NULL {gamma_n!r} 0.0 {mu!r} 1
-pair_coeff * *
-neighbor 0.1 bin
+    return lammps_hooke_pile("chute.data", k_n, gamma_n, mu, processors=True) + f"""neighbor 0.1 bin
 neigh_modify delay 0 every 1 check yes exclude type 2 2
 group flow type 1
 group base type 2

@@ -18,7 +18,8 @@ code, each code's mean and spread next to each other.
 
 Before the chaos: `--trajectory` runs both codes from the first fill for 2,000, 5,000,
 10,000 and 20,000 steps (the floor contacts start at ~3,000) and compares every grain's
-position, velocity and spin (experiments/results/vs_lammps_pack_trajectory.md).
+position, velocity and spin, and checks the measuring path of the LAMMPS side on a
+jaxdem state (`dump_round_trip`) (experiments/results/vs_lammps_pack_trajectory.md).
 
 Writes experiments/results/vs_lammps_pack.{json,md}. Without `lmp` it says so and stops.
 
@@ -48,7 +49,8 @@ from jaxdem.scenes import container as P  # noqa: E402
 from jaxdem.scenes.packing import SETTLE_KE, translational_energy_per_grain  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+from harness import (lammps_hooke_pile, machine_info, machine_lines, results_path, table, write_json,  # noqa: E402
+                     write_text)
 
 N, LX, STEPS = 1000, 8.0, 150_000
 K_N, GAMMA_N, MU, DT = 2e5, 50.0, 0.5, 1e-4
@@ -56,16 +58,7 @@ KEYS = ("phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction")
 
 
 def lammps_input(steps):
-    return f"""units lj
-atom_style sphere
-atom_modify map array
-boundary p p fm
-newton off
-comm_modify vel yes
-read_data pack.data
-pair_style gran/hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1
-pair_coeff * *
-neighbor 0.1 bin
+    return lammps_hooke_pile("pack.data", K_N, GAMMA_N, MU) + f"""neighbor 0.1 bin
 neigh_modify delay 0 every 1 check yes
 fix integrate all nve/sphere
 fix g all gravity 1.0 vector 0.0 0.0 -1.0
@@ -126,6 +119,26 @@ def trajectory(lmp, steps_list=(2000, 5000, 10_000, 20_000)):
     return rows
 
 
+def dump_round_trip(steps=30_000):
+    """The measuring path of the LAMMPS side checked on a jaxdem state: written as a dump
+    (`io.write_lammps_dump`), read back and measured as a LAMMPS state is; returns the
+    (direct, through the dump) numbers of KEYS."""
+    start = start_of(0)
+    state, _, _ = jd.run(start.scene, start.params, start.state, steps, chunk=10_000)
+    with tempfile.TemporaryDirectory() as tmp:
+        io.write_lammps_dump(os.path.join(tmp, "own.dump"), state, start.scene)
+        frame = io.read_lammps_dump(os.path.join(tmp, "own.dump"))[-1]
+    back = _state_of(start, frame)
+    a, b = measured(start, state, steps), measured(start, back, steps)
+    return {k: (a[k], b[k]) for k in KEYS}
+
+
+def _state_of(start, frame):
+    x, v, w = _arrays(frame)
+    return jd.init_state(start.scene, start.params, x, frame["radius"], mass=np.ones(N), velocity=v,
+                         angular_velocity=w, dtype=jax.numpy.float64)
+
+
 def one(seed, lmp):
     start = start_of(seed)
     t0 = time.perf_counter()
@@ -133,10 +146,7 @@ def one(seed, lmp):
     jax_s = time.perf_counter() - t0
     ours = measured(start, state, STEPS)
     frame, lmp_s = run_lammps(lmp, start, STEPS)
-    x, v, w = _arrays(frame)
-    lstate = jd.init_state(start.scene, start.params, x, frame["radius"], mass=np.ones(N), velocity=v,
-                           angular_velocity=w, dtype=jax.numpy.float64)
-    theirs = measured(start, lstate, STEPS)
+    theirs = measured(start, _state_of(start, frame), STEPS)
     return dict(seed=seed, jaxdem=ours, lammps=theirs, jaxdem_s=jax_s, lammps_s=lmp_s)
 
 
@@ -163,6 +173,10 @@ def main():
         lines += table(["steps", "max |dx| (d)", "max |dv| (d/tau)", "max |dw| (1/tau)", "lowest z (d)"],
                        [[r["steps"], f"{r['dx']:.2g}", f"{r['dv']:.2g}", f"{r['dw']:.2g}", f"{r['z_min']:.4f}"]
                         for r in rows])
+        trip = dump_round_trip()
+        lines += ["", "The measuring path of the LAMMPS side on a jaxdem state after 30,000 steps (direct / "
+                  "written as a dump, read back): " + ", ".join(f"{k} {a!r} / {b!r}" for k, (a, b) in trip.items())
+                  + (": identical." if all(a == b for a, b in trip.values()) else ": DIFFERENT.")]
         print(write_text(results_path("vs_lammps_pack_trajectory.md", args.results), "\n".join(lines) + "\n"))
         return
     runs = []
