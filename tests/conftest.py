@@ -1,7 +1,32 @@
-import jax
-import pytest
+import os
+
+# jax's persistent compilation cache, shared by the pytest-xdist workers and the CLI
+# subprocesses the tests start (they read the same environment). Most of the suite's time
+# is XLA compilation (tests/test_container.py: ~75 s of its 140 s), and many tests compile
+# the same programs again: the same step of the same scene in another module (after the
+# fixture below drops the in-memory programs) or in a `jaxdem` subprocess. A fresh clone
+# starts with an empty cache, so CI still compiles everything once. Set
+# JAX_COMPILATION_CACHE_DIR yourself to put it elsewhere.
+_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".pytest_cache", "jax-compilation")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.normpath(_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+# The longest modules first (pytest-xdist's `--dist loadfile` hands modules to the workers
+# in collection order), so that the workers finish together: started last, the steady
+# chute's ~5 min fixture left one core idle at the end of the run.
+LONGEST_FIRST = ("test_steady_chute.py", "test_engine.py", "test_chute.py", "test_hard_cases.py",
+                 "test_calibrate.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept otherwise
 
 
 @pytest.fixture(autouse=True, scope="module")
