@@ -18,13 +18,15 @@ code, each code's mean and spread next to each other.
 
 Before the chaos: `--trajectory` runs both codes from the first fill for 2,000, 5,000,
 10,000 and 20,000 steps (the floor contacts start at ~3,000) and compares every grain's
-position, velocity and spin, and checks the measuring path of the LAMMPS side on a
-jaxdem state (`dump_round_trip`) (experiments/results/vs_lammps_pack_trajectory.md).
+position, velocity and spin; does the same from that fill compacted (`late_trajectory`:
+its state after 10 tau restarted in both codes); and checks the measuring path of the
+LAMMPS side on a jaxdem state (`dump_round_trip`)
+(experiments/results/vs_lammps_pack_trajectory.md).
 
 Writes experiments/results/vs_lammps_pack.{json,md}. Without `lmp` it says so and stops.
 
 Run: python experiments/vs_lammps_pack.py [--seeds 3] [--trajectory] [--results DIR]
-(~15 min on 2 cores; --trajectory alone ~2 min)
+(~15 min on 2 cores; --trajectory alone ~5 min)
 """
 from __future__ import annotations
 
@@ -119,6 +121,31 @@ def trajectory(lmp, steps_list=(2000, 5000, 10_000, 20_000)):
     return rows
 
 
+def late_trajectory(late=100_000, steps_list=(1000, 2000, 5000)):
+    """The same per-grain comparison from a compacted pile: the first fill's jaxdem state
+    after `late` steps, restarted in both codes with zero contact history (positions,
+    velocities and spins kept; forces recomputed by `init_state`, as LAMMPS's setup does),
+    then run for each number of steps. Checks the law in lasting, sliding contacts and
+    across neighbour-list rebuilds, which the first 10,000 steps of a falling fill barely
+    have."""
+    start = start_of(0)
+    pile, _, _ = jd.run(start.scene, start.params, start.state, late, chunk=late)
+    restart = dataclasses.replace(start, state=_restarted(start, pile.position, pile.velocity, pile.angular_velocity,
+                                                          pile.radius))
+    rows, state, done = [], restart.state, 0
+    for steps in steps_list:
+        state, _, _ = jd.run(start.scene, start.params, state, steps - done, chunk=steps - done)
+        done = steps
+        x, v, w = _arrays(run_lammps(shutil.which("lmp"), restart, steps)[0])
+        dx = np.asarray(state.position) - x
+        dx[:, :2] -= LX * np.round(dx[:, :2] / LX)
+        dv = np.abs(np.asarray(state.velocity) - v).max(axis=1)
+        rows.append(dict(steps=steps, dx=float(np.abs(dx).max()), dv=float(dv.max()),
+                         dw=float(np.abs(np.asarray(state.angular_velocity) - w).max()),
+                         z_worst=float(x[np.argmax(dv), 2])))
+    return rows, translational_energy_per_grain(restart.state)
+
+
 def dump_round_trip(steps=30_000):
     """The measuring path of the LAMMPS side checked on a jaxdem state: written as a dump
     (`io.write_lammps_dump`), read back and measured as a LAMMPS state is; returns the
@@ -133,10 +160,14 @@ def dump_round_trip(steps=30_000):
     return {k: (a[k], b[k]) for k in KEYS}
 
 
+def _restarted(start, x, v, w, radius):
+    """A state of unit grains at x with velocities v and spins w, zero contact history."""
+    return jd.init_state(start.scene, start.params, np.asarray(x), np.asarray(radius), mass=np.ones(N),
+                         velocity=np.asarray(v), angular_velocity=np.asarray(w), dtype=jax.numpy.float64)
+
+
 def _state_of(start, frame):
-    x, v, w = _arrays(frame)
-    return jd.init_state(start.scene, start.params, x, frame["radius"], mass=np.ones(N), velocity=v,
-                         angular_velocity=w, dtype=jax.numpy.float64)
+    return _restarted(start, *_arrays(frame), frame["radius"])
 
 
 def one(seed, lmp):
@@ -173,6 +204,15 @@ def main():
         lines += table(["steps", "max |dx| (d)", "max |dv| (d/tau)", "max |dw| (1/tau)", "lowest z (d)"],
                        [[r["steps"], f"{r['dx']:.2g}", f"{r['dv']:.2g}", f"{r['dw']:.2g}", f"{r['z_min']:.4f}"]
                         for r in rows])
+        late, ke = late_trajectory()
+        lines += ["", "From a compacted pile: the same fill's jaxdem state after 100,000 steps (10 tau; translational "
+                  f"KE per grain {ke:.2g} mg d), restarted in both codes with zero contact history (forces "
+                  "recomputed), "
+                  "then run on (the height of the grain with the largest velocity difference: the top's last "
+                  "collisions):", ""]
+        lines += table(["steps", "max |dx| (d)", "max |dv| (d/tau)", "max |dw| (1/tau)", "z of the worst grain (d)"],
+                       [[r["steps"], f"{r['dx']:.2g}", f"{r['dv']:.2g}", f"{r['dw']:.2g}", f"{r['z_worst']:.2f}"]
+                        for r in late])
         trip = dump_round_trip()
         lines += ["", "The measuring path of the LAMMPS side on a jaxdem state after 30,000 steps (direct / "
                   "written as a dump, read back): " + ", ".join(f"{k} {a!r} / {b!r}" for k, (a, b) in trip.items())
