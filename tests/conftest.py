@@ -18,10 +18,14 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 # The longest modules first (pytest-xdist's `--dist loadfile` hands modules to the workers
-# in collection order), so that the workers finish together: started last, the steady
-# chute's ~5 min fixture left one core idle at the end of the run.
+# in collection order), so that the two workers finish together: the modules of over a
+# minute here, longest first (measured on the suite, 2026-12-18), then the rest in file
+# order, none over a minute, which keeps the end of the run short (longest processing
+# time first). pytest 1186 s with the modules in file order (this checkout, an empty
+# cache), 1158 s with the first five listed first (a fresh clone), 2026-12-18.
 LONGEST_FIRST = ("test_steady_chute.py", "test_engine.py", "test_chute.py", "test_hard_cases.py",
-                 "test_calibrate.py")
+                 "test_calibrate.py", "test_discharge.py", "test_container.py", "test_gradients.py",
+                 "test_collision.py", "test_io.py", "test_readme.py", "test_flow_rule.py")
 
 
 def pytest_collection_modifyitems(items):
