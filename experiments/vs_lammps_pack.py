@@ -113,15 +113,22 @@ def trajectory(lmp, steps_list=(2000, 5000, 10_000, 20_000)):
     for steps in steps_list:
         state, _, _ = jd.run(start.scene, start.params, start.state, steps, chunk=steps)
         x, v, w = _arrays(run_lammps(lmp, start, steps)[0])
-        dx = np.asarray(state.position) - x
-        dx[:, :2] -= LX * np.round(dx[:, :2] / LX)
-        rows.append(dict(steps=steps, dx=float(np.abs(dx).max()),
-                         dv=float(np.abs(np.asarray(state.velocity) - v).max()),
-                         dw=float(np.abs(np.asarray(state.angular_velocity) - w).max()), z_min=float(x[:, 2].min())))
+        dx, dv, dw = _differences(state, x, v, w)
+        rows.append(dict(steps=steps, dx=float(dx.max()), dv=float(dv.max()), dw=float(dw.max()),
+                         z_min=float(x[:, 2].min())))
     return rows
 
 
-def late_trajectory(late=100_000, steps_list=(1000, 2000, 5000)):
+def _differences(state, x, v, w):
+    """Per grain, the largest component of the position (minimum image in x and y),
+    velocity and spin differences between a jaxdem state and LAMMPS's x, v, w."""
+    dx = np.asarray(state.position) - x
+    dx[:, :2] -= LX * np.round(dx[:, :2] / LX)
+    return (np.abs(dx).max(axis=1), np.abs(np.asarray(state.velocity) - v).max(axis=1),
+            np.abs(np.asarray(state.angular_velocity) - w).max(axis=1))
+
+
+def late_trajectory(lmp, late=100_000, steps_list=(1000, 2000, 5000)):
     """The same per-grain comparison from a compacted pile: the first fill's jaxdem state
     after `late` steps, restarted in both codes with zero contact history (positions,
     velocities and spins kept; forces recomputed by `init_state`, as LAMMPS's setup does),
@@ -136,12 +143,9 @@ def late_trajectory(late=100_000, steps_list=(1000, 2000, 5000)):
     for steps in steps_list:
         state, _, _ = jd.run(start.scene, start.params, state, steps - done, chunk=steps - done)
         done = steps
-        x, v, w = _arrays(run_lammps(shutil.which("lmp"), restart, steps)[0])
-        dx = np.asarray(state.position) - x
-        dx[:, :2] -= LX * np.round(dx[:, :2] / LX)
-        dv = np.abs(np.asarray(state.velocity) - v).max(axis=1)
-        rows.append(dict(steps=steps, dx=float(np.abs(dx).max()), dv=float(dv.max()),
-                         dw=float(np.abs(np.asarray(state.angular_velocity) - w).max()),
+        x, v, w = _arrays(run_lammps(lmp, restart, steps)[0])
+        dx, dv, dw = _differences(state, x, v, w)
+        rows.append(dict(steps=steps, dx=float(dx.max()), dv=float(dv.max()), dw=float(dw.max()),
                          z_worst=float(x[np.argmax(dv), 2])))
     return rows, translational_energy_per_grain(restart.state)
 
@@ -204,7 +208,7 @@ def main():
         lines += table(["steps", "max |dx| (d)", "max |dv| (d/tau)", "max |dw| (1/tau)", "lowest z (d)"],
                        [[r["steps"], f"{r['dx']:.2g}", f"{r['dv']:.2g}", f"{r['dw']:.2g}", f"{r['z_min']:.4f}"]
                         for r in rows])
-        late, ke = late_trajectory()
+        late, ke = late_trajectory(lmp)
         lines += ["", "From a compacted pile: the same fill's jaxdem state after 100,000 steps (10 tau; translational "
                   f"KE per grain {ke:.2g} mg d), restarted in both codes with zero contact history (forces "
                   "recomputed), "
