@@ -30,7 +30,8 @@ def test_box_pack_settles_and_reports(tmp_path, capsys):
     for key in ("n", "phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction", "plastic_fraction", "pz",
                 "ke_per_grain", "settled", "time_tau"):
         assert key in res, key
-    assert res["settled"] and res["ke_per_grain"]["translational"] < 1e-5, res["settled_reason"]
+    assert res["settle_threshold"] == pytest.approx(0.4 * 0.5 / 2e4)  # 0.4 (m g)^2 / (2 k_n), Hooke
+    assert res["settled"] and res["ke_per_grain"]["translational"] < res["settle_threshold"], res["settled_reason"]
     assert res["n"] == 120 and sum(res["pz"]) == 120
     scene, params, state = io.load_checkpoint(out)
     x, r = np.asarray(state.position), np.asarray(state.radius)
@@ -45,6 +46,30 @@ def test_box_pack_settles_and_reports(tmp_path, capsys):
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["figures"]
     assert [p.endswith("pack_pack.png") for p in figures] == [True]
     assert open(figures[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("normal", ["hooke", "hertz", "hertz_lammps"])
+def test_weight_energy_is_the_energy_at_the_static_overlap_of_the_weight(normal):
+    """weight_energy: the normal law's spring force at its static overlap equals m |g| (a
+    grain of d = 2, m = 8 under |g| = 0.5: weight 4), and the energy is the work of that
+    force from contact (trapezoid rule on the law's own force); Hooke's closed form
+    (m g)^2 / (2 k_n)."""
+    from jaxdem.params import make_params
+    from jaxdem.scenes.packing import weight_energy
+    k_n, weight, r_eff = 3e4, 4.0, 0.5
+    scene, offsets = P._scene(P.PackConfig("box", n=4, lx=8, ly=8), 10.0, normal, True, False, "extrapolated",
+                              False, None, None)
+    params = make_params(scene, k_n=k_n, gravity=(0.0, 0.3, -0.4), wall_offset=offsets)
+    energy = weight_energy(scene, params, np.full(3, 8.0), np.full(3, 1.0))
+    law = scene.contact.normal
+    delta = float(law.static_overlap(k_n, weight, r_eff))
+    x = np.linspace(0.0, delta, 20001)
+    prefactor = law.prefactor(x, np.ones_like(x, bool), r_eff)
+    f = (1.0 if prefactor is None else np.asarray(prefactor)) * k_n * x
+    assert f[-1] == pytest.approx(weight, rel=1e-12)
+    assert energy == pytest.approx(np.trapezoid(f, x), rel=1e-6)
+    if normal == "hooke":
+        assert energy == pytest.approx(weight ** 2 / (2 * k_n), rel=1e-12)
 
 
 def test_silo_pack_stopped_early_is_not_settled():
@@ -106,6 +131,7 @@ def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
                           (["--pour-fraction", "0.5"], "--pour-fraction must be in (0, 0.3]"),
                           (["--container", "cylinder", "--side-walls"], "--side-walls has no effect"),
                           (["--pour-rate", "-1"], "--pour-rate must be > 0"),
+                          (["--settle-ke", "0"], "--settle-ke must be > 0"),
                           (["--container", "box", "--orifice", "3"], "--orifice has no effect"),
                           (["--container", "hopper", "--diameter", "6", "--orifice", "6"], "--orifice must be < "
                                                                                             "--diameter = 6")):

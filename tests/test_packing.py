@@ -91,3 +91,17 @@ def test_force_distribution_is_a_density():
     width = centres[1] - centres[0]
     assert np.sum(p) * width == pytest.approx(np.mean(f / f.mean() < 10.0))
     np.testing.assert_allclose(p[:10], np.exp(-centres[:10]), rtol=0.1)  # exponential in f/<f>
+
+
+def test_force_distribution_per_slab_removes_the_depth_trend():
+    """Forces exponential about a mean that grows with depth (heights at slab centres, 2 d
+    slabs, mean 1 + z): per slab, P(f/<f>) is the exponential exp(-x); over the whole pile
+    it is a mixture of exponentials, denser at small f (its density at 0 is <f> <1/mean>
+    > 1 by Jensen)."""
+    rng = np.random.default_rng(1)
+    height = 2.0 * rng.integers(0, 10, 40_000) + 1.0
+    f = (1.0 + height) * rng.exponential(1.0, height.shape)
+    centres, local = A.force_distribution(f, bins=50, f_max=10.0, height=height, slab=2.0)
+    np.testing.assert_allclose(local[:10], np.exp(-centres[:10]), rtol=0.1)
+    _, pooled = A.force_distribution(f, bins=50, f_max=10.0)
+    assert pooled[0] > 1.3 * local[0]

@@ -121,11 +121,21 @@ def mobilisation(f_t, f_n, mu):
     return zeta, float(np.mean(zeta > 1.0 - PLASTIC_TOL)) if len(zeta) else float("nan")
 
 
-def force_distribution(f_n, bins=40, f_max=5.0):
-    """P(f/<f>) of the normal contact forces: (bin centres, probability density) over
-    [0, f_max] in units of the mean force."""
+def force_distribution(f_n, bins=40, f_max=5.0, height=None, slab=2.0):
+    """P(f/<f>) of the normal contact forces f_n (M,): (bin centres, probability density)
+    over [0, f_max] in units of the mean force; with `height` (M,) (the contacts' heights,
+    d), each force in units of the mean of its slab [k slab, (k + 1) slab) instead (a pile
+    under gravity carries more force with depth: one mean over every depth mixes
+    pressures)."""
     f = np.asarray(f_n, float)
-    hist, edges = np.histogram(f / f.mean(), bins=bins, range=(0.0, f_max), density=False)
+    if height is None:
+        scaled = f / f.mean()
+    else:
+        slab_of = np.floor(np.asarray(height, float) / slab).astype(int)
+        _, index = np.unique(slab_of, return_inverse=True)
+        mean = np.bincount(index, weights=f) / np.bincount(index)
+        scaled = f / mean[index]
+    hist, edges = np.histogram(scaled, bins=bins, range=(0.0, f_max), density=False)
     return 0.5 * (edges[1:] + edges[:-1]), hist / (len(f) * (edges[1] - edges[0]))
 
 

@@ -33,6 +33,10 @@ class HookeNormal:
         """Elastic energy k_n overlap^2 / 2 (mg d)."""
         return 0.5 * k_n * overlap * overlap
 
+    def static_overlap(self, k_n, force, r_eff):
+        """Overlap (d) whose spring force is `force` (mg): force / k_n."""
+        return force / k_n
+
     def contact_time(self, k_n, gamma_n, m_eff, r_eff, impact_speed):
         """pi / sqrt(k_n/m_eff - gamma_n^2/4) (tau); the undamped value when overdamped."""
         w2 = k_n / m_eff - 0.25 * gamma_n ** 2
@@ -67,6 +71,10 @@ class HertzNormal:
     def stiffness(self, k_n, r_eff):
         """k of F = k overlap^(3/2)."""
         return k_n * jnp.sqrt(r_eff) if self.lammps else k_n
+
+    def static_overlap(self, k_n, force, r_eff):
+        """Overlap (d) whose spring force is `force` (mg): (force / k)^(2/3)."""
+        return (force / self.stiffness(k_n, r_eff)) ** (2.0 / 3.0)
 
     def contact_time(self, k_n, gamma_n, m_eff, r_eff, impact_speed):
         """Undamped 3.218 (m_eff/k)^(2/5) v^(-1/5) (tau) at `impact_speed` (d/tau)."""

@@ -8,9 +8,12 @@ to a circular orifice of diameter d_o at z = 0, closed by the floor (the shutter
 `scenes.discharge` opens). The cone meets the cylinder at z_1 = (D - d_o)/(2 tan a).
 The grains start all at once on a loose jittered lattice filling the container from the floor up
 (packing fraction ~0.45, no overlaps) and settle under g = (0, 0, -1) until the
-translational kinetic energy per grain is below `SETTLE_KE` (rotation is reported, not
-judged: an isolated grain spinning about the vertical never stops without twisting
-resistance). Grain diameters are 1, or uniform in [1 - p, 1 + p]; mass = d^3.
+translational kinetic energy per grain is below SETTLE_FRACTION = 0.4 of the elastic
+energy of a contact carrying one grain's weight (`packing.weight_energy`: Hooke
+0.2 (m g)^2 / k_n, 1e-6 mg d at k_n = 2e5), so that the pile's vibration no longer opens
+its top grains' contacts; rotation is reported, not judged (an isolated grain spinning
+about the vertical never stops without twisting resistance). Grain diameters are 1, or
+uniform in [1 - p, 1 + p]; mass = d^3.
 
 `measure` reports the packing (`analysis.packing` definitions): bulk packing fraction,
 coordination with and without rattlers, P(z), plastic contacts, kinetic energies.
@@ -32,7 +35,7 @@ from ..scene import Scene
 from ..state import State
 from ..walls import ConeWall, CylinderWall, PlaneWall
 from . import insertion as I
-from .packing import FILL_SPACING, SETTLE_KE, settle
+from .packing import FILL_SPACING, SETTLE_FRACTION, settle, weight_energy
 
 Container = Literal["box", "cylinder", "hopper"]
 CONTAINERS = ("box", "cylinder", "hopper")
@@ -185,7 +188,8 @@ class PackConfig:
 @dataclasses.dataclass(frozen=True)
 class Pack:
     """A settled (or not) packing: config, scene, params, state, the settling steps run,
-    whether it settled, and why not."""
+    whether it settled, and why not; `threshold` the translational kinetic energy per grain
+    (mg d) it was judged settled below."""
 
     config: PackConfig
     scene: Scene
@@ -194,6 +198,7 @@ class Pack:
     steps: int
     settled: bool
     reason: str
+    threshold: float
 
 
 def _sites(config: PackConfig, rng, spacing):
@@ -246,15 +251,18 @@ def _scene(config, box_z, normal, friction, tangential_damping, integrator, limi
 
 def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5, dt=1e-4,
           friction=True, normal="hooke", integrator="extrapolated", limit_damping=False, max_steps=200_000,
-          ke=SETTLE_KE, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
+          ke=None, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
           resistance=None) -> Pack:
     """Fills the container and settles it (material as `chute.build`; parameters and the
     time step checked before any work). The fill: all at once on the loose lattice, or
     poured (config.pour_rate: `_pour`, from a region just above the top of that lattice).
     Settling stops once the translational kinetic energy per grain is below `ke` (mg d,
-    checked every 2000 steps) or after max_steps (pour included)."""
+    checked every 2000 steps; default SETTLE_FRACTION x `packing.weight_energy` of these
+    grains) or after max_steps (pour included)."""
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a whole number >= 0, got {max_steps}")
+    if ke is not None and not ke > 0:
+        raise ValueError(f"ke must be > 0 mg d (or None: SETTLE_FRACTION x the weight energy), got {ke}")
     p = config.polydispersity
     spacing = FILL_SPACING * (1.0 + p)
     rng = np.random.default_rng([config.seed, 3])
@@ -277,6 +285,10 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     diam = np.concatenate([diam, np.full(len(wall), LINING)])
     state = init_state(scene, params, np.concatenate([position, wall]), 0.5 * diam, mass=diam ** 3, frozen=frozen,
                        force_dt=force_dt, dtype=dtype)
+    basis = "given"
+    if ke is None:
+        ke = SETTLE_FRACTION * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
+        basis = f"{SETTLE_FRACTION:g} x the elastic energy of a contact carrying one grain's weight"
     pour_steps, waiting = 0, 0
     if poured:
         state, pour_steps, waiting = _pour(config, scene, params, state, rng, top + 1.0, int(max_steps), progress)
@@ -287,14 +299,15 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
         raise RuntimeError(f"{escaped} grains left the {config.container} while settling: the time step is too "
                            "large for the contacts (overlaps blew up)")
     settled = energy < ke and not waiting
-    reason = (f"translational kinetic energy per grain {energy:.3g} mg d < {ke:g} after {steps} steps"
+    reason = (f"translational kinetic energy per grain {energy:.3g} mg d < {ke:.3g} ({basis}) after {steps} steps"
               if settled else
               f"the pour was still going after max_steps = {steps}: {waiting} of {config.n} grains not yet "
               "poured (raise max_steps or pour_rate)" if waiting else
               "no settling step ran (max_steps = 0)" if not steps else
               f"translational kinetic energy per grain {energy:.3g} mg d is still {energy / ke:.3g} x the "
-              f"threshold {ke:g} after {steps} steps (raise max_steps)")
-    return Pack(config, scene, params, state.replace(step=jnp.zeros_like(state.step)), steps, bool(settled), reason)
+              f"threshold {ke:.3g} ({basis}) after {steps} steps (raise max_steps)")
+    return Pack(config, scene, params, state.replace(step=jnp.zeros_like(state.step)), steps, bool(settled), reason,
+                float(ke))
 
 
 def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
@@ -384,8 +397,8 @@ def measure(pack: Pack) -> dict:
     over the whole footprint, a rough wall's lining included; NaN if the pile is
     thinner), z_mean, z_mean_no_rattlers, rattler_fraction and k_min (4 frictionless, 2
     frictional), pz, plastic_fraction (NaN frictionless), isostatic_z, ke_per_grain
-    {translational, rotational} (mg d), settled and settled_reason, time_tau (settling
-    time), z_top."""
+    {translational, rotational} (mg d), settled, settled_reason and settle_threshold (mg
+    d), time_tau (settling time), z_top."""
     scene, params, state = pack.scene, pack.params, pack.state
     net = A.contact_network(scene, params, state)
     frictional = scene.friction
@@ -407,6 +420,7 @@ def measure(pack: Pack) -> dict:
                 plastic_fraction=plastic,
                 isostatic_z=A.ISOSTATIC_Z[bool(frictional)],
                 ke_per_grain=dict(translational=trans, rotational=rot),
-                settled=pack.settled, settled_reason=pack.reason, time_tau=pack.steps * float(params.dt),
+                settled=pack.settled, settled_reason=pack.reason, settle_threshold=pack.threshold,
+                time_tau=pack.steps * float(params.dt),
                 z_top=z_top)
 

@@ -2,7 +2,7 @@
 
 - `loose_lattice`: N jittered sites of a loose simple-cubic lattice (a fill to pour).
 - `settle`: runs a pile until its translational kinetic energy per grain is below a
-  threshold.
+  threshold; `weight_energy` scales a packing's threshold to its contact law.
 - `random_pack`: an unjammed random packing at packing fraction phi exactly (FIRE on
   a soft-sphere overlap energy, jax-md), e.g. the benchmarks' slab.
 """
@@ -19,7 +19,8 @@ from jax_md import minimize, partition
 from ..analysis.energy import kinetic_energy
 from ..engine.rollout import run
 
-SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled
+SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled (a chute's pile)
+SETTLE_FRACTION = 0.4  # a packing is settled below this fraction of its `weight_energy`
 FILL_SPACING = 1.05  # lattice spacing of a loose fill, in max diameters (phi 0.45)
 
 
@@ -41,6 +42,21 @@ def translational_energy_per_grain(state) -> float:
     """Translational kinetic energy per mobile grain (mg d; 0 without mobile grains)."""
     n = int(np.sum(~np.asarray(state.frozen)))
     return float(kinetic_energy(state)[0]) / n if n else 0.0
+
+
+def weight_energy(scene, params, mass, radius) -> float:
+    """Elastic energy (mg d) of a contact between two grains of the mean radius R of
+    `radius` (N,) carrying the weight m |g| of one of the mean mass m of `mass` (N,): the
+    normal law's energy at its static overlap delta_w (Hooke m g / k_n, energy
+    (m g)^2 / (2 k_n); Hertz (m g / k)^(2/3), energy (2/5) m g delta_w), r_eff = R / 2,
+    the stiffest k_n of several materials. A pile whose translational kinetic energy per
+    grain is a fraction of it vibrates with an amplitude below delta_w: the contacts of
+    its top grains stay closed, so they can be counted."""
+    weight = float(np.mean(mass) * np.linalg.norm(np.asarray(params.gravity)))
+    r_eff = 0.5 * float(np.mean(radius))
+    k_n = float(np.max(np.asarray(params.normal.k_n)))
+    law = scene.contact.normal
+    return float(law.energy(k_n, law.static_overlap(k_n, weight, r_eff), r_eff))
 
 
 def settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE, progress=False):
