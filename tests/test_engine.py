@@ -472,5 +472,6 @@ def test_bad_scene_raises():
 def test_dt_warning_and_force():
     with pytest.warns(UserWarning, match="t_c/20"):
         _two(dt=4e-4)
-    s = _two(dt=2e-3, force_dt=True)
+    with pytest.warns(UserWarning, match="t_c/20"):  # forced past t_c/5: built, and still warned
+        s = _two(dt=2e-3, force_dt=True)
     assert s.position.shape == (2, 3)
