@@ -215,7 +215,7 @@ def _pour_arguments(c, out):
                    help="velocities of poured grains, uniform: vx_lo,vx_hi,vy_lo,vy_hi,vz (d/tau; LAMMPS fix pour "
                         "vel; default 0,0,0,0,0)")
     _material_arguments(c, 1e-4)
-    c.add_argument("--max-steps", type=_whole(0), default=1_000_000,
+    c.add_argument("--max-steps", type=_whole(0), default=200_000,
                    help="bound on the pour and settling run (it stops once settled)")
     c.add_argument("--settle-ke", type=_real(0.0, low_open=True), default=None,
                    help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 0.4 x "
