@@ -30,7 +30,7 @@ def test_box_pack_settles_and_reports(tmp_path, capsys):
     for key in ("n", "phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction", "plastic_fraction", "pz",
                 "ke_per_grain", "settled", "time_tau"):
         assert key in res, key
-    assert res["settle_threshold"] == pytest.approx(0.4 * 0.5 / 2e4)  # 0.4 (m g)^2 / (2 k_n), Hooke
+    assert res["settle_threshold"] == pytest.approx(4.0 * 0.5 / 2e4)  # frictional: 4 (m g)^2 / (2 k_n), Hooke
     assert res["settled"] and res["ke_per_grain"]["translational"] < res["settle_threshold"], res["settled_reason"]
     assert res["n"] == 120 and sum(res["pz"]) == 120
     scene, params, state = io.load_checkpoint(out)

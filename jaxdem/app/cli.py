@@ -218,8 +218,9 @@ def _pour_arguments(c, out):
     c.add_argument("--max-steps", type=_whole(0), default=200_000,
                    help="bound on the pour and settling run (it stops once settled)")
     c.add_argument("--settle-ke", type=_real(0.0, low_open=True), default=None,
-                   help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 0.4 x "
-                        "the elastic energy of a contact carrying one grain's weight, 0.2 (m g)^2 / k_n for Hooke)")
+                   help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 4 x "
+                        "(frictional) or 0.4 x (frictionless) the elastic energy of a contact carrying one grain's "
+                        "weight, (m g)^2 / (2 k_n) for Hooke)")
     c.add_argument("--out", default=out, help="HDF5 run file (refused if it exists, unless --overwrite)")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     c.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -8,10 +8,12 @@ to a circular orifice of diameter d_o at z = 0, closed by the floor (the shutter
 `scenes.discharge` opens). The cone meets the cylinder at z_1 = (D - d_o)/(2 tan a).
 The grains start all at once on a loose jittered lattice filling the container from the floor up
 (packing fraction ~0.45, no overlaps) and settle under g = (0, 0, -1) until the
-translational kinetic energy per grain is below SETTLE_FRACTION = 0.4 of the elastic
-energy of a contact carrying one grain's weight (`packing.weight_energy`: Hooke
-0.2 (m g)^2 / k_n, 1e-6 mg d at k_n = 2e5), so that the pile's vibration no longer opens
-its top grains' contacts; rotation is reported, not judged (an isolated grain spinning
+translational kinetic energy per grain is below a fraction (`packing.SETTLE_FRACTION`)
+of the elastic energy of a contact carrying one grain's weight (`packing.weight_energy`,
+Hooke (m g)^2 / (2 k_n)): 0.4 of it for frictionless grains (1e-6 mg d at k_n = 2e5:
+their vibration below the top grains' static overlap, so it does not open their
+contacts), 4 x for frictional ones (1e-5 at 2e5: such piles creep on for hundreds of tau
+below it); rotation is reported, not judged (an isolated grain spinning
 about the vertical never stops without twisting resistance). Grain diameters are 1, or
 uniform in [1 - p, 1 + p]; mass = d^3.
 
@@ -257,8 +259,8 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     time step checked before any work). The fill: all at once on the loose lattice, or
     poured (config.pour_rate: `_pour`, from a region just above the top of that lattice).
     Settling stops once the translational kinetic energy per grain is below `ke` (mg d,
-    checked every 2000 steps; default SETTLE_FRACTION x `packing.weight_energy` of these
-    grains) or after max_steps (pour included)."""
+    checked every 2000 steps; default SETTLE_FRACTION of the kind x `packing.weight_energy`
+    of these grains) or after max_steps (pour included)."""
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a whole number >= 0, got {max_steps}")
     if ke is not None and not ke > 0:
@@ -287,8 +289,10 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
                        force_dt=force_dt, dtype=dtype)
     basis = "given"
     if ke is None:
-        ke = SETTLE_FRACTION * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
-        basis = f"{SETTLE_FRACTION:g} x the elastic energy of a contact carrying one grain's weight"
+        fraction = SETTLE_FRACTION["frictional" if friction else "frictionless"]
+        ke = fraction * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
+        basis = (f"{fraction:g} x the elastic energy of a contact carrying one grain's weight, "
+                 f"{'frictional' if friction else 'frictionless'} grains")
     pour_steps, waiting = 0, 0
     if poured:
         state, pour_steps, waiting = _pour(config, scene, params, state, rng, top + 1.0, int(max_steps), progress)

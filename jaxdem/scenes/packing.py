@@ -20,7 +20,11 @@ from ..analysis.energy import kinetic_energy
 from ..engine.rollout import run
 
 SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled (a chute's pile)
-SETTLE_FRACTION = 0.4  # a packing is settled below this fraction of its `weight_energy`
+# a packing is settled below this fraction of its `weight_energy`, per kind: frictionless
+# grains' coordination needs their vibration below the weight's overlap; frictional piles
+# (gamma_t = 0) creep on, the reference grain's still above 0.4 x after 150 tau: 4 x for
+# them, the chute's 1e-5 mg d at k_n = 2e5
+SETTLE_FRACTION = {"frictionless": 0.4, "frictional": 4.0}
 FILL_SPACING = 1.05  # lattice spacing of a loose fill, in max diameters (phi 0.45)
 
 
