@@ -72,6 +72,20 @@ def test_weight_energy_is_the_energy_at_the_static_overlap_of_the_weight(normal)
         assert energy == pytest.approx(weight ** 2 / (2 * k_n), rel=1e-12)
 
 
+def test_settle_threshold_per_kind_and_given():
+    """The default threshold: 0.4 x the weight energy (m g)^2 / (2 k_n) frictionless, 4 x
+    frictional; a given ke is used as given; no settling step is not settled; ke <= 0 is
+    refused by name."""
+    config = P.PackConfig("box", n=8, lx=4, ly=4)
+    for friction, fraction in ((False, 0.4), (True, 4.0)):
+        pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, friction=friction, max_steps=0)
+        assert pack.threshold == pytest.approx(fraction * 0.5 / 2e4, rel=1e-12)
+        assert not pack.settled and pack.reason == "no settling step ran (max_steps = 0)"
+    assert P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, ke=3e-7, max_steps=0).threshold == 3e-7
+    with pytest.raises(ValueError, match="ke must be > 0"):
+        P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, ke=0.0)
+
+
 def test_silo_pack_stopped_early_is_not_settled():
     pack = P.build(P.PackConfig("cylinder", n=60, diameter=4.0), k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=2000)
     m = P.measure(pack)
