@@ -9,7 +9,9 @@ mu = 0.5, dt = 1e-4) with gravity (0, 0, -1). LAMMPS: `pair_style gran/hooke/his
 jaxdem: the same law with `integrator="lammps"` (LAMMPS's velocity Verlet), float64.
 Both final states are measured by the same code (`scenes.container.measure`: bulk phi,
 coordination with and without rattlers, rattler fraction, translational kinetic energy
-per grain); the LAMMPS state is read back from its dump (`io.read_lammps_dump`; written
+per grain; and z from the contacts deeper than 1e-7, 1e-6 and 1e-5 d, to see whether a
+difference sits in barely touching pairs: the top grain's weight alone is an overlap of
+5e-6 d); the LAMMPS state is read back from its dump (`io.read_lammps_dump`; written
 with 17 significant digits: LAMMPS's default 6 would move grains by 1e-4 d, more than
 the overlaps of a settled pile, and the contacts counted would be wrong) with zero
 contact history, so its plastic fraction is not comparable and not shown. The
@@ -48,7 +50,7 @@ import numpy as np  # noqa: E402
 import jaxdem as jd  # noqa: E402
 from jaxdem import io  # noqa: E402
 from jaxdem.scenes import container as P  # noqa: E402
-from jaxdem.scenes.packing import SETTLE_KE, translational_energy_per_grain  # noqa: E402
+from jaxdem.scenes.packing import translational_energy_per_grain  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from harness import (lammps_hooke_pile, machine_info, machine_lines, results_path, table, write_json,  # noqa: E402
@@ -57,6 +59,7 @@ from harness import (lammps_hooke_pile, machine_info, machine_lines, results_pat
 N, LX, STEPS = 1000, 8.0, 150_000
 K_N, GAMMA_N, MU, DT = 2e5, 50.0, 0.5, 1e-4
 KEYS = ("phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction")
+OVERLAPS = (1e-7, 1e-6, 1e-5)  # d: z also counted from the contacts deeper than these
 
 
 def lammps_input(steps):
@@ -73,10 +76,21 @@ write_dump all custom final.dump id type radius x y z vx vy vz omegax omegay ome
 
 
 def measured(pack, state, steps):
+    """`container.measure` of `state`, and z_deeper: the mean contacts per grain (wall
+    contacts counted, rattlers kept) over the contacts whose overlap exceeds each of
+    OVERLAPS (from the positions, minimum image in x and y)."""
     ke = translational_energy_per_grain(state)
-    settled = ke < SETTLE_KE
+    settled = ke < pack.threshold
     reason = f"translational kinetic energy per grain {ke:.3g} mg d after {steps} steps"
-    return P.measure(dataclasses.replace(pack, state=state, steps=steps, settled=settled, reason=reason))
+    out = P.measure(dataclasses.replace(pack, state=state, steps=steps, settled=settled, reason=reason))
+    x, r = np.asarray(state.position), np.asarray(state.radius)
+    d = x[:, None] - x[None]
+    d[..., :2] -= LX * np.round(d[..., :2] / LX)
+    overlap = r[:, None] + r[None] - np.sqrt(np.sum(d * d, -1))
+    np.fill_diagonal(overlap, -1.0)
+    floor = r - x[:, 2]
+    out["z_deeper"] = {f"{t:g}": float((np.sum(overlap > t) + np.sum(floor > t)) / N) for t in (0.0, *OVERLAPS)}
+    return out
 
 
 def start_of(seed):
@@ -185,6 +199,16 @@ def one(seed, lmp):
     return dict(seed=seed, jaxdem=ours, lammps=theirs, jaxdem_s=jax_s, lammps_s=lmp_s)
 
 
+def _value(m, k):
+    """Quantity k of a measured packing: a `measure` key, "ke" (translational per grain) or
+    "z_deeper_<overlap>"."""
+    if k == "ke":
+        return m["ke_per_grain"]["translational"]
+    if k.startswith("z_deeper_"):
+        return m["z_deeper"][k[len("z_deeper_"):]]
+    return m[k]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=3, help="fills per code (>= 2)")
@@ -229,20 +253,25 @@ def main():
         r = runs[-1]
         print(f"seed {seed}: " + ", ".join(f"{k} {r['jaxdem'][k]:.4f} / {r['lammps'][k]:.4f}" for k in KEYS)
               + f" (jaxdem / LAMMPS; {r['jaxdem_s']:.0f} s / {r['lammps_s']:.0f} s)", flush=True)
+    quantities = KEYS + ("ke",) + tuple(f"z_deeper_{t:g}" for t in (0.0, *OVERLAPS))
     stats = {}
     for code in ("jaxdem", "lammps"):
-        for k in KEYS + ("ke",):
-            vals = np.array([r[code]["ke_per_grain"]["translational"] if k == "ke" else r[code][k] for r in runs])
+        for k in quantities:
+            vals = np.array([_value(r[code], k) for r in runs])
             stats[f"{code}_{k}"] = (float(vals.mean()), float(vals.std(ddof=1)))
     write_json(results_path("vs_lammps_pack.json", args.results),
                dict(machine=machine, n=N, lx=LX, steps=STEPS, material=dict(k_n=K_N, gamma_n=GAMMA_N, mu=MU, dt=DT),
                     runs=runs, stats=stats))
     rows = []
-    for k in KEYS + ("ke",):
+    for k in quantities:
         (mj, sj), (ml, sl) = stats[f"jaxdem_{k}"], stats[f"lammps_{k}"]
+        above = sum(_value(r["jaxdem"], k) > _value(r["lammps"], k) for r in runs)
         se = np.sqrt((sj ** 2 + sl ** 2) / args.seeds)
-        rows.append([k if k != "ke" else "translational KE per grain (mg d)", f"{mj:.4g} +- {sj:.2g}",
-                     f"{ml:.4g} +- {sl:.2g}", f"{mj - ml:+.2g}", f"{se:.2g}"])
+        name = ("translational KE per grain (mg d)" if k == "ke" else
+                f"z, contacts with overlap > {k[len('z_deeper_'):]} d (rattlers kept)" if k.startswith("z_deeper_")
+                else k)
+        rows.append([name, f"{mj:.4g} +- {sj:.2g}", f"{ml:.4g} +- {sl:.2g}", f"{mj - ml:+.2g}", f"{se:.2g}",
+                     f"{above} / {len(runs)}"])
     lines = ["# A settled packing against LAMMPS, from the same start", "",
              f"N = {N} unit grains, periodic {LX:g} x {LX:g} d box over a floor, the all-at-once loose fill of "
              f"`jaxdem pack`, {STEPS} steps of dt = {DT:g} (15 tau) in both codes; Hooke k_n = {K_N:g}, "
@@ -250,7 +279,11 @@ def main():
              "mean +- standard deviation over the fills; both final states measured by "
              "`scenes.container.measure`. `python experiments/vs_lammps_pack.py` regenerates this file.", "",
              *machine_lines(machine), ""]
-    lines += table(["quantity", "jaxdem", "LAMMPS", "difference", "its standard error"], rows)
+    lines += table(["quantity", "jaxdem", "LAMMPS", "difference", "its standard error", "fills with jaxdem above"],
+                   rows)
+    same = all(r[c]["z_deeper"]["0"] == r[c]["z_mean"] for r in runs for c in ("jaxdem", "lammps"))
+    lines += ["", "z counted from the positions (overlap > 0) equals `measure`'s z_mean in every fill: "
+              + ("yes." if same else "NO.")]
     lines += ["", "Per fill (jaxdem / LAMMPS):", ""]
     lines += table(["seed", *KEYS, "wall s"],
                    [[r["seed"], *(f"{r['jaxdem'][k]:.4f} / {r['lammps'][k]:.4f}" for k in KEYS),
