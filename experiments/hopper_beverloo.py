@@ -37,7 +37,6 @@ from jaxdem.scenes import container as P  # noqa: E402
 from jaxdem.scenes import discharge as D  # noqa: E402
 
 MATERIAL = dict(k_n=2e4, gamma_n=15.8, mu=0.5, dt=4e-4)
-SETTLE_KE = 1e-5  # mg d: opened once settled below this (the results were made with it)
 FULL = dict(diameter=14.0, n=2000, orifices=(3.5, 4.5, 5.5, 6.5), time=25.0)
 QUICK = dict(diameter=9.0, n=600, orifices=(3.5, 4.5), time=8.0)
 HALF_ANGLE = 30.0
@@ -52,7 +51,7 @@ def one(setup, orifice, cache):
             return json.load(f)
     t0 = time.time()
     pack = P.build(P.PackConfig("hopper", n=setup["n"], diameter=setup["diameter"], orifice=orifice,
-                                half_angle=HALF_ANGLE), **MATERIAL, ke=SETTLE_KE)
+                                half_angle=HALF_ANGLE), **MATERIAL)
     t1 = time.time()
     run = D.discharge(pack, setup["time"], interval=0.1, mode="recycle")
     m = D.measure(run)

@@ -30,7 +30,7 @@ def test_box_pack_settles_and_reports(tmp_path, capsys):
     for key in ("n", "phi", "z_mean", "z_mean_no_rattlers", "rattler_fraction", "plastic_fraction", "pz",
                 "ke_per_grain", "settled", "time_tau"):
         assert key in res, key
-    assert res["settle_threshold"] == pytest.approx(4.0 * 0.5 / 2e4)  # frictional: 4 (m g)^2 / (2 k_n), Hooke
+    assert res["settle_threshold"] == pytest.approx(0.4 * 0.5 / 2e4)  # 0.4 (m g)^2 / (2 k_n), Hooke
     assert res["settled"] and res["ke_per_grain"]["translational"] < res["settle_threshold"], res["settled_reason"]
     assert res["n"] == 120 and sum(res["pz"]) == 120
     scene, params, state = io.load_checkpoint(out)
@@ -72,18 +72,28 @@ def test_weight_energy_is_the_energy_at_the_static_overlap_of_the_weight(normal)
         assert energy == pytest.approx(weight ** 2 / (2 * k_n), rel=1e-12)
 
 
-def test_settle_threshold_per_kind_and_given():
-    """The default threshold: 0.4 x the weight energy (m g)^2 / (2 k_n) frictionless, 4 x
+def test_settle_threshold_default_and_given():
+    """The default threshold: 0.4 x the weight energy (m g)^2 / (2 k_n), frictionless or
     frictional; a given ke is used as given; no settling step is not settled; ke <= 0 is
     refused by name."""
     config = P.PackConfig("box", n=8, lx=4, ly=4)
-    for friction, fraction in ((False, 0.4), (True, 4.0)):
+    for friction in (False, True):
         pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, friction=friction, max_steps=0)
-        assert pack.threshold == pytest.approx(fraction * 0.5 / 2e4, rel=1e-12)
+        assert pack.threshold == pytest.approx(0.4 * 0.5 / 2e4, rel=1e-12)
         assert not pack.settled and pack.reason == "no settling step ran (max_steps = 0)"
     assert P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, ke=3e-7, max_steps=0).threshold == 3e-7
     with pytest.raises(ValueError, match="ke must be > 0"):
         P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, ke=0.0)
+
+
+def test_float32_is_refused_where_it_cannot_resolve_the_weight_overlap():
+    """A unit grain's weight is an overlap of mg/k_n: 5e-5 d at k_n = 2e4 (float32's step
+    eps x 17 d in the 17 d tall box of 120 grains is 2.0e-6 d: 25 steps, built), 5e-6 d
+    at 2e5 (2.5 steps: refused, the message gives both numbers)."""
+    config = P.PackConfig("box", n=120, lx=4, ly=4)
+    P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=0, dtype=np.float32)
+    with pytest.raises(ValueError, match=r"float32 resolves positions .* overlap of 5e-06 d, .* round-off steps"):
+        P.build(config, k_n=2e5, dt=1e-4, max_steps=0, dtype=np.float32)
 
 
 def test_silo_pack_stopped_early_is_not_settled():
@@ -146,6 +156,7 @@ def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
                           (["--container", "cylinder", "--side-walls"], "--side-walls has no effect"),
                           (["--pour-rate", "-1"], "--pour-rate must be > 0"),
                           (["--settle-ke", "0"], "--settle-ke must be > 0"),
+                          (["--float32"], "float32 resolves positions in this container to"),
                           (["--container", "box", "--orifice", "3"], "--orifice has no effect"),
                           (["--container", "hopper", "--diameter", "6", "--orifice", "6"], "--orifice must be < "
                                                                                             "--diameter = 6")):

@@ -215,12 +215,15 @@ def _pour_arguments(c, out):
                    help="velocities of poured grains, uniform: vx_lo,vx_hi,vy_lo,vy_hi,vz (d/tau; LAMMPS fix pour "
                         "vel; default 0,0,0,0,0)")
     _material_arguments(c, 1e-4)
+    c.add_argument("--float32", dest="float64", action="store_false",
+                   help="single precision (default: double, --float64: a packing's overlaps under its own weight "
+                        "are a few float32 round-off steps at k_n = 2e5; refused where under 10)")
+    c.set_defaults(float64=True)
     c.add_argument("--max-steps", type=_whole(0), default=200_000,
                    help="bound on the pour and settling run (it stops once settled)")
     c.add_argument("--settle-ke", type=_real(0.0, low_open=True), default=None,
-                   help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 4 x "
-                        "(frictional) or 0.4 x (frictionless) the elastic energy of a contact carrying one grain's "
-                        "weight, (m g)^2 / (2 k_n) for Hooke)")
+                   help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 0.4 x the "
+                        "elastic energy of a contact carrying one grain's weight, 0.2 (m g)^2 / k_n for Hooke)")
     c.add_argument("--out", default=out, help="HDF5 run file (refused if it exists, unless --overwrite)")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -659,8 +662,9 @@ def _pack_config(args, container):
 def _build_pack(args, config, material):
     from ..scenes import container as P
     config = P.PackConfig(**config)
+    import jax.numpy as jnp
     return P, P.build(config, **material, normal=args.model, max_steps=args.max_steps, ke=args.settle_ke,
-                      force_dt=args.force, progress=not args.quiet)
+                      force_dt=args.force, progress=not args.quiet, dtype=jnp.float64 if args.float64 else jnp.float32)
 
 
 def _write_fill_run(args, job, config, scene, params, state, summary, series=None, **meta):

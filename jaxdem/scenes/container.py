@@ -8,12 +8,12 @@ to a circular orifice of diameter d_o at z = 0, closed by the floor (the shutter
 `scenes.discharge` opens). The cone meets the cylinder at z_1 = (D - d_o)/(2 tan a).
 The grains start all at once on a loose jittered lattice filling the container from the floor up
 (packing fraction ~0.45, no overlaps) and settle under g = (0, 0, -1) until the
-translational kinetic energy per grain is below a fraction (`packing.SETTLE_FRACTION`)
-of the elastic energy of a contact carrying one grain's weight (`packing.weight_energy`,
-Hooke (m g)^2 / (2 k_n)): 0.4 of it for frictionless grains (1e-6 mg d at k_n = 2e5:
-their vibration below the top grains' static overlap, so it does not open their
-contacts), 4 x for frictional ones (1e-5 at 2e5: such piles creep on for hundreds of tau
-below it); rotation is reported, not judged (an isolated grain spinning
+translational kinetic energy per grain is below SETTLE_FRACTION = 0.4 of the elastic
+energy of a contact carrying one grain's weight (`packing.weight_energy`, Hooke
+(m g)^2 / (2 k_n): 1e-6 mg d at k_n = 2e5), so that the pile's vibration is below the top
+grains' static overlap and does not open their contacts. Positions need float64 for
+stiff grains: float32 is refused where the weight's overlap spans under MIN_RESOLVED
+round-off steps. Rotation is reported, not judged (an isolated grain spinning
 about the vertical never stops without twisting resistance). Grain diameters are 1, or
 uniform in [1 - p, 1 + p]; mass = d^3.
 
@@ -37,7 +37,7 @@ from ..scene import Scene
 from ..state import State
 from ..walls import ConeWall, CylinderWall, PlaneWall
 from . import insertion as I
-from .packing import FILL_SPACING, SETTLE_FRACTION, settle, weight_energy
+from .packing import FILL_SPACING, MIN_RESOLVED, SETTLE_FRACTION, settle, weight_energy, weight_overlap
 
 Container = Literal["box", "cylinder", "hopper"]
 CONTAINERS = ("box", "cylinder", "hopper")
@@ -259,8 +259,8 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     time step checked before any work). The fill: all at once on the loose lattice, or
     poured (config.pour_rate: `_pour`, from a region just above the top of that lattice).
     Settling stops once the translational kinetic energy per grain is below `ke` (mg d,
-    checked every 2000 steps; default SETTLE_FRACTION of the kind x `packing.weight_energy`
-    of these grains) or after max_steps (pour included)."""
+    checked every 2000 steps; default SETTLE_FRACTION x `packing.weight_energy` of these
+    grains) or after max_steps (pour included)."""
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a whole number >= 0, got {max_steps}")
     if ke is not None and not ke > 0:
@@ -277,6 +277,7 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     extremes = np.array([1.0 - p, 1.0 + p])
     V.check_time_step(scene, params, extremes ** 3, 0.5 * extremes, np.zeros(2, bool), force=force_dt)
     diam = rng.uniform(1.0 - p, 1.0 + p, config.n) if p > 0 else np.ones(config.n)
+    _check_resolution(scene, params, diam)
     poured = config.pour_rate is not None or config.pour_fraction is not None
     if poured:
         position = I.park_sites(scene, 0, config.n)  # grains not yet poured wait parked
@@ -289,10 +290,8 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
                        force_dt=force_dt, dtype=dtype)
     basis = "given"
     if ke is None:
-        fraction = SETTLE_FRACTION["frictional" if friction else "frictionless"]
-        ke = fraction * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
-        basis = (f"{fraction:g} x the elastic energy of a contact carrying one grain's weight, "
-                 f"{'frictional' if friction else 'frictionless'} grains")
+        ke = SETTLE_FRACTION * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
+        basis = f"{SETTLE_FRACTION:g} x the elastic energy of a contact carrying one grain's weight"
     pour_steps, waiting = 0, 0
     if poured:
         state, pour_steps, waiting = _pour(config, scene, params, state, rng, top + 1.0, int(max_steps), progress)
@@ -312,6 +311,21 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
               f"threshold {ke:.3g} ({basis}) after {steps} steps (raise max_steps)")
     return Pack(config, scene, params, state.replace(step=jnp.zeros_like(state.step)), steps, bool(settled), reason,
                 float(ke))
+
+
+def _check_resolution(scene, params, diam):
+    """Refuses a precision whose round-off step of the positions (eps x the container's
+    largest extent) is more than 1/MIN_RESOLVED of one grain's static weight overlap: the
+    top grains' contacts would open and close by round-off, and the round-off noise keeps
+    the pile's kinetic energy up (README, silbert2002's section)."""
+    dtype = np.asarray(params.dt).dtype
+    resolution = float(np.finfo(dtype).eps) * float(max(scene.box))
+    overlap = weight_overlap(scene, params, diam ** 3, 0.5 * diam)
+    if overlap < MIN_RESOLVED * resolution:
+        raise ValueError(f"{dtype} resolves positions in this container to {resolution:.2g} d and one grain's "
+                         f"weight is an overlap of {overlap:.2g} d, {overlap / resolution:.2g} round-off steps "
+                         f"(at least {MIN_RESOLVED} needed): its contacts would be round-off; use float64 "
+                         "(jaxdem pack's default; jax_enable_x64 and dtype=float64) or softer grains")
 
 
 def _pour(config, scene, params, state, rng, z_low, max_steps, progress):

@@ -20,11 +20,8 @@ from ..analysis.energy import kinetic_energy
 from ..engine.rollout import run
 
 SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled (a chute's pile)
-# a packing is settled below this fraction of its `weight_energy`, per kind: frictionless
-# grains' coordination needs their vibration below the weight's overlap; frictional piles
-# (gamma_t = 0) creep on, the reference grain's still above 0.4 x after 150 tau: 4 x for
-# them, the chute's 1e-5 mg d at k_n = 2e5
-SETTLE_FRACTION = {"frictionless": 0.4, "frictional": 4.0}
+SETTLE_FRACTION = 0.4  # a packing is settled below this fraction of its `weight_energy`
+MIN_RESOLVED = 10  # the weight's static overlap must span this many round-off steps of the positions
 FILL_SPACING = 1.05  # lattice spacing of a loose fill, in max diameters (phi 0.45)
 
 
@@ -48,19 +45,24 @@ def translational_energy_per_grain(state) -> float:
     return float(kinetic_energy(state)[0]) / n if n else 0.0
 
 
-def weight_energy(scene, params, mass, radius) -> float:
-    """Elastic energy (mg d) of a contact between two grains of the mean radius R of
-    `radius` (N,) carrying the weight m |g| of one of the mean mass m of `mass` (N,): the
-    normal law's energy at its static overlap delta_w (Hooke m g / k_n, energy
-    (m g)^2 / (2 k_n); Hertz (m g / k)^(2/3), energy (2/5) m g delta_w), r_eff = R / 2,
-    the stiffest k_n of several materials. A pile whose translational kinetic energy per
-    grain is a fraction of it vibrates with an amplitude below delta_w: the contacts of
-    its top grains stay closed, so they can be counted."""
+def weight_overlap(scene, params, mass, radius) -> float:
+    """Static overlap (d) of a contact between two grains of the mean radius R of `radius`
+    (N,) carrying the weight m |g| of one of the mean mass m of `mass` (N,): the normal
+    law's overlap at that force (Hooke m g / k_n, Hertz (m g / k)^(2/3)), r_eff = R / 2,
+    the stiffest k_n of several materials."""
     weight = float(np.mean(mass) * np.linalg.norm(np.asarray(params.gravity)))
-    r_eff = 0.5 * float(np.mean(radius))
     k_n = float(np.max(np.asarray(params.normal.k_n)))
-    law = scene.contact.normal
-    return float(law.energy(k_n, law.static_overlap(k_n, weight, r_eff), r_eff))
+    return float(scene.contact.normal.static_overlap(k_n, weight, 0.5 * float(np.mean(radius))))
+
+
+def weight_energy(scene, params, mass, radius) -> float:
+    """Elastic energy (mg d) of that contact (`weight_overlap`): the normal law's energy at
+    delta_w (Hooke (m g)^2 / (2 k_n), Hertz (2/5) m g delta_w). A pile whose translational
+    kinetic energy per grain is a fraction of it vibrates with an amplitude below delta_w:
+    the contacts of its top grains stay closed, so they can be counted."""
+    k_n = float(np.max(np.asarray(params.normal.k_n)))
+    r_eff = 0.5 * float(np.mean(radius))
+    return float(scene.contact.normal.energy(k_n, weight_overlap(scene, params, mass, radius), r_eff))
 
 
 def settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE, progress=False):
