@@ -126,6 +126,17 @@ def one(n, mu, e_n, k_n, cache, tighten=False):
         return json.load(f)
 
 
+def _pz_mean(r):
+    pz = np.asarray(r["pz"], float)
+    return float(np.arange(len(pz)) @ pz / pz.sum())
+
+
+def _secondary_peaks(r):
+    """g(r)'s maxima in 1.6-1.8 d and 1.9-2.1 d (the sqrt(3) d and 2 d peaks)."""
+    x, g = np.asarray(r["gr"]["r"]), np.asarray(r["gr"]["g"])
+    return tuple(float(g[(x > lo) & (x < hi)].max()) for lo, hi in ((1.6, 1.8), (1.9, 2.1)))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=500, help="grains per packing")
@@ -168,6 +179,18 @@ def main():
         ("bulk z at mu = 10 below mu = 0.5 (e_n = 0.26)",
          by[(10.0, 0.26, 2e5)]["z_bulk"] < by[(0.5, 0.26, 2e5)]["z_bulk"],
          f"{by[(10.0, 0.26, 2e5)]['z_bulk']:.3f} vs {by[(0.5, 0.26, 2e5)]['z_bulk']:.3f}"),
+        ("P(z) shifts down with mu: its mean falls from frictionless to mu = 0.5 (e_n = 0.88) and from mu = 0.5 "
+         "to 10 (e_n = 0.26)",
+         _pz_mean(by[(0.0, 0.88, 2e5)]) > _pz_mean(by[(0.5, 0.88, 2e5)])
+         and _pz_mean(by[(0.5, 0.26, 2e5)]) > _pz_mean(by[(10.0, 0.26, 2e5)]),
+         f"{_pz_mean(by[(0.0, 0.88, 2e5)]):.3f} > {_pz_mean(by[(0.5, 0.88, 2e5)]):.3f}; "
+         f"{_pz_mean(by[(0.5, 0.26, 2e5)]):.3f} > {_pz_mean(by[(10.0, 0.26, 2e5)]):.3f}"),
+        ("the secondary peaks of g(r) (its maxima in 1.6-1.8 d and 1.9-2.1 d: sqrt(3) d and 2 d) weaken with mu: "
+         "lower at mu = 0.5 than frictionless (e_n = 0.88), and at mu = 10 than 0.5 (e_n = 0.26)",
+         all(a > b for pair in (((0.0, 0.88), (0.5, 0.88)), ((0.5, 0.26), (10.0, 0.26)))
+             for a, b in zip(*(_secondary_peaks(by[(*k, 2e5)]) for k in pair))),
+         "; ".join(" vs ".join("/".join(f"{p:.3f}" for p in _secondary_peaks(by[(*k, 2e5)])) for k in pair)
+                   for pair in (((0.0, 0.88), (0.5, 0.88)), ((0.5, 0.26), (10.0, 0.26))))),
         ("frictionless P(f/<f>) (bulk, per 2 d slab, bins of 0.25) peaks away from 0 and below 1: "
          "0.25 < f/<f> < 1 (the talk: ~0.5)",
          all(0.25 < r["f_peak"] < 1.0 for r in frictionless),
