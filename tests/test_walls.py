@@ -1,7 +1,8 @@
 """Cylinder and cone walls (`jaxdem.walls`): a grain hitting either along the surface's
 normal moves exactly as on the tangent plane (same contact law, flat-wall contact);
 the cone's rim pushes along the line to the rim; gradients with respect to the radius
-match central differences and are finite at zero overlap; run files keep the shapes."""
+(cylinder) and the rim radius (cone) match central differences and are finite at zero
+overlap; run files keep the shapes."""
 import math
 
 import jax
@@ -89,6 +90,30 @@ def test_cylinder_radius_gradient_matches_central_differences(gap):
     g = float(jax.grad(radial)(jnp.float64(R)))
     h = 1e-6
     fd = (float(radial(R + h)) - float(radial(R - h))) / (2 * h)
+    assert np.isfinite(g) and abs(fd) > 0.1
+    assert g == pytest.approx(fd, rel=1e-6)
+
+
+@pytest.mark.parametrize("gap", [0.01, 0.0])
+def test_cone_radius_gradient_matches_central_differences(gap):
+    """d(final position along the funnel's normal)/dR0 by reverse mode = central
+    differences, for the normal impact on the cone's funnel (a wider cone moves the
+    surface out by cos(a) per unit of R0: the grain rebounds later); finite when the grain
+    starts touching (gap 0). contact_edges="window", as for the cylinder."""
+    cone = jd.ConeWall(tuple(CENTER), z0=2.0, half_angle=30.0)
+    a = math.radians(30.0)
+    e_r = np.array([math.cos(PHI), math.sin(PHI), 0.0])
+    m = -math.cos(a) * e_r + math.sin(a) * np.array([0.0, 0.0, 1.0])
+    point = np.array([*CENTER, 2.0]) + (1.0 + 1.5 * math.tan(a)) * e_r + np.array([0.0, 0.0, 1.5])
+    scene, params, state, _ = impact(cone, 1.0, point + (0.5 + gap) * m, -m, contact_edges="window")
+
+    def along_normal(radius):
+        p = params.replace(wall_offset=jnp.asarray([radius]))
+        return jd.rollout(scene, p, state, N_STEPS)[0].position[0] @ m
+
+    g = float(jax.grad(along_normal)(jnp.float64(1.0)))
+    h = 1e-6
+    fd = (float(along_normal(1.0 + h)) - float(along_normal(1.0 - h))) / (2 * h)
     assert np.isfinite(g) and abs(fd) > 0.1
     assert g == pytest.approx(fd, rel=1e-6)
 
