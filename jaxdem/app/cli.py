@@ -219,7 +219,7 @@ def _pour_arguments(c, out):
                    help="single precision (default: double, --float64: a packing's overlaps under its own weight "
                         "are a few float32 round-off steps at k_n = 2e5; refused where under 10)")
     c.set_defaults(float64=True)
-    c.add_argument("--max-steps", type=_whole(0), default=200_000,
+    c.add_argument("--max-steps", type=_whole(0), default=500_000,
                    help="bound on the pour and settling run (it stops once settled)")
     c.add_argument("--settle-ke", type=_real(0.0, low_open=True), default=None,
                    help="settled below this translational kinetic energy per grain (mg d), > 0 (default: 0.4 x the "
