@@ -278,6 +278,10 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     V.check_time_step(scene, params, extremes ** 3, 0.5 * extremes, np.zeros(2, bool), force=force_dt)
     diam = rng.uniform(1.0 - p, 1.0 + p, config.n) if p > 0 else np.ones(config.n)
     _check_resolution(scene, params, diam)
+    basis = "given"
+    if ke is None:
+        ke = SETTLE_FRACTION * weight_energy(scene, params, diam ** 3, 0.5 * diam)
+        basis = f"{SETTLE_FRACTION:g} x the elastic energy of a contact carrying one grain's weight"
     poured = config.pour_rate is not None or config.pour_fraction is not None
     if poured:
         position = I.park_sites(scene, 0, config.n)  # grains not yet poured wait parked
@@ -288,10 +292,6 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     diam = np.concatenate([diam, np.full(len(wall), LINING)])
     state = init_state(scene, params, np.concatenate([position, wall]), 0.5 * diam, mass=diam ** 3, frozen=frozen,
                        force_dt=force_dt, dtype=dtype)
-    basis = "given"
-    if ke is None:
-        ke = SETTLE_FRACTION * weight_energy(scene, params, diam[:config.n] ** 3, 0.5 * diam[:config.n])
-        basis = f"{SETTLE_FRACTION:g} x the elastic energy of a contact carrying one grain's weight"
     pour_steps, waiting = 0, 0
     if poured:
         state, pour_steps, waiting = _pour(config, scene, params, state, rng, top + 1.0, int(max_steps), progress)

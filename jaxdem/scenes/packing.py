@@ -45,14 +45,22 @@ def translational_energy_per_grain(state) -> float:
     return float(kinetic_energy(state)[0]) / n if n else 0.0
 
 
+def _weight_contact(scene, params, mass, radius):
+    """(normal law, the stiffest k_n, r_eff = R / 2, the overlap at which the law's spring
+    force is the mean grain's weight m |g|)."""
+    weight = float(np.mean(mass) * np.linalg.norm(np.asarray(params.gravity)))
+    k_n = float(np.max(np.asarray(params.normal.k_n)))
+    r_eff = 0.5 * float(np.mean(radius))
+    law = scene.contact.normal
+    return law, k_n, r_eff, float(law.static_overlap(k_n, weight, r_eff))
+
+
 def weight_overlap(scene, params, mass, radius) -> float:
     """Static overlap (d) of a contact between two grains of the mean radius R of `radius`
     (N,) carrying the weight m |g| of one of the mean mass m of `mass` (N,): the normal
     law's overlap at that force (Hooke m g / k_n, Hertz (m g / k)^(2/3)), r_eff = R / 2,
     the stiffest k_n of several materials."""
-    weight = float(np.mean(mass) * np.linalg.norm(np.asarray(params.gravity)))
-    k_n = float(np.max(np.asarray(params.normal.k_n)))
-    return float(scene.contact.normal.static_overlap(k_n, weight, 0.5 * float(np.mean(radius))))
+    return _weight_contact(scene, params, mass, radius)[3]
 
 
 def weight_energy(scene, params, mass, radius) -> float:
@@ -60,9 +68,8 @@ def weight_energy(scene, params, mass, radius) -> float:
     delta_w (Hooke (m g)^2 / (2 k_n), Hertz (2/5) m g delta_w). A pile whose translational
     kinetic energy per grain is a fraction of it vibrates with an amplitude below delta_w:
     the contacts of its top grains stay closed, so they can be counted."""
-    k_n = float(np.max(np.asarray(params.normal.k_n)))
-    r_eff = 0.5 * float(np.mean(radius))
-    return float(scene.contact.normal.energy(k_n, weight_overlap(scene, params, mass, radius), r_eff))
+    law, k_n, r_eff, delta = _weight_contact(scene, params, mass, radius)
+    return float(law.energy(k_n, delta, r_eff))
 
 
 def settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE, progress=False):
