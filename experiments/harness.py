@@ -258,6 +258,17 @@ def table(header, rows):
     return [line(header), "|" + "---|" * len(header)] + [line(row) for row in rows]
 
 
+def hooke_damping(k_n, e_n):
+    """gamma_n (1/tau) giving restitution e_n to a Hooke pair of unit grains (m_eff = 1/2),
+    and the contact time t_c: with omega_0^2 = 2 k_n and L = -ln e_n,
+    gamma_n = 2 omega_0 L / sqrt(pi^2 + L^2), t_c = pi / sqrt(omega_0^2 - gamma_n^2 / 4)."""
+    import math
+    w0 = math.sqrt(2.0 * k_n)
+    L = -math.log(e_n)
+    gamma = 2.0 * w0 * L / math.sqrt(math.pi ** 2 + L ** 2)
+    return gamma, math.pi / math.sqrt(w0 ** 2 - gamma ** 2 / 4.0)
+
+
 def lammps_hooke_pile(data_file, k_n, gamma_n, mu, processors=False):
     """The opening of a LAMMPS input for a pile read from `data_file` (units lj, sphere
     atoms, x and y periodic over a free z, `gran/hooke/history` with k_t = 2/7 k_n,

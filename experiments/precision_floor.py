@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import os
 import sys
 
@@ -30,7 +29,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+from harness import (hooke_damping, machine_info, machine_lines, results_path, table, write_json,  # noqa: E402
+                     write_text)
 
 import jaxdem as jd  # noqa: E402
 from jaxdem.scenes import container as P  # noqa: E402
@@ -49,9 +49,8 @@ def main():
     ap.add_argument("--results", default=None, help="folder for the results (default experiments/results)")
     args = ap.parse_args()
     machine = machine_info()
-    w0, L = math.sqrt(2.0 * K_N), -math.log(E_N)
-    gamma_n = 2.0 * w0 * L / math.sqrt(math.pi ** 2 + L ** 2)
-    dt = math.pi / math.sqrt(w0 ** 2 - gamma_n ** 2 / 4.0) / 40.0
+    gamma_n, t_c = hooke_damping(K_N, E_N)
+    dt = t_c / 40.0
     start = P.build(P.PackConfig("box", n=N, lx=LX, ly=LX), k_n=K_N, gamma_n=gamma_n, mu=0.0, dt=dt,
                     friction=False, max_steps=0, dtype=jnp.float64)
     steps = int(round(SAMPLE / dt))

@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import sys
 import time
@@ -50,7 +49,8 @@ jax.config.update("jax_enable_x64", True)  # the weight's overlap is a few float
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import CACHE, machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+from harness import (CACHE, hooke_damping, machine_info, machine_lines, results_path, table,  # noqa: E402
+                     write_json, write_text)
 
 from jaxdem import analysis as A  # noqa: E402
 from jaxdem.scenes import container as P  # noqa: E402
@@ -61,15 +61,6 @@ HARDNESS = [2e3, 2e4, 2e5, 2e6]
 LX = 7.0
 MAX_TIME = 150.0  # tau: the settling bound
 TIGHT_TIME = 60.0  # tau: the bound on settling on to a tenth of the threshold
-
-
-def damping(k_n, e_n):
-    """gamma_n (1/tau) giving restitution e_n to a Hooke pair of unit grains (m_eff = 1/2),
-    and the contact time t_c."""
-    w0 = math.sqrt(2.0 * k_n)
-    L = -math.log(e_n)
-    gamma = 2.0 * w0 * L / math.sqrt(math.pi ** 2 + L ** 2)
-    return gamma, math.pi / math.sqrt(w0 ** 2 - gamma ** 2 / 4.0)
 
 
 def describe(pack, mu):
@@ -108,7 +99,7 @@ def one(n, mu, e_n, k_n, cache, tighten=False):
     if os.path.exists(path):
         with open(path) as f:
             return json.load(f)
-    gamma_n, t_c = damping(k_n, e_n)
+    gamma_n, t_c = hooke_damping(k_n, e_n)
     dt = t_c / 40.0
     t0 = time.time()
     pack = P.build(P.PackConfig("box", n=n, lx=LX, ly=LX), k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt,
