@@ -286,6 +286,23 @@ pair_coeff * *
 """
 
 
+def lammps_chute_fixes(theta):
+    """LAMMPS lines after `lammps_hooke_pile` for a chute tilted to theta (degrees): skin
+    0.1 binned list rebuilt when needed (base-base pairs excluded), type 1 integrated
+    (`nve/sphere`), type 2 the base (`fix freeze`: infinite mass in contacts, as jaxdem's
+    frozen grains), gravity (sin theta, 0, -cos theta); ends in a newline."""
+    import math
+    th = math.radians(theta)
+    return f"""neighbor 0.1 bin
+neigh_modify delay 0 every 1 check yes exclude type 2 2
+group flow type 1
+group base type 2
+fix freeze base freeze
+fix integrate flow nve/sphere
+fix g flow gravity 1.0 vector {math.sin(th)!r} 0.0 {-math.cos(th)!r}
+"""
+
+
 def run_lammps_thermo(script, name="in.lammps", timeout=300):
     """Runs a LAMMPS input `script` in a temporary folder; its screen output (str), or
     None when `lmp` is not on PATH."""

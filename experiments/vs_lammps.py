@@ -27,18 +27,11 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, lammps_hooke_pile, results_path, table, write_json, write_text  # noqa: E402
+from harness import RESULTS, lammps_chute_fixes, lammps_hooke_pile, results_path, table, write_json, write_text  # noqa: E402
 
 
 def lammps_input(theta, steps, dump_every, k_n, gamma_n, mu, dt):
-    th = np.deg2rad(theta)
-    return lammps_hooke_pile("chute.data", k_n, gamma_n, mu, processors=True) + f"""neighbor 0.1 bin
-neigh_modify delay 0 every 1 check yes exclude type 2 2
-group flow type 1
-group base type 2
-fix freeze base freeze
-fix integrate flow nve/sphere
-fix g flow gravity 1.0 vector {float(np.sin(th))!r} 0.0 {float(-np.cos(th))!r}
+    return lammps_hooke_pile("chute.data", k_n, gamma_n, mu, processors=True) + lammps_chute_fixes(theta) + f"""\
 timestep {dt!r}
 compute vx flow reduce ave vx
 thermo_style custom step c_vx
