@@ -158,6 +158,27 @@ def test_help_and_argument_errors_do_not_import_the_engine():
         _ = jd.Sceen
 
 
+def _collide_in_a_new_process(env):
+    p = subprocess.run([sys.executable, "-m", "jaxdem.app.cli", "collide", "--json"], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_the_command_caches_its_compiled_programs_unless_jax_is_told_not_to(tmp_path):
+    """A `jaxdem` process writes its compiled programs to the persistent cache under
+    $XDG_CACHE_HOME/jaxdem (the tests' own JAX_COMPILATION_CACHE_DIR removed here), and a
+    run with jax's JAX_ENABLE_COMPILATION_CACHE=false writes none and prints the same result."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT"))}
+    cached = _collide_in_a_new_process(dict(env, XDG_CACHE_HOME=str(tmp_path / "on")))
+    entries = list((tmp_path / "on" / "jaxdem" / "jax-compilation").iterdir())
+    assert len(entries) >= 10, entries  # the engine's programs, jax-md's import-time ones
+    plain = _collide_in_a_new_process(dict(env, XDG_CACHE_HOME=str(tmp_path / "off"),
+                                           JAX_ENABLE_COMPILATION_CACHE="false"))
+    assert not (tmp_path / "off").exists()
+    assert plain == cached
+
+
 def test_dt_warning_is_one_line(capsys):
     assert main(["collide", "--dt", "4e-4", "--json"]) == 0
     captured = capsys.readouterr()

@@ -768,6 +768,27 @@ def _plot(args):
         print("\n".join(paths))
 
 
+COMPILE_CACHE_MAX_BYTES = 2 ** 30
+
+
+def _persistent_compile_cache():
+    """Points jax's persistent compilation cache at ${XDG_CACHE_HOME:-~/.cache}/jaxdem/jax-compilation
+    (at most COMPILE_CACHE_MAX_BYTES, least recently used entries dropped), every compile
+    cached, so that a command run again loads its compiled programs instead of compiling
+    them (jax-md's import alone compiles ~120 small programs). jax's own settings win:
+    JAX_COMPILATION_CACHE_DIR puts it elsewhere, JAX_ENABLE_COMPILATION_CACHE=false turns
+    it off. Only for a process that has not imported jax yet: a program that calls `main`
+    in-process keeps its own jax configuration."""
+    if "jax" in sys.modules:
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    defaults = {"JAX_COMPILATION_CACHE_DIR": os.path.join(base, "jaxdem", "jax-compilation"),
+                "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+                "JAX_COMPILATION_CACHE_MAX_SIZE": str(COMPILE_CACHE_MAX_BYTES)}
+    for key, value in defaults.items():
+        os.environ.setdefault(key, value)
+
+
 def main(argv=None) -> int:
     """Runs the command in argv (default sys.argv[1:]); returns the exit status: 0, or 2
     for bad input (with one line on stderr)."""
@@ -775,6 +796,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as stop:  # --help, --version and argument errors
         return stop.code
+    _persistent_compile_cache()
     seen = set()
 
     def one_line(message, category, filename, lineno, file=None, line=None):
