@@ -3,6 +3,7 @@
 The physics checks run a small but honest chute (5.25 x 5.25 d, h = 8, rough base of
 frozen grains, reference grain): built once per module.
 """
+import dataclasses
 import json
 import os
 import subprocess
@@ -271,6 +272,27 @@ def test_built_chute(chute):
     # settled pile height ~ h (PHI_NOMINAL sets N; the true packing differs by a few %)
     top = np.sort(x[~fr, 2])[-int(0.1 * SMALL.lx * SMALL.ly)]
     assert 0.75 * SMALL.height < top < 1.25 * SMALL.height
+
+
+def test_another_run_of_the_chute_reuses_its_compiled_chunk(chute):
+    """Run again, and at another tilt, a chute traces and compiles no new chunk (its
+    observation is one function per scene, contact material and slabs), and the rerun's
+    numbers are the first run's; another material is another observation."""
+    from jaxdem.engine import rollout
+    compiled = rollout._CHUNK_JIT[chute.scene.friction]
+    first = CR.run_chute(chute, 1000, sample_every=500)
+    size = compiled._cache_size()
+    again = CR.run_chute(chute, 1000, sample_every=500)
+    CR.run_chute(CH.tilt(chute, 20.0), 1000, sample_every=500)
+    assert compiled._cache_size() == size
+    np.testing.assert_array_equal(np.asarray(again["state"].position), np.asarray(first["state"].position))
+    for key in ("mean_vx", "kinetic_energy"):
+        np.testing.assert_array_equal(again["series"][key], first["series"][key])
+    np.testing.assert_array_equal(again["stress_ratio"], first["stress_ratio"])
+    softer = dataclasses.replace(chute, params=chute.params.replace(
+        normal=dataclasses.replace(chute.params.normal, k_n=0.5 * chute.params.normal.k_n)))
+    CR.run_chute(softer, 1000, sample_every=500)
+    assert compiled._cache_size() == size + 1
 
 
 @pytest.mark.slow
