@@ -69,8 +69,11 @@ def test_beverloo_fit_recovers_the_law():
 
 @pytest.fixture(scope="module")
 def hopper():
+    # settling stops at the threshold; the bound is room, not the criterion: this pour settled
+    # after 44,000 steps on one CPU (AVX-512) and within 40,000 on another (the trajectory is
+    # chaotic, so the compiled arithmetic of each CPU gives another one)
     return P.build(P.PackConfig("hopper", n=150, diameter=6.0, orifice=3.5, half_angle=30.0), **SOFT,
-                   max_steps=40_000)
+                   max_steps=60_000)
 
 
 def _inside_walls(pack, x):
