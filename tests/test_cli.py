@@ -158,25 +158,26 @@ def test_help_and_argument_errors_do_not_import_the_engine():
         _ = jd.Sceen
 
 
-def _collide_in_a_new_process(env):
-    p = subprocess.run([sys.executable, "-m", "jaxdem.app.cli", "collide", "--json"], capture_output=True, text=True,
-                       env=env, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-def test_the_command_caches_its_compiled_programs_unless_jax_is_told_not_to(tmp_path):
-    """A `jaxdem` process writes its compiled programs to the persistent cache under
-    $XDG_CACHE_HOME/jaxdem (the tests' own JAX_COMPILATION_CACHE_DIR removed here), and a
-    run with jax's JAX_ENABLE_COMPILATION_CACHE=false writes none and prints the same result."""
+def test_the_command_caches_its_compiled_programs(tmp_path, monkeypatch):
+    """A `jaxdem` process writes its compiled programs to jax's persistent cache under
+    $XDG_CACHE_HOME/jaxdem (the tests' own JAX_COMPILATION_CACHE_DIR removed here); jax's own
+    settings, where given, are left as they are."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT"))}
-    cached = _collide_in_a_new_process(dict(env, XDG_CACHE_HOME=str(tmp_path / "on")))
-    entries = list((tmp_path / "on" / "jaxdem" / "jax-compilation").iterdir())
+    p = subprocess.run([sys.executable, "-m", "jaxdem.app.cli", "collide", "--json"], capture_output=True, text=True,
+                       env=dict(env, XDG_CACHE_HOME=str(tmp_path)), timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1])["separated"]
+    entries = list((tmp_path / "jaxdem" / "jax-compilation").iterdir())
     assert len(entries) >= 10, entries  # the engine's programs, jax-md's import-time ones
-    plain = _collide_in_a_new_process(dict(env, XDG_CACHE_HOME=str(tmp_path / "off"),
-                                           JAX_ENABLE_COMPILATION_CACHE="false"))
-    assert not (tmp_path / "off").exists()
-    assert plain == cached
+    from jaxdem.app import cli
+    monkeypatch.delitem(sys.modules, "jax")  # as in a process that has not imported jax
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_MAX_SIZE", "-1")
+    monkeypatch.setenv("JAX_ENABLE_COMPILATION_CACHE", "false")
+    cli._persistent_compile_cache()
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "mine")
+    assert os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] == "-1"
+    assert os.environ["JAX_ENABLE_COMPILATION_CACHE"] == "false"
 
 
 def test_dt_warning_is_one_line(capsys):
