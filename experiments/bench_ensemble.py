@@ -105,13 +105,13 @@ def _member(h, theta, dtype):
 
 
 def _timed_run(scene, params, state, steps, ensemble):
-    """`jaxdem.run` in chunks, nothing observed: (first-chunk s, steady s over the later chunks, final mean v_x)."""
+    """`jaxdem.run` in chunks, nothing observed: (first-chunk s, steady s over the later chunks)."""
     import jaxdem
     marks = []
     t0 = time.perf_counter()
-    final, _, _ = jaxdem.run(scene, params, state, steps, chunk=CHUNK, ensemble=ensemble,
-                             progress=lambda done, s, o: marks.append(time.perf_counter()))
-    return marks[0] - t0, marks[-1] - marks[0], final
+    jaxdem.run(scene, params, state, steps, chunk=CHUNK, ensemble=ensemble,
+               progress=lambda done, s, o: marks.append(time.perf_counter()))
+    return marks[0] - t0, marks[-1] - marks[0]
 
 
 def _timed_chute(chute, steps, thetas=None):
@@ -139,7 +139,7 @@ def worker(args):
             if args.observed:
                 first, steady = _timed_chute(c, args.steps)
             else:
-                first, steady, _ = _timed_run(c.scene, c.params, c.state, args.steps, False)
+                first, steady = _timed_run(c.scene, c.params, c.state, args.steps, False)
             calls.append(dict(members=[[h, theta]], mobile=n, first_s=first, steady_s=steady))
     else:  # ensemble, sharded: one call per height over its angles
         for h in sorted({m[0] for m in members}):
@@ -150,7 +150,7 @@ def worker(args):
                 first, steady = _timed_chute(c, args.steps, thetas=thetas)
             else:
                 scene, params, state, _ = CH.ensemble([c], thetas=thetas)
-                first, steady, _ = _timed_run(scene, params, state, args.steps, True)
+                first, steady = _timed_run(scene, params, state, args.steps, True)
             calls.append(dict(members=[[h, t] for t in thetas], mobile=n * len(thetas), first_s=first,
                               steady_s=steady))
     wall = time.perf_counter() - t_start
