@@ -340,8 +340,8 @@ def check_cache(folder, settings):
 def make_lammps_pile(lmp, folder, lx, ly, height, seed, k_n, gamma_n, mu, dt):
     """pile.data in `folder`, made by LAMMPS (`lammps_pile_input`) unless it is there
     already; refuses a pile that did not settle (translational kinetic energy per
-    mobile grain at the end >= SETTLE_KE, mg d) or lost a grain (one that fell through the base leaves the box: LAMMPS stops
-    with 'Lost atoms')."""
+    mobile grain at the end >= SETTLE_KE, mg d) or lost a grain (one that fell through
+    the base leaves the box: LAMMPS stops with 'Lost atoms')."""
     from jaxdem.scenes.chute import SETTLE_KE
     path = os.path.join(folder, "pile.data")
     if os.path.exists(path):
@@ -641,7 +641,7 @@ def same_pile(lmp, args):
     k_n, gamma_n, mu, dt = 2e5, 50.0, 0.5, args.dt or 1e-4
     folder = args.cache or os.path.join(CACHE, "vs_lammps_same_pile")
     check_cache(folder, dict(lx=args.lx, ly=args.ly, height=args.height, seed=args.seed, dt=dt))
-    pile = make_lammps_pile(lmp, folder, args.lx, args.ly, args.height, args.seed, k_n, gamma_n, mu, dt)
+    make_lammps_pile(lmp, folder, args.lx, args.ly, args.height, args.seed, k_n, gamma_n, mu, dt)
     files = realisation_files(lmp, folder, args.same_pile, args.seed)
     material = dict(k_n=k_n, gamma_n=gamma_n, mu=mu, dt=dt, integrator="lammps")
     first = CH.from_lammps_data(files[0], 2, args.theta, **material)
@@ -741,12 +741,14 @@ def report_same_pile(out, results):
                     + [versus("jaxdem_float32", k), versus("jaxdem_float64", k)] for k in range(len(mean["lammps"]))])
     half = out["steps"] * out["dt"] / 2
     window = {key: np.asarray(r["window"]) for key, r in runs.items()}
+    w_mean = {key: w.mean() for key, w in window.items()}
+    w_se = {key: np.hypot(w.std(ddof=1), window["lammps"].std(ddof=1)) / np.sqrt(R) for key, w in window.items()}
     lines += ["", f"Second half ({half:g}-{2 * half:g} tau), <v_x> per realisation averaged: "
-              + "; ".join(f"{label} {window[key].mean():.4f} (spread {window[key].std(ddof=1):.4f})"
+              + "; ".join(f"{label} {w_mean[key]:.4f} (spread {window[key].std(ddof=1):.4f})"
                           for key, label in names) + ". Differences from LAMMPS: "
-              + "; ".join(f"{label} {window[key].mean() - window['lammps'].mean():+.4f} d/tau "
-                          f"({100 * (window[key].mean() / window['lammps'].mean() - 1):+.1f}%, "
-                          f"{(window[key].mean() - window['lammps'].mean()) / (np.hypot(window[key].std(ddof=1), window['lammps'].std(ddof=1)) / np.sqrt(R)):+.1f} standard errors)"
+              + "; ".join(f"{label} {w_mean[key] - w_mean['lammps']:+.4f} d/tau "
+                          f"({100 * (w_mean[key] / w_mean['lammps'] - 1):+.1f}%, "
+                          f"{(w_mean[key] - w_mean['lammps']) / w_se[key]:+.1f} standard errors)"
                           for key, label in names[:2]) + ".", "",
               "Profiles over the second half, mean over the realisations (spread):", ""]
     prof = {key: (np.asarray(r["vx"]), np.asarray(r["phi"])) for key, r in runs.items()}
