@@ -106,7 +106,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--long", action="store_true",
                     help="the long run to steady flow on a LAMMPS-made pile (defaults 20 x 10 d, h 20, "
-                         "1,500,000 steps of 2e-4 tau; resumable), to vs_lammps_long.{md,json}")
+                         "2,500,000 steps of 2e-4 tau; resumable), to vs_lammps_long.{md,json}")
     ap.add_argument("--same-pile", type=int, metavar="R",
                     help="R >= 2 realisations of one LAMMPS-made pile run by both codes (default box 10 x 5 d, "
                          "h 10, 200,000 steps of 1e-4 tau), to vs_lammps_same_pile.{md,json}")
@@ -114,7 +114,7 @@ def main():
     ap.add_argument("--height", type=float, help="pile height (d; default 10, --long 20)")
     ap.add_argument("--lx", type=float, help="box length (d; default 10, --long 20)")
     ap.add_argument("--ly", type=float, help="box width (d; default 5, --long 10)")
-    ap.add_argument("--steps", type=int, help="steps (default 200,000, --long 1,500,000)")
+    ap.add_argument("--steps", type=int, help="steps (default 200,000, --long 2,500,000)")
     ap.add_argument("--dt", type=float, help="--long: time step (tau, default 2e-4)")
     ap.add_argument("--seg-steps", type=int, default=100_000, help="--long: steps per LAMMPS segment")
     ap.add_argument("--cache", help="--long: folder of the pile, restart and run files "
@@ -125,7 +125,7 @@ def main():
     ap.add_argument("--results", default=RESULTS, help="folder for the results")
     args = ap.parse_args()
     for name, short, long_ in (("height", 10.0, 20.0), ("lx", 10.0, 20.0), ("ly", 5.0, 10.0),
-                               ("steps", 200_000, 1_500_000)):
+                               ("steps", 200_000, 2_500_000)):
         if getattr(args, name) is None:
             setattr(args, name, long_ if args.long else short)
     if args.long and (args.steps % args.seg_steps or args.seg_steps % args.sample_every):
