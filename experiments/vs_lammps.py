@@ -135,6 +135,12 @@ def main():
         ap.error(f"--same-pile must be >= 2 realisations (a spread needs two), got {args.same_pile}")
     if args.same_pile and args.long:
         ap.error("--same-pile and --long are separate runs: give one")
+    for name in ("lx", "ly"):
+        cells = getattr(args, name) / LATTICE_SPACING
+        if (args.long or args.same_pile) and (abs(cells - round(cells)) > 1e-9 or cells < 3):
+            ap.error(f"--{name} ({getattr(args, name)}) must be a multiple of {LATTICE_SPACING} d, at least "
+                     f"{3 * LATTICE_SPACING}, for a LAMMPS-made pile (its lattice is periodic in x and y; a chute "
+                     "box side is >= 3.5 d)")
     if args.report:
         with open(args.report) as f:
             out = json.load(f)
