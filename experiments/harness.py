@@ -269,18 +269,22 @@ def hooke_damping(k_n, e_n):
     return gamma, math.pi / math.sqrt(w0 ** 2 - gamma ** 2 / 4.0)
 
 
-def lammps_hooke_pile(data_file, k_n, gamma_n, mu, processors=False):
-    """The opening of a LAMMPS input for a pile read from `data_file` (units lj, sphere
-    atoms, x and y periodic over a free z, `gran/hooke/history` with k_t = 2/7 k_n,
-    gamma_t = 0, damping on): lines up to `pair_coeff`, ending in a newline.
-    `processors * * 1` for 2-rank runs of a `boundary p p fm` box."""
-    return f"""units lj
+# the first lines of every chute input: units lj, sphere atoms, x and y periodic over a free z
+LAMMPS_SPHERE_HEADER = """units lj
 atom_style sphere
 atom_modify map array
 boundary p p fm
 newton off
 comm_modify vel yes
-{"processors * * 1" + chr(10) if processors else ""}read_data {data_file}
+"""
+
+
+def lammps_hooke_pile(data_file, k_n, gamma_n, mu, processors=False):
+    """The opening of a LAMMPS input for a pile read from `data_file` (LAMMPS_SPHERE_HEADER,
+    `gran/hooke/history` with k_t = 2/7 k_n, gamma_t = 0, damping on): lines up to
+    `pair_coeff`, ending in a newline. `processors * * 1` for 2-rank runs of a
+    `boundary p p fm` box."""
+    return LAMMPS_SPHERE_HEADER + f"""{"processors * * 1" + chr(10) if processors else ""}read_data {data_file}
 pair_style gran/hooke/history {k_n!r} NULL {gamma_n!r} 0.0 {mu!r} 1
 pair_coeff * *
 """

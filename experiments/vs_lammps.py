@@ -39,7 +39,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import CACHE, RESULTS, lammps_chute_fixes, lammps_hooke_pile, results_path, table, write_json, write_text  # noqa: E402
+from harness import (CACHE, LAMMPS_SPHERE_HEADER, RESULTS, lammps_chute_fixes, lammps_hooke_pile,  # noqa: E402
+                     results_path, table, write_json, write_text)
 
 
 def lammps_input(theta, steps, dump_every, k_n, gamma_n, mu, dt):
@@ -282,13 +283,7 @@ def lammps_pile_input(lx, ly, height, seed, k_n, gamma_n, mu, dt, fall_tau=30.0,
     layers = int(np.ceil(n / (nx * ny)))
     z_fill = 1.0 + layers * LATTICE_SPACING
     wall = f"hooke/history {k_n!r} NULL {gamma_n!r} 0.0 {mu!r} 1"
-    return f"""units lj
-atom_style sphere
-atom_modify map array
-boundary p p fm
-newton off
-comm_modify vel yes
-region box block 0 {lx!r} 0 {ly!r} 0 {z_fill + 1.0!r}
+    return LAMMPS_SPHERE_HEADER + f"""region box block 0 {lx!r} 0 {ly!r} 0 {z_fill + 1.0!r}
 create_box 2 box
 lattice sc {LATTICE_SPACING ** -3!r}
 region fill block 0 {lx!r} 0 {ly!r} 1.0 {z_fill!r} units box
@@ -380,8 +375,7 @@ def lammps_segment_input(k, theta, seg_steps, sample_every, z_base, k_n, gamma_n
     if k == 0:
         head = lammps_hooke_pile(data, k_n, gamma_n, mu)
     else:
-        head = ("units lj\natom_style sphere\natom_modify map array\nboundary p p fm\nnewton off\n"
-                f"comm_modify vel yes\nread_restart seg{k - 1}.restart\n")
+        head = LAMMPS_SPHERE_HEADER + f"read_restart seg{k - 1}.restart\n"
     return head + lammps_chute_fixes(theta) + f"""timestep {dt!r}
 compute vx flow reduce ave vx
 thermo_style custom step c_vx
@@ -514,17 +508,7 @@ def long_summary(args, chute, n_flow, run, steps_at, lmp_vx, lmp_prof, times, dt
     first = len(jv) // 2
     h = float(summary["h"])
     z = np.asarray(summary["z"])
-    window = [s for s in lmp_prof if s > steps_at[-1] // 2]
-    lz = lmp_prof[window[0]][0]
-    n_density = np.mean([lmp_prof[s][1] for s in window], axis=0)
-    vx_w = np.sum([lmp_prof[s][1] * lmp_prof[s][2] for s in window], axis=0) / np.maximum(
-        np.sum([lmp_prof[s][1] for s in window], axis=0), 1e-300)
-    lphi = n_density * np.pi / 6.0
-    # LAMMPS slab centres are z_base + (i + 1/2) d like jaxdem's; put them on jaxdem's grid
-    l_at = np.rint((lz - chute.z_base - 0.5)).astype(int)
-    lmp_phi_z, lmp_vx_z = np.zeros(len(z)), np.zeros(len(z))
-    ok = (l_at >= 0) & (l_at < len(z))
-    lmp_phi_z[l_at[ok]], lmp_vx_z[l_at[ok]] = lphi[ok], vx_w[ok]
+    lmp_phi_z, lmp_vx_z = _on_grid(lmp_prof, steps_at[-1] // 2, z, chute.z_base)
     bulk_phi = {}
     for name, phi in (("jaxdem", np.asarray(summary["phi"])), ("lammps", lmp_phi_z)):
         _, surface = M.pile_extent(dict(z=z, phi=phi))
@@ -592,8 +576,7 @@ def realisation_files(lmp, folder, n, seed):
     for r in range(n):
         name = f"pile{r}.data"
         if not os.path.exists(os.path.join(folder, name)):
-            script = ("units lj\natom_style sphere\natom_modify map array\nboundary p p fm\nnewton off\n"
-                      "comm_modify vel yes\nread_data pile.data\ngroup flow type 1\n"
+            script = (LAMMPS_SPHERE_HEADER + "read_data pile.data\ngroup flow type 1\n"
                       f"velocity flow create {PERTURBATION_TEMPERATURE!r} {1000 + 10 * seed + r} dist gaussian "
                       f"mom yes rot no\nwrite_data {name}\n")
             with open(os.path.join(folder, f"in.pile{r}"), "w") as f:
