@@ -132,6 +132,9 @@ def main():
     if args.long and (args.steps % args.seg_steps or args.seg_steps % args.sample_every):
         ap.error(f"--steps ({args.steps}) must be a multiple of --seg-steps ({args.seg_steps}), "
                  f"itself a multiple of --sample-every ({args.sample_every})")
+    if args.same_pile and (args.steps % args.sample_every or args.sample_every % 50):
+        ap.error(f"--steps ({args.steps}) must be a multiple of --sample-every ({args.sample_every}), itself a "
+                 "multiple of 50 (jaxdem's profile samples)")
     if args.same_pile is not None and args.same_pile < 2:
         ap.error(f"--same-pile must be >= 2 realisations (a spread needs two), got {args.same_pile}")
     if args.same_pile and args.long:
