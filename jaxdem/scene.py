@@ -92,6 +92,13 @@ class Scene:
         spent in contact (`contact.impulse_window`): e_n second order at any dt and
         smooth in the parameters; d t_c/d k_n at fixed dt is then off by O(dt)
         (1.2e-3 relative at t_c/100).
+      compensated_positions: carry each position's rounding error in
+        `State.position_residual` (Kahan-compensated drift, the exact position being
+        position + residual) and add the residuals' difference to every branch vector
+        and wall height: in float32 the contact geometry then has the precision of
+        the branch vector (~1e-7 d) instead of that of the position (ulp(|x|): 1.9e-6 d
+        at |x| = 16-32 d), and a displacement v dt below half an ulp of x is not lost.
+        Off by default (one more (N, 3) array; the same numbers as before when off).
     """
 
     box: tuple[float, float, float] = (20.0, 10.0, 40.0)
@@ -112,6 +119,7 @@ class Scene:
     contact_edges: ContactEdges = "sampled"
     rolling: Optional[str] = None
     twisting: Optional[str] = None
+    compensated_positions: bool = False
 
     def __post_init__(self):
         box = tuple(float(b) for b in self.box)

@@ -31,6 +31,9 @@ class State:
       radius: (N,) d.  mass: (N,) m.  frozen: (N,) bool (not integrated, infinite mass).
       neighbor: jax-md Dense `NeighborList` (idx (N, K), padding index N), or None (N = 1).
       step: int32 steps taken.
+      position_residual: (N, 3) the rounding error of `position` (the exact position is
+        position + position_residual, |residual| <= ulp(position)), with
+        `Scene.compensated_positions`; else None.
     """
 
     position: jax.Array
@@ -47,6 +50,7 @@ class State:
     frozen: jax.Array
     neighbor: Any
     step: jax.Array
+    position_residual: Optional[jax.Array] = None
 
     def replace(self, **changes) -> "State":
         return dataclasses.replace(self, **changes)

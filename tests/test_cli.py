@@ -85,6 +85,8 @@ def test_bad_option_combinations_and_files_fail_before_any_work(tmp_path, capsys
     (tmp_path / "taken.h5").write_bytes(b"keep me")
     assert "exists: pass --overwrite" in _error(capsys, ["sweep", "--out", str(tmp_path / "taken.h5")])
     assert (tmp_path / "taken.h5").read_bytes() == b"keep me"
+    assert "--compensated-positions has no effect with --float64" in _error(
+        capsys, ["sweep", "--compensated-positions", "--float64", *out])
     # the time-step refusal, from the chute's own check, also before the pile is built
     assert "dt = 1 tau is 201 contact times" in _error(capsys, ["chute", "--dt", "1", *out])
     assert "gamma_n dt" in _error(capsys, ["chute", "--gamma-n", "4000", "--dt", "2e-4", *out])

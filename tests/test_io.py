@@ -16,10 +16,11 @@ import jaxdem as jd
 from jaxdem import io
 
 
-def gas(method="cell", dtype=jnp.float64, seed=0):
+def gas(method="cell", dtype=jnp.float64, seed=0, compensated=False):
     """48 frictional, rotating grains on a jittered lattice in a periodic 6^3 box with
     random velocities (~2 d/tau): many contacts and neighbour rebuilds in 1 tau."""
-    scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic", neighbor_method=method, skin=0.1)
+    scene = jd.Scene(box=(6.0, 6.0, 6.0), boundary="periodic", neighbor_method=method, skin=0.1,
+                     compensated_positions=compensated)
     params = jd.make_params(scene, k_n=2e3, gamma_n=5.0, mu=0.5, dt=1e-3, gravity=(0.0, 0.0, 0.0), dtype=dtype)
     rng = np.random.default_rng(seed)
     lattice = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(3), indexing="ij"), -1).reshape(-1, 3)
@@ -103,11 +104,11 @@ def test_series_profiles_snapshots_round_trip(tmp_path):
             rf.append_series({"mystery": np.zeros(3)})
 
 
-@pytest.mark.parametrize("method,dtype", [pytest.param("cell", jnp.float64, marks=pytest.mark.slow),
-                                          ("all_pairs", jnp.float64),
-                                          pytest.param("cell", jnp.float32, marks=pytest.mark.slow)])
-def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype):
-    scene, params, state = gas(method, dtype)
+@pytest.mark.parametrize("method,dtype,compensated", [
+    pytest.param("cell", jnp.float64, False, marks=pytest.mark.slow), ("all_pairs", jnp.float64, False),
+    pytest.param("cell", jnp.float32, False, marks=pytest.mark.slow), ("all_pairs", jnp.float32, True)])
+def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype, compensated):
+    scene, params, state = gas(method, dtype, compensated=compensated)
     n = 500
     full, refs, _ = jd.run(scene, params, state, 2 * n, chunk=n, observe=lambda s: s.neighbor.reference_position)
     half, _, _ = jd.run(scene, params, state, n, chunk=n)
@@ -124,7 +125,9 @@ def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype):
     for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(half)):
         assert a.dtype == b.dtype and np.array_equal(a, b)
     end, _, _ = jd.run(scene2, params2, restored, n, chunk=n)
-    for k in ("position", "velocity", "angular_velocity", "history", "force", "torque", "force_prev", "step"):
+    assert (restored.position_residual is not None) == compensated
+    for k in ("position", "velocity", "angular_velocity", "history", "force", "torque", "force_prev", "step",
+              "position_residual"):
         assert np.array_equal(np.asarray(getattr(end, k)), np.asarray(getattr(full, k))), k  # bit-exact
     np.testing.assert_array_equal(end.neighbor.idx, full.neighbor.idx)
     # Control: the same restart with force_prev re-initialised from the current force

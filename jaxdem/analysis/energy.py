@@ -39,7 +39,8 @@ def gravitational_energy(params: Params, state):
 
 def _kin(scene, state):
     v, w = state.velocity, state.angular_velocity
-    return kinematics(state.position, v, v, w, w, state.radius, state.mass, state.frozen, scene.frozen_mass)
+    return kinematics(state.position, v, v, w, w, state.radius, state.mass, state.frozen, scene.frozen_mass,
+                      state.position_residual)
 
 
 def pair_energies(scene: Scene, params: Params, state):

@@ -31,7 +31,8 @@ ISOSTATIC_Z = {False: 6.0, True: 4.0}  # frictionless / frictional spheres
 def _network(scene, params, state):
     p0 = params.replace(dt=jnp.zeros_like(params.dt))
     kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
-                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass)
+                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass,
+                     state.position_residual)
     out = {}
     if state.neighbor is not None:
         _, geom, rel = pair_geometry(scene, p0, kin, state.neighbor.idx)

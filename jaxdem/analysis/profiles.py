@@ -45,7 +45,8 @@ def contact_stress_terms(scene: Scene, params: Params, state):
     """Per-slot contact virial terms r_ij,a F_ij,b, (N, K, 3, 3) in mg d, at the state's
     positions and velocities (history as stored; nothing integrated)."""
     kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
-                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass)
+                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass,
+                     state.position_residual)
     p0 = params.replace(dt=jnp.zeros_like(params.dt))
     d, n, out = pair_contacts(scene, p0, kin, state.neighbor.idx, state.history)
     f = tuple(out.f_n * c for c in n)

@@ -280,6 +280,10 @@ def _chute_arguments(c):
                    help="how the rough or ordered base's frozen grains act in contacts: infinite mass (LAMMPS fix "
                         "freeze) or their own (a LAMMPS group that is not integrated)")
     _material_arguments(c, None)
+    c.add_argument("--compensated-positions", action="store_true",
+                   help="float32 positions with their rounding error carried (Scene.compensated_positions): the "
+                        "contact geometry good to ~1e-7 d anywhere in the box, as float64's for the flow, at a "
+                        "fraction of float64's cost (README, Measured); not with --float64")
     c.add_argument("--settle-steps", type=_whole(0), default=100_000,
                    help="bound on the settling run before tilting (a pile still moving then is warned about)")
     c.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per chunk and per series sample")
@@ -478,6 +482,9 @@ def _chute_checks(args, job):
     if args.snapshot_every is not None and args.snapshot_every % args.sample_every:
         raise UsageError(f"--snapshot-every ({args.snapshot_every}) must be a multiple of --sample-every "
                          f"({args.sample_every}): snapshots are taken between chunks")
+    if args.compensated_positions and args.float64:
+        raise UsageError("--compensated-positions has no effect with --float64 (float64 positions need no "
+                         "compensation)")
     material = _material(args)
     _check_out(args.out, args.overwrite)
     _x64(args)
@@ -539,14 +546,16 @@ def _build(args, material, theta, seed):
         if not args.quiet:
             print(f"reading chute from {args.from_data} (frozen type {args.frozen_type})", file=sys.stderr)
         return CH.from_lammps_data(args.from_data, args.frozen_type, theta, **material, normal=args.model,
-                                   force_dt=args.force, frozen_mass=args.frozen_mass)
+                                   force_dt=args.force, frozen_mass=args.frozen_mass,
+                                   compensated_positions=args.compensated_positions)
     config = CH.ChuteConfig(theta=theta, height=args.height, lx=args.lx, ly=args.ly, base=args.base,
                             polydispersity=args.polydispersity, seed=seed)
     if not args.quiet:
         print(f"building chute: h = {config.height:g} d, {config.lx:g} x {config.ly:g} d box, {config.base} base, "
               f"polydispersity {config.polydispersity:g}, seed {seed}", file=sys.stderr)
     return CH.build(config, **material, normal=args.model, settle_steps=args.settle_steps, force_dt=args.force,
-                    progress=not args.quiet, frozen_mass=args.frozen_mass)
+                    progress=not args.quiet, frozen_mass=args.frozen_mass,
+                    compensated_positions=args.compensated_positions)
 
 
 def _run_chute_job(args, material, thetas=None, seeds=(0,)):

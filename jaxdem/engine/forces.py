@@ -35,6 +35,7 @@ class Kinematics(NamedTuple):
     radius: jnp.ndarray
     inv_mass: jnp.ndarray
     frozen: Optional[jnp.ndarray]  # None in a scene without frozen grains
+    residual: Optional[tuple] = None  # position rounding errors (Scene.compensated_positions)
 
 
 class Forces(NamedTuple):
@@ -66,13 +67,15 @@ def components(history, model):
     return None if history is None else tuple(history[..., h] for h in range(model.history_size))
 
 
-def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen, frozen_mass="infinite") -> Kinematics:
+def kinematics(position, v_step, v_damp, w_step, w_damp, radius, mass, frozen, frozen_mass="infinite",
+               residual=None) -> Kinematics:
     """The contact law's per-grain inputs; frozen grains act with infinite mass
-    (`Scene.frozen_mass` "infinite", inverse mass 0) or their own ("own")."""
+    (`Scene.frozen_mass` "infinite", inverse mass 0) or their own ("own"); `residual`
+    (N, 3): `State.position_residual` (compensated positions) or None."""
     inv_mass = 1.0 / mass if frozen is None or frozen_mass == "own" else jnp.where(frozen, 0.0, 1.0 / mass)
     sp = lambda a: None if a is None else _split(a)
     return Kinematics(_split(position), _split(v_step), _split(v_damp), sp(w_step), sp(w_damp),
-                      radius, inv_mass, frozen)
+                      radius, inv_mass, frozen, sp(residual))
 
 
 def _slip(scene, dv, n, r_i, w_i, r_j=None, w_j=None):
@@ -137,6 +140,8 @@ def pair_geometry(scene: Scene, params: Params, kin: Kinematics, idx):
     col = lambda a: a[:, None]
     d = tuple(minimum_image(col(kin.position[a]) - g(kin.position[a]), scene.box[a], scene.periodic[a])
               for a in range(3))
+    if kin.residual is not None:  # compensated positions: the difference of the exact positions
+        d = tuple(d[a] + (col(kin.residual[a]) - g(kin.residual[a])) for a in range(3))
     # a monodisperse scene's partners have the grain's own radius (and, without frozen
     # grains, its mass): the same numbers without the gathers (docs/performance.md)
     r_i = col(kin.radius)
@@ -209,6 +214,8 @@ def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
                    for k, w in enumerate(scene.walls)]
         height = jnp.concatenate([h for h, _ in columns], axis=1)
         n = tuple(jnp.concatenate([nw[a] for _, nw in columns], axis=1) for a in range(3))
+    if kin.residual is not None:  # compensated positions: the height moves with the normal
+        height = height + C.dot(tuple(col(c) for c in kin.residual), n)
     r_i = col(kin.radius)
     overlap_raw = r_i - height
     real = overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter

@@ -20,7 +20,7 @@ from . import neighbors as nb
 from .forces import kinematics, total_forces
 from ..params import Params
 from ..scene import Scene
-from .space import make_space
+from .space import make_compensated_shift, make_space
 
 INERTIA = 0.4  # solid sphere: I = 2/5 m R^2
 
@@ -44,11 +44,15 @@ def _inv_inertia(scene, state):
 
 def drift(scene: Scene, params: Params, state):
     """First half-kick and the position update."""
-    _, shift_fn = make_space(scene.box, scene.periodic)
     half = 0.5 * params.dt
     v = state.velocity + half * state.force * _inv_mass(scene, state)
-    x = shift_fn(state.position, params.dt * v)
-    changes = dict(position=x, velocity=v)
+    if scene.compensated_positions:
+        x, residual = make_compensated_shift(scene.box, scene.periodic)(state.position, state.position_residual,
+                                                                        params.dt * v)
+        changes = dict(position=x, position_residual=residual, velocity=v)
+    else:
+        _, shift_fn = make_space(scene.box, scene.periodic)
+        changes = dict(position=shift_fn(state.position, params.dt * v), velocity=v)
     if scene.rotation:
         changes["angular_velocity"] = state.angular_velocity + half * state.torque * _inv_inertia(scene, state)
     return state.replace(**changes)
@@ -99,7 +103,7 @@ def kick(scene: Scene, params: Params, state):
     else:
         v_damp, w_damp = v_half, w_half
     kin = kinematics(state.position, v_half, v_damp, w_half, w_damp, state.radius, state.mass,
-                     _frozen(scene, state), scene.frozen_mass)
+                     _frozen(scene, state), scene.frozen_mass, state.position_residual)
     f = total_forces(scene, params, kin, state.neighbor, state.history, state.wall_history)
     force = f.force + state.mass[:, None] * params.gravity[None, :]
     changes = dict(force=force, velocity=v_half + half * force * inv_m, history=f.history,

@@ -129,7 +129,8 @@ def init_state(scene: Scene, params: Params, position, radius, mass=None, veloci
         history=jnp.zeros((n, k, h), dtype) if h and neighbor is not None else None,
         wall_history=jnp.zeros((n, len(scene.walls), h), dtype) if h and scene.walls else None,
         radius=f(radius), mass=f(mass), frozen=jnp.asarray(frozen), neighbor=neighbor,
-        step=jnp.zeros((), jnp.int32))
+        step=jnp.zeros((), jnp.int32),
+        position_residual=f(position - np.asarray(x, float)) if scene.compensated_positions else None)
     return initial_forces(scene, params, state)
 
 
@@ -138,7 +139,8 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
     """Fills `force`/`torque` at the current positions (history unchanged). Jitted
     (once per scene): evaluated op by op, each primitive compiled on a first call."""
     kin = kinematics(state.position, state.velocity, state.velocity, state.angular_velocity,
-                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass)
+                     state.angular_velocity, state.radius, state.mass, state.frozen, scene.frozen_mass,
+                     state.position_residual)
     # Zero dt: forces of the current contacts without integrating their slip again.
     f = total_forces(scene, params.replace(dt=jnp.zeros_like(params.dt)), kin, state.neighbor,
                      state.history, state.wall_history)

@@ -41,3 +41,32 @@ def make_space(box, periodic):
              for a in range(3)], axis=-1)
 
     return displacement_fn, shift_fn
+
+
+def two_sum(a, b):
+    """s = fl(a + b) and its rounding error e, a + b = s + e exactly (Knuth's TwoSum,
+    any magnitudes; XLA does not reassociate floating-point sums)."""
+    s = a + b
+    b_virtual = s - a
+    return s, (a - (s - b_virtual)) + (b - b_virtual)
+
+
+def make_compensated_shift(box, periodic):
+    """Returns shift_fn(R, C, dR) -> (R', C') for compensated positions (exact position R + C):
+    R' + C' = R + C + dR with R' = fl(R + C + dR) wrapped into [0, L) along periodic axes
+    (the wrap's rounding also goes into C'), |C'| <= ulp(R'). Shapes (..., 3)."""
+    box = tuple(float(b) for b in box)
+    periodic = tuple(bool(p) for p in periodic)
+
+    def shift_fn(R, C, dR):
+        s, e = two_sum(R, dR + C)
+        axes = []
+        for a in range(3):
+            s_a, e_a = s[..., a], e[..., a]
+            if periodic[a]:
+                s_a, e_wrap = two_sum(s_a, -box[a] * jnp.floor(s_a / box[a]))
+                e_a = e_a + e_wrap
+            axes.append((s_a, e_a))
+        return jnp.stack([p for p, _ in axes], axis=-1), jnp.stack([c for _, c in axes], axis=-1)
+
+    return shift_fn

@@ -54,7 +54,8 @@ from ..state import State
 from ..walls import wall_from_dict, wall_to_dict
 
 UNITS = {  # default `units` attribute by dataset name
-    "time": "tau", "step": "1", "position": "d", "velocity": "d/tau", "angular_velocity": "rad/tau",
+    "time": "tau", "step": "1", "position": "d", "position_residual": "d", "velocity": "d/tau",
+    "angular_velocity": "rad/tau",
     "force": "mg", "torque": "mgd", "force_prev": "mg", "torque_prev": "mgd", "history": "d",
     "wall_history": "d", "radius": "d", "mass": "m", "frozen": "1", "idx": "1", "reference_position": "d",
     "error_code": "1", "z": "d", "phi": "1", "vx": "d/tau", "vy": "d/tau", "vz": "d/tau",

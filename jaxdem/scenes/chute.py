@@ -132,20 +132,20 @@ def ordered_base(lx, ly):
 
 
 def _scene(config: ChuteConfig, friction, tangential_damping, normal, integrator, limit_damping, box_z,
-           rolling=None, twisting=None, frozen_mass="infinite"):
+           rolling=None, twisting=None, frozen_mass="infinite", compensated_positions=False):
     walls = (PlaneWall(),) if config.base == "smooth" else ()
     return Scene(box=(config.lx, config.ly, box_z), boundary="periodic_xy", normal=normal,
                  friction=friction, tangential_damping=tangential_damping, rotation=friction,
                  limit_damping=limit_damping, walls=walls, max_diameter=config.max_diameter,
                  integrator=integrator, monodisperse=config.polydispersity == 0,
                  frozen_grains=config.base != "smooth", rolling=rolling, twisting=twisting,
-                 frozen_mass=frozen_mass)
+                 frozen_mass=frozen_mass, compensated_positions=compensated_positions)
 
 
 def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5,
           dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
           settle_steps=100_000, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
-          resistance=None, frozen_mass="infinite") -> Chute:
+          resistance=None, frozen_mass="infinite", compensated_positions=False) -> Chute:
     """Builds a chute: base, random fill, settling under normal gravity, tilt.
 
     Material defaults are the Silbert reference grain (k_n = 2e5 mg/d, gamma_n = 50/tau,
@@ -159,6 +159,8 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     below SETTLE_KE); a pile still moving then is built with a warning that says how far
     it is from settled, and `Chute.settled` False. `progress`: a bar for the settling.
     `frozen_mass`: how the base grains act in contacts (`Scene.frozen_mass`).
+    `compensated_positions`: float32 positions with their rounding error carried
+    (`Scene.compensated_positions`).
     """
     p = config.polydispersity
     mean_d3 = 1.0 + p * p if p > 0 else 1.0  # <d^3> for d uniform in [1-p, 1+p]
@@ -168,7 +170,7 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
     per_layer = int(config.lx // spacing) * int(config.ly // spacing)
     box_z = float(np.ceil(max(2.0 + spacing * (1 + -(-n_flow // per_layer)), 4.0 * (config.max_diameter + 0.2))))
     scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
-                   rolling, twisting, frozen_mass)
+                   rolling, twisting, frozen_mass, compensated_positions)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, -1.0), dtype=dtype, **(resistance or {}))  # checks the material
     if settle_steps < 0:
@@ -213,7 +215,7 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
 def from_lammps_data(path, frozen_type: int, theta: float = 24.0, *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0,
                      mu=0.5, dt=1e-4, friction=True, normal="hooke", integrator="extrapolated", limit_damping=False,
                      force_dt=False, dtype=None, rolling=None, twisting=None, resistance=None,
-                     frozen_mass="infinite") -> Chute:
+                     frozen_mass="infinite", compensated_positions=False) -> Chute:
     """A chute from a LAMMPS `atom_style sphere` data file (`io.read_lammps_data`), tilted
     to theta (degrees): x and y periodic over the file's x, y bounds (shifted to start at
     0), z free; the atoms of type `frozen_type` are the frozen base; masses, velocities and
@@ -247,7 +249,7 @@ def from_lammps_data(path, frozen_type: int, theta: float = 24.0, *, k_n=2e5, ga
                          polydispersity=p)
     box_z = float(np.ceil(max(position[:, 2].max() + 2.0, 4.0 * (config.max_diameter + 0.2))))
     scene = _scene(config, friction, bool(np.any(np.asarray(gamma_t) != 0)), normal, integrator, limit_damping, box_z,
-                   rolling, twisting, frozen_mass)
+                   rolling, twisting, frozen_mass, compensated_positions)
     if p == 0 and np.ptp(mass[~frozen]) > 0:
         scene = scene.replace(monodisperse=False)  # equal sizes, unequal densities
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,

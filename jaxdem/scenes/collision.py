@@ -128,6 +128,9 @@ def impact_state(col: Collision, dt, v_normal, v_tangential=0.0, omega=0.0, entr
         velocity = jnp.stack([jnp.stack([v_normal + zero, v_tangential + zero, zero]), jnp.zeros(3, gap.dtype)])
         spin = jnp.stack([jnp.stack([zero, zero, -omega + zero]), jnp.zeros(3, gap.dtype)])
     changes = dict(position=position.astype(s.position.dtype), velocity=velocity.astype(s.velocity.dtype))
+    if s.position_residual is not None:
+        changes["position_residual"] = (position - changes["position"].astype(position.dtype)).astype(
+            s.position.dtype)
     if s.angular_velocity is not None:
         changes["angular_velocity"] = spin.astype(s.angular_velocity.dtype)
     return s.replace(**changes)

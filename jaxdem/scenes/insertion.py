@@ -97,8 +97,12 @@ def teleport(scene, params, state, moved, position, frozen, velocity=None):
     pad = np.concatenate([moved, [False]])
     touched = moved | pad[np.asarray(state.neighbor.idx)].any(axis=1)
     x = np.where(moved[:, None], position, np.asarray(state.position))
-    state = _rebuild(scene, state.replace(position=jnp.asarray(x, state.position.dtype),
-                                          frozen=jnp.asarray(frozen, bool)))
+    changes = dict(position=jnp.asarray(x, state.position.dtype), frozen=jnp.asarray(frozen, bool))
+    if state.position_residual is not None:  # the moved grains' new positions as given (float64 input)
+        exact = np.asarray(position, float) - np.asarray(changes["position"], float)
+        changes["position_residual"] = jnp.asarray(
+            np.where(moved[:, None], exact, np.asarray(state.position_residual)), state.position.dtype)
+    state = _rebuild(scene, state.replace(**changes))
     touched |= pad[np.asarray(state.neighbor.idx)].any(axis=1)
     v = jnp.zeros_like(state.velocity) if velocity is None else jnp.asarray(velocity, state.velocity.dtype)
     m = jnp.asarray(moved)
