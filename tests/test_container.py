@@ -94,6 +94,12 @@ def test_float32_is_refused_where_it_cannot_resolve_the_weight_overlap():
     P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=0, dtype=np.float32)
     with pytest.raises(ValueError, match=r"float32 resolves positions .* overlap of 5e-06 d, .* round-off steps"):
         P.build(config, k_n=2e5, dt=1e-4, max_steps=0, dtype=np.float32)
+    # compensated positions resolve the contact geometry to eps x d = 1.2e-7 d: 42 steps at
+    # 2e5 (built, with the residual carried), 0.42 at 2e7 (refused)
+    pack = P.build(config, k_n=2e5, dt=1e-4, max_steps=0, dtype=np.float32, compensated_positions=True)
+    assert pack.scene.compensated_positions and pack.state.position_residual.dtype == np.float32
+    with pytest.raises(ValueError, match=r"float32 resolves the contact geometry to 1.2e-07 d .* overlap of 5e-08 d"):
+        P.build(config, k_n=2e7, gamma_n=500.0, dt=1e-5, max_steps=0, dtype=np.float32, compensated_positions=True)
 
 
 def test_silo_pack_stopped_early_is_not_settled():
@@ -157,6 +163,7 @@ def test_pack_refuses_bad_input_before_any_work(tmp_path, capsys):
                           (["--pour-rate", "-1"], "--pour-rate must be > 0"),
                           (["--settle-ke", "0"], "--settle-ke must be > 0"),
                           (["--float32"], "float32 resolves positions in this container to"),
+                          (["--compensated-positions"], "--compensated-positions needs --float32"),
                           (["--container", "box", "--orifice", "3"], "--orifice has no effect"),
                           (["--container", "hopper", "--diameter", "6", "--orifice", "6"], "--orifice must be < "
                                                                                             "--diameter = 6")):

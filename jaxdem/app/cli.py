@@ -219,6 +219,10 @@ def _pour_arguments(c, out):
                    help="single precision (default: double, --float64: a packing's overlaps under its own weight "
                         "are a few float32 round-off steps at k_n = 2e5; refused where under 10)")
     c.set_defaults(float64=True)
+    c.add_argument("--compensated-positions", action="store_true",
+                   help="with --float32: positions with their rounding error carried (Scene.compensated_positions), "
+                        "the contact geometry resolved to ~1e-7 d anywhere in the container (float32 is then "
+                        "accepted for stiff grains)")
     c.add_argument("--max-steps", type=_whole(0), default=500_000,
                    help="bound on the pour and settling run (it stops once settled)")
     c.add_argument("--settle-ke", type=_real(0.0, low_open=True), default=None,
@@ -643,6 +647,8 @@ def _sweep(args):
 def _pack_config(args, container):
     """The fill of a pack or discharge job (`scenes.container.PackConfig`), its options
     checked against each other first."""
+    if args.compensated_positions and args.float64:
+        raise UsageError("--compensated-positions needs --float32 (float64 positions need no compensation)")
     shape = {"box": ("lx", "ly"), "cylinder": ("diameter",), "hopper": ("diameter", "orifice", "half_angle")}
     for option in ("lx", "ly", "diameter", "orifice", "half_angle"):
         if getattr(args, option, None) is not None and option not in shape[container]:
@@ -673,7 +679,8 @@ def _build_pack(args, config, material):
     config = P.PackConfig(**config)
     import jax.numpy as jnp
     return P, P.build(config, **material, normal=args.model, max_steps=args.max_steps, ke=args.settle_ke,
-                      force_dt=args.force, progress=not args.quiet, dtype=jnp.float64 if args.float64 else jnp.float32)
+                      force_dt=args.force, progress=not args.quiet, dtype=jnp.float64 if args.float64 else jnp.float32,
+                      compensated_positions=args.compensated_positions)
 
 
 def _write_fill_run(args, job, config, scene, params, state, summary, series=None, **meta):

@@ -232,11 +232,13 @@ def _sites(config: PackConfig, rng, spacing):
     return sites + rng.uniform(-jitter, jitter, sites.shape) * np.array([1.0, 1.0, 0.0]), z - spacing + 0.5 * d_max
 
 
-def _scene(config, box_z, normal, friction, tangential_damping, integrator, limit_damping, rolling, twisting):
+def _scene(config, box_z, normal, friction, tangential_damping, integrator, limit_damping, rolling, twisting,
+           compensated_positions=False):
     d_max = 1.0 + config.polydispersity
     common = dict(normal=normal, friction=friction, tangential_damping=tangential_damping, rotation=friction,
                   limit_damping=limit_damping, max_diameter=d_max, integrator=integrator,
-                  monodisperse=config.polydispersity == 0, frozen_grains=False, rolling=rolling, twisting=twisting)
+                  monodisperse=config.polydispersity == 0, frozen_grains=False, rolling=rolling, twisting=twisting,
+                  compensated_positions=compensated_positions)
     if config.container == "box" and config.side_walls:
         walls = (PlaneWall(), PlaneWall((1.0, 0.0, 0.0)), PlaneWall((-1.0, 0.0, 0.0)), PlaneWall((0.0, 1.0, 0.0)),
                  PlaneWall((0.0, -1.0, 0.0)))
@@ -254,13 +256,15 @@ def _scene(config, box_z, normal, friction, tangential_damping, integrator, limi
 def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None, gamma_t=0.0, mu=0.5, dt=1e-4,
           friction=True, normal="hooke", integrator="extrapolated", limit_damping=False, max_steps=200_000,
           ke=None, force_dt=False, dtype=None, progress=False, rolling=None, twisting=None,
-          resistance=None) -> Pack:
+          resistance=None, compensated_positions=False) -> Pack:
     """Fills the container and settles it (material as `chute.build`; parameters and the
     time step checked before any work). The fill: all at once on the loose lattice, or
     poured (config.pour_rate: `_pour`, from a region just above the top of that lattice).
     Settling stops once the translational kinetic energy per grain is below `ke` (mg d,
     checked every 2000 steps; default SETTLE_FRACTION x `packing.weight_energy` of these
-    grains) or after max_steps (pour included)."""
+    grains) or after max_steps (pour included). `compensated_positions`: positions with
+    their rounding error carried (`Scene.compensated_positions`), which lets float32 hold
+    stiff grains' weight overlaps."""
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a whole number >= 0, got {max_steps}")
     if ke is not None and not ke > 0:
@@ -271,7 +275,8 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
     position, top = _sites(config, rng, spacing)
     box_z = top + 2.0 + (POUR_LAYER if config.pour_rate or config.pour_fraction else 0.0)
     scene, offsets = _scene(config, float(np.ceil(box_z)), normal, friction,
-                            bool(np.any(np.asarray(gamma_t) != 0)), integrator, limit_damping, rolling, twisting)
+                            bool(np.any(np.asarray(gamma_t) != 0)), integrator, limit_damping, rolling, twisting,
+                            compensated_positions)
     params = make_params(scene, k_n=k_n, gamma_n=gamma_n, k_t=k_t, gamma_t=gamma_t, mu=mu, dt=dt,
                          gravity=(0.0, 0.0, -1.0), wall_offset=offsets, dtype=dtype, **(resistance or {}))
     extremes = np.array([1.0 - p, 1.0 + p])
@@ -314,18 +319,22 @@ def build(config: PackConfig = PackConfig(), *, k_n=2e5, gamma_n=50.0, k_t=None,
 
 
 def _check_resolution(scene, params, diam):
-    """Refuses a precision whose round-off step of the positions (eps x the container's
-    largest extent) is more than 1/MIN_RESOLVED of one grain's static weight overlap: the
-    top grains' contacts would open and close by round-off, and the round-off noise keeps
-    the pile's kinetic energy up (README, silbert2002's section)."""
+    """Refuses a precision whose round-off step of the contact geometry (eps x the
+    container's largest extent; with compensated positions eps x the largest diameter,
+    the branch vector's) is more than 1/MIN_RESOLVED of one grain's static weight overlap:
+    the top grains' contacts would open and close by round-off, and the round-off noise
+    keeps the pile's kinetic energy up (README, silbert2002's section)."""
     dtype = np.asarray(params.dt).dtype
-    resolution = float(np.finfo(dtype).eps) * float(max(scene.box))
+    extent = scene.max_diameter if scene.compensated_positions else float(max(scene.box))
+    resolution = float(np.finfo(dtype).eps) * extent
     overlap = weight_overlap(scene, params, diam ** 3, 0.5 * diam)
     if overlap < MIN_RESOLVED * resolution:
-        raise ValueError(f"{dtype} resolves positions in this container to {resolution:.2g} d and one grain's "
+        what = "the contact geometry" if scene.compensated_positions else "positions in this container"
+        raise ValueError(f"{dtype} resolves {what} to {resolution:.2g} d and one grain's "
                          f"weight is an overlap of {overlap:.2g} d, {overlap / resolution:.2g} round-off steps "
                          f"(at least {MIN_RESOLVED} needed): its contacts would be round-off; use float64 "
-                         "(jaxdem pack's default; jax_enable_x64 and dtype=float64) or softer grains")
+                         "(jaxdem pack's default; jax_enable_x64 and dtype=float64), compensated positions "
+                         "(--compensated-positions) or softer grains")
 
 
 def _pour(config, scene, params, state, rng, z_low, max_steps, progress):
