@@ -157,3 +157,23 @@ def test_compensated_rollout_gradient_matches_finite_differences():
         fd.append(float((f(x0 + e) - f(x0 - e)) / (2 * h)))
     # tolerance: rtol 1e-4 (central differences at 1e-6 relative in float64)
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
+
+
+def test_exports_write_the_compensated_position(tmp_path):
+    """A LAMMPS data file of a compensated float32 state holds position + residual (to
+    float64 round-off), and a compensated scene built from the file gets back the same
+    float32 position and residual."""
+    from jaxdem import io
+    scene = jd.Scene(box=(64.0, 64.0, 64.0), boundary="periodic", friction=False, compensated_positions=True,
+                     neighbor_method="all_pairs")
+    params = jd.make_params(scene, k_n=2e5, gamma_n=0.0, dt=1e-4, gravity=(0, 0, 0), dtype=F32)
+    state = jd.init_state(scene, params, [[63.9, 1.0, 40.0], [10.0, 20.0, 30.0]], 0.5,
+                          velocity=[[1e-3, -1e-3, 3e-4], [0.5, 0.2, -0.1]], dtype=F32)
+    state, _ = jd.rollout(scene, params, state, 2000)
+    assert np.abs(np.asarray(state.position_residual)).max() > 0
+    io.write_lammps_data(tmp_path / "c.data", state, scene)
+    data = io.read_lammps_data(tmp_path / "c.data")
+    np.testing.assert_allclose(data["position"], _exact(state), rtol=0, atol=1e-13)
+    back = jd.init_state(scene, params, data["position"], 0.5, dtype=F32)
+    np.testing.assert_array_equal(back.position, state.position)
+    np.testing.assert_array_equal(back.position_residual, state.position_residual)

@@ -5,7 +5,7 @@ import numpy as np
 
 from ..scene import Scene
 from ..state import State
-from .lammps import columns, write_rows
+from .lammps import columns, exact_position, write_rows
 
 
 def write_extxyz(path, state: State, scene: Scene, append: bool = False):
@@ -14,7 +14,7 @@ def write_extxyz(path, state: State, scene: Scene, append: bool = False):
     rotating; Lattice = scene.box."""
     lx, ly, lz = scene.box
     props = "species:S:1:pos:R:3:velo:R:3:radius:R:1"
-    cols = [state.position, state.velocity, state.radius]
+    cols = [exact_position(state), state.velocity, state.radius]
     if state.angular_velocity is not None:
         props += ":omega:R:3"
         cols.append(state.angular_velocity)

@@ -16,10 +16,17 @@ from ..scene import Scene
 from ..state import State
 
 
+def exact_position(state: State) -> np.ndarray:
+    """(N, 3) float64 positions: position + position_residual where the scene compensates
+    its positions' rounding, else position (what the exports write)."""
+    x = np.asarray(state.position, float)
+    return x if state.position_residual is None else x + np.asarray(state.position_residual, float)
+
+
 def _bounds(state: State, scene: Scene) -> np.ndarray:
     """(3, 2) box bounds (d): [0, L] along periodic axes; along free axes the scene
     extent widened to hold every grain (centre +- radius)."""
-    x, r = np.asarray(state.position, float), np.asarray(state.radius, float)[:, None]
+    x, r = exact_position(state), np.asarray(state.radius, float)[:, None]
     lo = np.where(scene.periodic, 0.0, np.minimum(0.0, (x - r).min(0)))
     hi = np.where(scene.periodic, scene.box, np.maximum(scene.box, (x + r).max(0)))
     return np.stack([lo, hi], axis=1)
@@ -41,7 +48,7 @@ def write_lammps_dump(path, state: State, scene: Scene, step: Optional[int] = No
     n = state.n_particles
     ids = np.arange(1, n + 1)
     types = np.where(np.asarray(state.frozen), 2, 1)
-    cols = [state.radius, state.position, state.velocity]
+    cols = [state.radius, exact_position(state), state.velocity]
     names = "id type radius x y z vx vy vz"
     if state.angular_velocity is not None:
         cols.append(state.angular_velocity)
@@ -72,7 +79,7 @@ def write_lammps_data(path, state: State, scene: Scene):
         for (lo, hi), axis in zip(_bounds(state, scene), "xyz"):
             f.write(f"{float(lo)!r} {float(hi)!r} {axis}lo {axis}hi\n")
         f.write("\nAtoms # sphere\n\n")
-        write_rows(f, zip(ids, types), columns(diameter, density, state.position))
+        write_rows(f, zip(ids, types), columns(diameter, density, exact_position(state)))
         f.write("\nVelocities\n\n")
         write_rows(f, ((i,) for i in ids), columns(state.velocity, omega))
 
