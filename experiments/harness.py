@@ -322,3 +322,24 @@ def run_lammps_thermo(script, name="in.lammps", timeout=300):
             f.write(script)
         return subprocess.run([lmp, "-in", path, "-log", "none"], capture_output=True, text=True, cwd=d,
                               timeout=timeout, check=True).stdout
+
+
+# ----------------------------------------------------------------------------- precisions
+
+
+def cast(tree, dtype):
+    """Every floating array of a pytree as `dtype` (jax imported here, see the module
+    docstring)."""
+    import jax
+    import jax.numpy as jnp
+    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def as_precision(scene, params, state, dtype, compensated):
+    """(scene, params, state) of a float64 `state` in `dtype`; compensated: the scene with
+    `compensated_positions` and the float64 positions' rounding as the starting residual."""
+    import jax.numpy as jnp
+    low = cast(state, dtype)
+    if compensated:
+        low = low.replace(position_residual=(state.position - low.position.astype(jnp.float64)).astype(dtype))
+    return scene.replace(compensated_positions=compensated), cast(params, dtype), low

@@ -13,7 +13,7 @@ particle-steps per second of each. Skips (exit 0) where `lmp` is not installed.
 Two more runs start from a pile LAMMPS makes (`lammps_pile_input`), read by jaxdem as a
 LAMMPS user's file (`chute.from_lammps_data`, frozen type 2):
 - `--same-pile R`: R realisations of one pile (tiny LAMMPS `velocity create` velocities),
-  each run by LAMMPS and by jaxdem (float32 and float64 ensembles): <v_x> per tau and the
+  each run by LAMMPS and by jaxdem (float32, compensated float32 and float64 ensembles): <v_x> per tau and the
   profiles as realisation means with each code's spread (vs_lammps_same_pile.{md,json}).
 - `--long`: one 20 x 10 d, h = 20 pile run to steady flow by both codes side by side, one
   core each, resumable (LAMMPS in restart segments, jaxdem as a `jaxdem chute` run file
@@ -622,7 +622,7 @@ def _on_grid(prof, steps_from, z, z_base):
 def same_pile(lmp, args):
     """The same-pile ensemble comparison (`--same-pile R`): a LAMMPS-made pile, R
     realisations of it (`realisation_files`), each run by LAMMPS and by jaxdem (one
-    compiled `run_chute` ensemble of the R members, `integrator=lammps`, in float32 and
+    compiled `run_chute` ensemble of the R members, `integrator=lammps`, in float32, compensated float32 and
     in float64) for --steps from the same files. Each code's results are cached in the
     folder (a rerun only reports). Returns the series, per-tau and window means and the
     profiles of each."""
@@ -668,21 +668,25 @@ def same_pile(lmp, args):
             print(f"vs_lammps --same-pile: LAMMPS realisation {r + 1}/{len(files)} done", flush=True)
         return summary(series, vx, phi)
 
-    def jaxdem(float64):
+    def jaxdem(float64, compensated=False):
         jax.config.update("jax_enable_x64", float64)
         try:
             dtype = jnp.float64 if float64 else jnp.float32
-            chutes = [CH.from_lammps_data(f, 2, args.theta, dtype=dtype, **material) for f in files]
+            chutes = [CH.from_lammps_data(f, 2, args.theta, dtype=dtype, compensated_positions=compensated,
+                                          **material) for f in files]
             res = CR.run_chute(chutes[0], args.steps, sample_every=args.sample_every, seeds=chutes[1:])
         finally:
             jax.config.update("jax_enable_x64", False)
-        print(f"vs_lammps --same-pile: jaxdem float{64 if float64 else 32} ensemble done", flush=True)
+        print(f"vs_lammps --same-pile: jaxdem float{64 if float64 else 32}{' compensated' if compensated else ''} "
+              "ensemble done", flush=True)
         return summary(np.asarray(res["series"]["mean_vx"]).T, res["profiles"]["vx"], res["profiles"]["phi"])
 
     runs = dict(lammps=_cached(os.path.join(folder, f"lammps_{tag}.json"), lammps))
     for bits in (32, 64):
         runs[f"jaxdem_float{bits}"] = _cached(os.path.join(folder, f"jaxdem_float{bits}_{tag}.json"),
                                               lambda bits=bits: jaxdem(bits == 64))
+    runs["jaxdem_float32_compensated"] = _cached(os.path.join(folder, f"jaxdem_float32_compensated_{tag}.json"),
+                                                 lambda: jaxdem(False, compensated=True))
     return dict(theta=args.theta, lx=args.lx, ly=args.ly, h=float(first.config.height), n_grains=n_flow,
                 realisations=len(files), steps=args.steps, dt=dt, sample_every=args.sample_every, z_base=z_base,
                 z=z.tolist(), machine=f"{platform.machine()}, {os.cpu_count()} cores", **runs)
@@ -691,7 +695,8 @@ def same_pile(lmp, args):
 def report_same_pile(out, results):
     """vs_lammps_same_pile.md under `results` from a same-pile comparison; returns its text."""
     R = out["realisations"]
-    names = (("jaxdem_float32", "jaxdem float32"), ("jaxdem_float64", "jaxdem float64"), ("lammps", "LAMMPS"))
+    names = (("jaxdem_float32", "jaxdem float32"), ("jaxdem_float32_compensated", "jaxdem float32 compensated"),
+             ("jaxdem_float64", "jaxdem float64"), ("lammps", "LAMMPS"))
     runs = {key: out[key] for key, _ in names}
     per = {key: np.asarray(r["per_tau"]) for key, r in runs.items()}
     mean = {key: a.mean(0) for key, a in per.items()}
@@ -711,7 +716,8 @@ def report_same_pile(out, results):
              "base); realisation r: its flowing grains given LAMMPS `velocity create` velocities at "
              f"T = {PERTURBATION_TEMPERATURE:g} (v_rms ~ 1e-6 d/tau, seed per r), written as pile{{r}}.data. "
              "LAMMPS (`gran/hooke/history`, `fix freeze` base) and jaxdem (`chute.from_lammps_data`, "
-             "`integrator=lammps`, one compiled ensemble of the realisations, float32 and float64) run each "
+             "`integrator=lammps`, one compiled ensemble of the realisations, float32, float32 with compensated "
+             "positions (`--compensated-positions`) and float64) run each "
              "file; reference grain (k_n = 2e5, gamma_n = 50, mu = 0.5). Spread: the standard deviation over "
              "the realisations; a difference is jaxdem - LAMMPS, in brackets over its standard error "
              "sqrt((s_jaxdem^2 + s_LAMMPS^2) / R). That error treats the realisations as independent samples: "
@@ -724,13 +730,13 @@ def report_same_pile(out, results):
               "LAMMPS's, at the first samples (every "
               f"{out['sample_every']} steps):", ""]
     n_show = min(8, series["lammps"].shape[1])
-    lines += table(["step"] + [f"{label}" for key, label in names[:2]],
+    lines += table(["step"] + [f"{label}" for key, label in names[:3]],
                    [[(k + 1) * out["sample_every"]] + [f"{np.abs(series[key][:, k] - series['lammps'][:, k]).max():.1e}"
-                                                      for key, _ in names[:2]] for k in range(n_show)])
+                                                      for key, _ in names[:3]] for k in range(n_show)])
     lines += ["", "Mean x velocity of the flowing grains per tau (d/tau): mean over the realisations (spread):", ""]
-    lines += table(["tau"] + [label for _, label in names] + ["float32 - LAMMPS", "float64 - LAMMPS"],
+    lines += table(["tau"] + [label for _, label in names] + [f"{label[7:]} - LAMMPS" for _, label in names[:3]],
                    [[f"{k}-{k + 1}"] + [f"{mean[key][k]:.4f} ({spread[key][k]:.4f})" for key, _ in names]
-                    + [versus("jaxdem_float32", k), versus("jaxdem_float64", k)] for k in range(len(mean["lammps"]))])
+                    + [versus(key, k) for key, _ in names[:3]] for k in range(len(mean["lammps"]))])
     half = out["steps"] * out["dt"] / 2
     window = {key: np.asarray(r["window"]) for key, r in runs.items()}
     w_mean = {key: w.mean() for key, w in window.items()}
@@ -741,7 +747,7 @@ def report_same_pile(out, results):
               + "; ".join(f"{label} {w_mean[key] - w_mean['lammps']:+.4f} d/tau "
                           f"({100 * (w_mean[key] / w_mean['lammps'] - 1):+.1f}%, "
                           f"{(w_mean[key] - w_mean['lammps']) / w_se[key]:+.1f} standard errors)"
-                          for key, label in names[:2]) + ".", "",
+                          for key, label in names[:3]) + ".", "",
               "Profiles over the second half, mean over the realisations (spread):", ""]
     prof = {key: (np.asarray(r["vx"]), np.asarray(r["phi"])) for key, r in runs.items()}
     z = out["z"]
