@@ -19,7 +19,9 @@ experiments/results/cache/flow_rule_gradients/full/, so a rerun resumes):
    baseline `windowed_gradient` at W = 48 steps (all starts) and at 1 tau (FD members);
 4. reference: `paired_difference` from the starts every block_tau of each seed (the FD
    members) at mu +- 0.2 mu, averaged over relax_tau..relax_tau + average_tau after the
-   change; at `long_points` also over 50-100 tau (the same members, run twice as long).
+   change; at `long_points` also over 50-100 tau (the same members, run twice as long; the
+   25-50 tau reference is then read from that run's samples: the same trajectories as a
+   separate 50 tau run, which uses the same compiled chunks).
 Acceptance (per point): the estimate has the FD's sign, and |est - FD| <= 2 sqrt(se_est^2
 + se_FD^2) and <= 0.25 |FD|. Writes experiments/results/flow_rule_gradients.{md,json,png}.
 
@@ -46,7 +48,7 @@ FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, 
             relax_tau=25.0,
             average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
             paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS,
-            long_points=[POINTS[0], POINTS[1], POINTS[2]], long_relax_tau=50.0, long_average_tau=50.0)
+            long_points=POINTS, long_relax_tau=50.0, long_average_tau=50.0)
 QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0,
              relax_tau=0.5,
              average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
@@ -246,11 +248,34 @@ def estimate_point(cfg, cache, point):
           f"{out['windowed']['value']['mu']:.3g}; {long_w} steps {out['windowed_long']['value']['mu']:.3g}", flush=True)
     out["paired_implicit"] = pi = paired_implicit(cfg, cache, point, starts)
     print(f"{tag(point)}: paired implicit {pi['value']['mu']:.3f} +- {pi['sem']['mu']:.3f}", flush=True)
-    out["fd"] = reference(cfg, cache, point, starts, cfg["relax_tau"], cfg["average_tau"], "fd")
-    print(f"{tag(point)}: FD {out['fd']['value']['mu']:.3f} +- {out['fd']['sem']['mu']:.3f}", flush=True)
     if tuple(point) in [tuple(q) for q in cfg["long_points"]]:
         out["fd_long"] = reference(cfg, cache, point, starts, cfg["long_relax_tau"], cfg["long_average_tau"], "fd_long")
+        out["fd"] = early_reference(out["fd_long"], cfg["relax_tau"], cfg["average_tau"])
+    else:
+        out["fd"] = reference(cfg, cache, point, starts, cfg["relax_tau"], cfg["average_tau"], "fd")
+    print(f"{tag(point)}: FD {out['fd']['value']['mu']:.3f} +- {out['fd']['sem']['mu']:.3f}", flush=True)
     return out
+
+
+def early_reference(rec, relax_tau, average_tau):
+    """The paired FD record of a shorter run (V over relax_tau..relax_tau + average_tau)
+    read from the samples of a longer one's record `rec` (same members, same start)."""
+    from calibrate import flow_gradients as FG
+    m, delta = rec["members"], rec["settings"]["delta"]
+    t = np.asarray(m["t"])
+    window = (t > relax_tau + 1e-9) & (t <= relax_tau + average_tau + 1e-9)
+    kept = t <= relax_tau + average_tau + 1e-9
+    plus, minus = (np.asarray(m[k])[:, window].mean(axis=1) for k in ("series_plus", "series_minus"))
+    value, sem = FG.jackknife(lambda d: d / (2 * delta), [plus - minus])
+    share = (relax_tau + average_tau) / (rec["settings"]["relax_tau"] + rec["settings"]["average_tau"])
+    members = dict(V_plus=plus.tolist(), V_minus=minus.tolist(), t=t[kept].tolist(),
+                   series_plus=np.asarray(m["series_plus"])[:, kept].tolist(),
+                   series_minus=np.asarray(m["series_minus"])[:, kept].tolist())
+    return dict(rec, value={"mu": float(value)}, sem={"mu": float(sem)}, members=members,
+                steps=int(round(rec["steps"] * share)), simulated_tau=rec["simulated_tau"] * share,
+                particle_steps=int(round(rec["particle_steps"] * share)), wall_s=rec["wall_s"] * share,
+                settings=dict(rec["settings"], relax_tau=relax_tau, average_tau=average_tau,
+                              read_from_longer_run=True))
 
 
 def verdict(est, se_est, fd, se_fd):
@@ -330,15 +355,40 @@ def summarize(cfg, results, wall_total):
                            prep=dict(tau=r["info"]["prep_tau"], particle_steps=r["info"]["prep_particle_steps"],
                                      wall_s=r["info"]["prep_wall_s"]),
                            steady=dict(V_start_window=r["info"]["V_snap_window"], drift=r["info"]["snap_drift"])))
+    return dict(config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}, material=MATERIAL,
+                sample_tau=SAMPLE_TAU, points=points, passed_everywhere=passed_everywhere(points),
+                wall_total_s=wall_total, points_from_earlier_runs=[])
+
+
+def passed_everywhere(points):
+    """Estimator label -> passed at every point (the windowed baseline is not an estimate)."""
     passed = {}
     for p in points:
         for e in p["estimators"]:
             if e["method"] != "windowed":
                 passed.setdefault(e["estimator"], []).append(e["verdict"]["passed"])
-    return dict(config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}, material=MATERIAL,
-                sample_tau=SAMPLE_TAU, points=points,
-                passed_everywhere={k: all(v) and len(v) == len(points) for k, v in passed.items()},
-                wall_total_s=wall_total)
+    return {k: all(v) and len(v) == len(points) for k, v in passed.items()}
+
+
+def merge_earlier(summary, path):
+    """Adds to `summary` the points of the plan it lacks from the results file at `path`
+    (an earlier invocation's, whose cache may be gone), if that file has the same settings
+    apart from which points get the long reference; points in plan order."""
+    if not os.path.exists(path):
+        return summary
+    with open(path) as f:
+        earlier = json.load(f)
+    same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items() if k != "long_points"}
+    if same(earlier["config"]) != same(summary["config"]) or earlier["material"] != summary["material"]:
+        return summary
+    key = lambda p: (p["theta"], p["h"], p["mu"])
+    have = {key(p): p for p in summary["points"]}
+    borrowed = [p for p in earlier["points"] if key(p) not in have]
+    have.update({key(p): p for p in borrowed})
+    order = [tuple(q) for q in summary["config"]["points"]]
+    points = sorted(have.values(), key=lambda p: order.index(key(p)) if key(p) in order else len(order))
+    return dict(summary, points=points, passed_everywhere=passed_everywhere(points),
+                points_from_earlier_runs=[tag(key(p)) for p in borrowed])
 
 
 def write_markdown(summary, path):
@@ -374,6 +424,10 @@ def write_markdown(summary, path):
         "Points of the plan not in this table (not run): " + (", ".join(
             f"theta = {t:g}, h = {h:g}, mu = {m:g}" for t, h, m in cfg["points"]
             if (t, h, m) not in [(p["theta"], p["h"], p["mu"]) for p in summary["points"]]) or "none") + ".",
+        "Points carried from the results file of an earlier invocation (numbers as computed then; their cache "
+        "is gone, so a rerun recomputes them): " + (", ".join(summary.get("points_from_earlier_runs", [])) or "none")
+        + ". Where the long reference was run, the 25-50 tau reference of the points computed in this invocation "
+        "is read from its first 50 tau; the earlier points ran it separately, from the same starts.",
         "",
         "| theta | h | mu | grains | V | estimator | dV/dmu | FD dV/dmu | z | rel. diff | sign | 2 sigma | 25% | "
         "passed | tau | particle-steps | wall s |",
@@ -441,7 +495,7 @@ def write_markdown(summary, path):
         f.write("\n".join(lines))
 
 
-def plot(summary, cfg, results, path):
+def plot(summary, cfg, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -466,27 +520,24 @@ def plot(summary, cfg, results, path):
     ax[0].set_ylabel("dV/dmu (d/tau), bars: 2 se (clipped)")
     ax[0].legend(fontsize=6)
     ax[0].set_title("estimates at each operating point")
-    for k, r in enumerate(results):
-        fd = r["fd"]["members"]
-        d = (np.asarray(fd["series_plus"]) - np.asarray(fd["series_minus"])) / (2 * r["fd"]["settings"]["delta"])
-        ax[1].plot(fd["t"], d.mean(axis=0), color=f"C{k}", lw=1, label=labels[k].replace("\n", " "))
-        if "fd_long" in r:
-            fl = r["fd_long"]["members"]
-            delta = r["fd_long"]["settings"]["delta"]
-            dl = (np.asarray(fl["series_plus"]) - np.asarray(fl["series_minus"])) / (2 * delta)
-            ax[1].plot(fl["t"], dl.mean(axis=0), color=f"C{k}", lw=0.8, ls="--", label="same, long run")
-    ax[1].axvspan(cfg["relax_tau"], cfg["relax_tau"] + cfg["average_tau"], color="0.9")
+    for k, p in enumerate(pts):
+        windows = p["fd_long"]["relaxation"] if p["fd_long"] else p["fd_relaxation"]
+        edges = [w[0] for w in windows] + [windows[-1][1]]
+        ax[1].stairs([w[2] for w in windows], edges, baseline=None, color=f"C{k}", lw=1,
+                     label=labels[k].replace("\n", " "))
+    ax[1].axvspan(cfg["relax_tau"], cfg["relax_tau"] + cfg["average_tau"], color="0.9", zorder=0)
     ax[1].set_xlabel("tau after the change of mu")
     ax[1].set_ylabel("(V+ - V-)/(2 delta), member mean")
-    ax[1].set_title("FD relaxation (grey: averaging window)")
+    ax[1].set_title("FD relaxation: window means (grey: 25-50 tau)")
     ax[1].legend(fontsize=7)
     for k, p in enumerate(pts):
-        ws = sorted(int(w) for w in p["dA_dmu_by_window"])
-        ratio = [-p["dA_dmu_by_window"][w] / p["dA_dV_by_window"][w] for w in ws]
+        by_int = lambda d: {int(k): v for k, v in d.items()}  # JSON keys are strings
+        dmu, dv, paired = by_int(p["dA_dmu_by_window"]), by_int(p["dA_dV_by_window"]), by_int(p["paired_by_window"])
+        ws = sorted(dmu)
+        ratio = [-dmu[w] / dv[w] for w in ws]
         ax[2].plot(np.asarray(ws) * MATERIAL["dt"], ratio, "o-", color=f"C{k}", ms=3)
-        tw = sorted(int(w) for w in p["paired_by_window"])
-        ax[2].plot(np.asarray(tw) * MATERIAL["dt"], [p["paired_by_window"][w][0] for w in tw], "^--", color=f"C{k}",
-                   ms=4)
+        tw = sorted(paired)
+        ax[2].plot(np.asarray(tw) * MATERIAL["dt"], [paired[w][0] for w in tw], "^--", color=f"C{k}", ms=4)
         ax[2].axhline(p["fd"], color=f"C{k}", ls=":", lw=0.8)
     ax[2].set_xscale("log")
     ax[2].set_ylim(-8, 2)
@@ -515,10 +566,12 @@ def main():
         results.append(estimate_point(cfg, cache, point))
         print(f"{tag(point)}: done in {time.perf_counter() - t1:.0f} s", flush=True)
     summary = summarize(cfg, results, time.perf_counter() - t0)
+    if not args.quick:
+        summary = merge_earlier(summary, out + ".json")
     with open(out + ".json", "w") as f:
         json.dump(summary, f, indent=1)
     write_markdown(summary, out + ".md")
-    plot(summary, cfg, results, out + ".png")
+    plot(summary, cfg, out + ".png")
     print(open(out + ".md").read())
 
 
