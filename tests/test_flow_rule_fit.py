@@ -59,3 +59,59 @@ def test_refuses_bad_input():
         args = {**dict(theta_deg=theta, h=h, V=V), **kwargs}
         with pytest.raises(ValueError, match=message):
             A.flow_rule_fit(**args)
+
+
+def _run_file(path, summary, job="sweep"):
+    """A finished run file holding only `summary` (what `jaxdem flow-rule` reads)."""
+    import jaxdem as jd
+    from jaxdem import io
+    scene = jd.Scene()
+    with io.RunFile(path, scene, jd.make_params(scene), meta=dict(job=job)) as f:
+        if summary is not None:
+            f.write_final({}, summary)
+
+
+def test_flow_rule_command_fits_the_steady_members(tmp_path, capsys):
+    """`jaxdem flow-rule`: three sweep files (one height band each, layers made by the law)
+    and a chute file, one member not steady (left out, named), and an h_stop CSV: the law's
+    parameters back to 1e-6, identifiable; without the CSV not identifiable; unfinished
+    files, files without a steady member and bad CSV rows fail in one line."""
+    import json
+
+    from jaxdem.app.cli import main
+    theta, h, V, st, sh = _layers()
+    files = []
+    for k, idx in enumerate(([0, 1, 2], [3, 4, 5], [6, 7])):
+        rows = dict(theta=list(theta[idx]), h=list(h[idx]), mean_vx=list(V[idx]), regime=["steady"] * len(idx))
+        if k == 0:  # an accelerating member, left out
+            rows = {key: v + [x] for (key, v), x in zip(rows.items(), (27.0, 5.0, 9.9, "accelerating"))}
+        files.append(str(tmp_path / f"s{k}.h5"))
+        _run_file(files[-1], rows)
+    files.append(str(tmp_path / "c.h5"))
+    _run_file(files[-1], dict(theta=theta[8], h=h[8], mean_vx=V[8], regime="steady"), job="chute")
+    csv = tmp_path / "hs.csv"
+    csv.write_text("theta_deg,h_stop\n" + "".join(f"{a},{b}\n" for a, b in zip(st, sh)))
+    assert main(["flow-rule", *files, "--h-stop", str(csv), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key, value in TRUE.items():
+        assert out[key] == pytest.approx(value, rel=1e-6), key
+    assert out["identifiable"] and len(out["steady"]) == 9 and out["h_stop_rows"] == 4
+    assert [(r["member"], r["regime"]) for r in out["skipped"]] == [(3, "accelerating")]
+    np.testing.assert_allclose([r["predicted_froude"] for r in out["steady"]], A.froude(V, h, theta), rtol=1e-6)
+    assert main(["flow-rule", *files, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert not out["identifiable"] and "beta / A" in out["identifiable_reason"]
+
+    _run_file(tmp_path / "unfinished.h5", None)
+    _run_file(tmp_path / "moving.h5", dict(theta=[24.0], h=[10.0], mean_vx=[1.0], regime=["transient"]))
+    (tmp_path / "bad.csv").write_text("theta_deg,h_stop\n95,3\n")
+    (tmp_path / "head.csv").write_text("angle,h\n24,3\n")
+    for argv, message in (([str(tmp_path / "unfinished.h5")], "an unfinished run (no summary)"),
+                          ([str(tmp_path / "moving.h5")], "no steady member in the files"),
+                          ([*files, "--h-stop", str(tmp_path / "bad.csv")], "row 2: theta_deg must be in (0, 90)"),
+                          ([*files, "--h-stop", str(tmp_path / "head.csv")], "the header must be theta_deg,h_stop"),
+                          ([*files, "--h-stop", str(tmp_path / "none.csv")], "no such file"),
+                          ([str(tmp_path / "none.h5")], "no such file")):
+        assert main(["flow-rule", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (argv, err)

@@ -388,6 +388,15 @@ def build_parser():
     c.add_argument("--out-dir", default=None, help="directory for the PNGs (default: beside the file)")
     c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     c.set_defaults(func=_plot)
+
+    c = sub.add_parser("flow-rule", help="Pouliquen's flow rule fitted to the steady members of finished chute "
+                                         "and sweep run files (a sweep has one height: give one per height)")
+    c.add_argument("files", nargs="+", help="finished jaxdem chute or sweep run files")
+    c.add_argument("--h-stop", default=None, metavar="CSV",
+                   help="h_stop(theta) measurements: a CSV with the header theta_deg,h_stop[,sigma] (degrees, d); "
+                        "without them beta and A enter only as beta/A and the fit is not identifiable")
+    c.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    c.set_defaults(func=_flow_rule)
     # more commands from installed packages: entry points of group "jaxdem.commands",
     # each a function(subparsers) that adds its parser and sets func; it must not
     # import the engine (that is the command's own work), or --help gets slow
@@ -782,6 +791,71 @@ def _plot(args):
         print(json.dumps({"figures": paths}))
     else:
         print("\n".join(paths))
+
+
+def _h_stop_rows(path):
+    """(theta_deg, h_stop, sigma or None) arrays of an h_stop CSV, every row checked (the
+    file and line named in the error)."""
+    import csv
+    if not os.path.isfile(path):
+        raise UsageError(f"--h-stop {path}: no such file")
+    with open(path, newline="") as f:
+        rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    header = [c.strip() for c in rows[0]] if rows else []
+    if header[:2] != ["theta_deg", "h_stop"] or header[2:] not in ([], ["sigma"]):
+        raise UsageError(f"--h-stop {path}: the header must be theta_deg,h_stop[,sigma], got {','.join(header)!r}")
+    out = []
+    for line, row in enumerate(rows[1:], 2):
+        try:
+            values = [float(v) for v in row]
+        except ValueError:
+            raise UsageError(f"--h-stop {path}, row {line}: not numbers: {','.join(row)!r}") from None
+        if len(values) != len(header):
+            raise UsageError(f"--h-stop {path}, row {line}: {len(values)} values for {len(header)} columns")
+        if not 0 < values[0] < 90:
+            raise UsageError(f"--h-stop {path}, row {line}: theta_deg must be in (0, 90), got {values[0]:g}")
+        if not all(math.isfinite(v) and v > 0 for v in values[1:]):
+            raise UsageError(f"--h-stop {path}, row {line}: h_stop (and sigma) must be finite and > 0")
+        out.append(values)
+    if not out:
+        raise UsageError(f"--h-stop {path}: no rows")
+    cols = list(zip(*out))
+    return cols[0], cols[1], cols[2] if len(header) == 3 else None
+
+
+def _flow_rule(args):
+    """Pouliquen's flow rule (`analysis.flow_rule_fit`) over the steady members of the files."""
+    stop = _h_stop_rows(args.h_stop) if args.h_stop is not None else (None, None, None)
+    points, skipped = [], []
+    for path in args.files:
+        summary = _check_run_file(path, "")["summary"]
+        if summary is None:
+            raise UsageError(f"{path}: an unfinished run (no summary): continue it with --resume first")
+        keys = {"theta_deg": "theta", "h": "h", "mean_vx": "mean_vx", "regime": "regime"}
+        columns = {name: summary[key] if isinstance(summary["mean_vx"], list) else [summary[key]]
+                   for name, key in keys.items()}
+        for k, values in enumerate(zip(*columns.values())):
+            row = dict(file=os.path.abspath(path), member=k, **dict(zip(columns, values)))
+            (points if row["regime"] == "steady" else skipped).append(row)
+    if not points:
+        raise UsageError("no steady member in the files (the flow rule describes steady flows; the members' "
+                         f"regimes: {sorted(set(r['regime'] for r in skipped))})")
+    from ..analysis import flow_rule_fit
+    try:
+        fit = flow_rule_fit([r["theta_deg"] for r in points], [r["h"] for r in points],
+                            [r["mean_vx"] for r in points], stop_theta_deg=stop[0], stop_h=stop[1], stop_sigma=stop[2])
+    except ValueError as err:  # a steady member the rule cannot take (e.g. V <= 0)
+        raise UsageError(f"flow rule: {err}") from None
+    for r, fr in zip(points, fit.pop("predicted_froude")):
+        r["predicted_froude"] = fr
+    out = dict(fit, steady=points, skipped=skipped, h_stop_rows=0 if stop[0] is None else len(stop[0]))
+    if args.json:
+        print(json.dumps(out))
+        return
+    label = "identifiable" if out["identifiable"] else f"NOT identifiable ({out['identifiable_reason']})"
+    print(f"flow rule over {len(points)} steady members ({len(skipped)} not steady, left out) and "
+          f"{out['h_stop_rows']} h_stop rows: beta = {_number(out['beta'], '.4g')}, A = {_number(out['A'], '.4g')} d, "
+          f"theta_1 = {_number(out['theta1'], '.3f')}, theta_2 = {_number(out['theta2'], '.3f')} deg; {label}")
 
 
 COMPILE_CACHE_MAX_BYTES = 2 ** 30
