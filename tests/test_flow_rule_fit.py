@@ -106,11 +106,14 @@ def test_flow_rule_command_fits_the_steady_members(tmp_path, capsys):
     _run_file(tmp_path / "moving.h5", dict(theta=[24.0], h=[10.0], mean_vx=[1.0], regime=["transient"]))
     (tmp_path / "bad.csv").write_text("theta_deg,h_stop\n95,3\n")
     (tmp_path / "head.csv").write_text("angle,h\n24,3\n")
+    (tmp_path / "binary.csv").write_bytes(b"theta_deg,h_stop\n\xf0\x28\x8c\x28\n")
     for argv, message in (([str(tmp_path / "unfinished.h5")], "an unfinished run (no summary)"),
                           ([str(tmp_path / "moving.h5")], "no steady member in the files"),
                           ([*files, "--h-stop", str(tmp_path / "bad.csv")], "row 2: theta_deg must be in (0, 90)"),
                           ([*files, "--h-stop", str(tmp_path / "head.csv")], "the header must be theta_deg,h_stop"),
                           ([*files, "--h-stop", str(tmp_path / "none.csv")], "no such file"),
+                          ([*files, "--h-stop", str(tmp_path / "binary.csv")], "not a readable CSV text file"),
+                          ([*files, "--h-stop", str(tmp_path)], "--h-stop " + str(tmp_path) + ": not a file"),
                           ([str(tmp_path / "none.h5")], "no such file")):
         assert main(["flow-rule", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()

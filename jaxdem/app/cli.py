@@ -797,10 +797,15 @@ def _h_stop_rows(path):
     """(theta_deg, h_stop, sigma or None) arrays of an h_stop CSV, every row checked (the
     file and line named in the error)."""
     import csv
-    if not os.path.isfile(path):
+    if not os.path.exists(path):
         raise UsageError(f"--h-stop {path}: no such file")
-    with open(path, newline="") as f:
-        rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    if not os.path.isfile(path):
+        raise UsageError(f"--h-stop {path}: not a file")
+    try:
+        with open(path, newline="") as f:
+            rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise UsageError(f"--h-stop {path}: not a readable CSV text file ({err})") from None
     header = [c.strip() for c in rows[0]] if rows else []
     if header[:2] != ["theta_deg", "h_stop"] or header[2:] not in ([], ["sigma"]):
         raise UsageError(f"--h-stop {path}: the header must be theta_deg,h_stop[,sigma], got {','.join(header)!r}")
