@@ -39,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from harness import as_precision, machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
+from jaxdem import io  # noqa: E402
 from jaxdem.scenes import chute as CH  # noqa: E402
 
 K_N = 2e5
@@ -48,12 +49,6 @@ SPEEDS = (0.01, 0.001)
 PAIRS, SLOW_STEPS, SLOW_DT = 16, 2000, 1e-4
 PRECISIONS = (("float32", jnp.float32, False), ("float32 compensated", jnp.float32, True),
               ("float64", jnp.float64, False))
-
-
-def exact_position(state):
-    """position + position_residual in float64 (the position where not compensated)."""
-    x = np.asarray(state.position, np.float64)
-    return x if state.position_residual is None else x + np.asarray(state.position_residual, np.float64)
 
 
 def pair_force_error(X, delta, dtype, compensated, rng):
@@ -81,7 +76,7 @@ def slow_velocity_error(X, v, dtype, compensated, rng):
     params = jd.make_params(scene, k_n=K_N, gamma_n=0.0, gravity=(0, 0, 0), dt=SLOW_DT, dtype=dtype)
     state = jd.init_state(scene, params, pos, 0.5, velocity=vel, dtype=dtype)
     final, _ = jd.rollout(scene, params, state, SLOW_STEPS)
-    realised = (exact_position(final)[:, 0] - pos[:, 0]) / (SLOW_STEPS * SLOW_DT)
+    realised = (io.exact_position(final)[:, 0] - pos[:, 0]) / (SLOW_STEPS * SLOW_DT)
     return float(np.max(np.abs(realised - v) / v))
 
 
