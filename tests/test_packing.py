@@ -93,6 +93,14 @@ def test_force_distribution_is_a_density():
     np.testing.assert_allclose(p[:10], np.exp(-centres[:10]), rtol=0.1)  # exponential in f/<f>
 
 
+@pytest.mark.parametrize("f_n, height, message", [
+    ([], None, "empty"), ([0.0, 0.0], None, "every force is zero"), ([1.0, np.nan], None, "finite"),
+    ([1.0, -0.5], None, ">= 0"), ([1.0, 0.0], [0.5, 4.5], "z = 4 d is zero")])
+def test_force_distribution_refuses_what_has_no_distribution(f_n, height, message):
+    with pytest.raises(ValueError, match=message):
+        A.force_distribution(np.asarray(f_n), height=None if height is None else np.asarray(height), slab=2.0)
+
+
 def test_force_distribution_per_slab_removes_the_depth_trend():
     """Forces exponential about a mean that grows with depth (heights at slab centres, 2 d
     slabs, mean 1 + z): per slab, P(f/<f>) is the exponential exp(-x); over the whole pile

@@ -127,14 +127,24 @@ def force_distribution(f_n, bins=40, f_max=5.0, height=None, slab=2.0):
     over [0, f_max] in units of the mean force; with `height` (M,) (the contacts' heights,
     d), each force in units of the mean of its slab [k slab, (k + 1) slab) instead (a pile
     under gravity carries more force with depth: one mean over every depth mixes
-    pressures)."""
+    pressures). Raises ValueError for no forces, negative or non-finite ones, or a zero
+    mean (of all forces or of a slab's): P(f/<f>) does not exist there."""
     f = np.asarray(f_n, float)
+    if f.size == 0:
+        raise ValueError("force_distribution: f_n is empty (no contacts)")
+    if not np.all(np.isfinite(f)) or np.any(f < 0):
+        raise ValueError("force_distribution: f_n must be finite and >= 0")
     if height is None:
+        if not f.mean() > 0:
+            raise ValueError("force_distribution: every force is zero (mean force 0)")
         scaled = f / f.mean()
     else:
         slab_of = np.floor(np.asarray(height, float) / slab).astype(int)
         _, index = np.unique(slab_of, return_inverse=True)
         mean = np.bincount(index, weights=f) / np.bincount(index)
+        if not np.all(mean > 0):
+            raise ValueError(f"force_distribution: every force in the slab of {slab:g} d at "
+                             f"z = {slab * np.unique(slab_of)[np.argmin(mean)]:g} d is zero")
         scaled = f / mean[index]
     hist, edges = np.histogram(scaled, bins=bins, range=(0.0, f_max), density=False)
     return 0.5 * (edges[1:] + edges[:-1]), hist / (len(f) * (edges[1] - edges[0]))
