@@ -107,6 +107,21 @@ def test_run_files_that_cannot_be_read_fail_in_one_line(tmp_path, capsys, no_eng
         assert what in line and "Traceback" not in line, line
 
 
+def test_resume_refuses_options_it_cannot_apply(tmp_path, capsys, no_engine):
+    """A resumed run has its file's settings: any other option typed (whatever its value,
+    defaults and abbreviations included) is refused by name before the file is read;
+    the options a resume does apply pass on to the file check."""
+    missing = str(tmp_path / "none.h5")
+    line = _error(capsys, ["chute", "--resume", missing, "--theta", "25", "--ste", "1000", "--json"])
+    assert line == (f"jaxdem chute: error: --resume continues {missing} with the settings stored in it: --theta, "
+                    "--steps cannot apply (drop them, or start a new run without --resume); only --json, --quiet, "
+                    "--plot apply")
+    assert "--base cannot apply (drop it" in _error(capsys, ["sweep", "--base", "rough", "--resume", missing])
+    assert "--float64 cannot apply" in _error(capsys, ["sweep", f"--resume={missing}", "--float64"])
+    line = _error(capsys, ["sweep", "--resume", missing, "--json", "--quiet", "--plot", "--devices", "1"])
+    assert line.endswith("no such file"), line
+
+
 def test_help_version_and_defaults(capsys):
     assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"jaxdem {__import__('jaxdem').__version__}"

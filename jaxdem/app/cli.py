@@ -307,7 +307,8 @@ def _chute_arguments(c):
     c.add_argument("--frozen-type", type=_whole(1), default=None,
                    help="with --from-data: the atom type of the frozen base grains")
     c.add_argument("--resume", default=None, metavar="FILE",
-                   help="continue an interrupted run from FILE's checkpoint (its settings; other options ignored)")
+                   help="continue an interrupted run from FILE's checkpoint with FILE's settings (other options "
+                        "than --json, --quiet, --plot, --devices are refused)")
 
 
 def _describe(preset):
@@ -405,7 +406,26 @@ def build_parser():
     # import the engine (that is the command's own work), or --help gets slow
     for add_commands in _plugins("jaxdem.commands"):
         add_commands(sub)
+    p.commands = sub.choices  # command name -> its parser
     return p
+
+
+_UNSET = object()
+
+
+def _options_given(argv, command):
+    """(the options argv gives explicitly to `command`, whatever their values; every option
+    of `command`): argv parsed again with every option's default replaced by a marker."""
+    parser = build_parser()
+    sub = parser.commands[command]
+    flags = {a.dest: a.option_strings[0] for a in sub._actions if a.option_strings and a.dest != "help"}
+    sub.set_defaults(**{dest: _UNSET for dest in flags})
+    given = parser.parse_args(argv)
+    return [flag for dest, flag in flags.items() if getattr(given, dest, _UNSET) is not _UNSET], list(flags.values())
+
+
+# what a resumed chute or sweep takes from the command line; the rest is the run file's
+RESUME_OPTIONS = ("--resume", "--json", "--quiet", "--plot", "--devices")
 
 
 def _plugins(group):
@@ -622,7 +642,16 @@ def _finish(args, out, path):
 
 def _resume(args):
     """Continues the interrupted run in args.resume (chute or sweep) with its own
-    settings; a finished run is left as it is and its stored summary reported."""
+    settings; a finished run is left as it is and its stored summary reported. Options
+    that cannot apply to a resumed run are refused by name before the file is read."""
+    if getattr(args, "argv", None) is not None:
+        given, known = _options_given(args.argv, args.command)
+        cannot = [f for f in given if f not in RESUME_OPTIONS]
+        applying = ", ".join(o for o in RESUME_OPTIONS[1:] if o in known)
+        if cannot:
+            raise UsageError(f"--resume continues {args.resume} with the settings stored in it: "
+                             f"{', '.join(cannot)} cannot apply (drop {'it' if len(cannot) == 1 else 'them'}, or "
+                             f"start a new run without --resume); only {applying} apply")
     attrs = _check_run_file(args.resume, "--resume")
     if not attrs["checkpoint"]:
         raise UsageError(f"--resume {args.resume}: the file has no checkpoint to continue from")
@@ -933,6 +962,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as stop:  # --help, --version and argument errors
         return stop.code
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     args.own_process = "jax" not in sys.modules
     _persistent_compile_cache()
     seen = set()
