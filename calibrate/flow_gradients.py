@@ -49,11 +49,13 @@ from jaxdem.engine import neighbors as nb
 # parameter name -> (Params group, field): the contact parameters a gradient is taken for
 PARAMETERS = {"mu": ("tangential", "mu"), "gamma_n": ("normal", "gamma_n"), "k_n": ("normal", "k_n"),
               "mu_roll": ("rolling", "mu_roll")}
+# and the tilt angle (degrees), the direction of Params.gravity in the x-z plane
+THETA = "theta"
 
 
 def _group(params, name):
     if name not in PARAMETERS:
-        raise ValueError(f"unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
+        raise ValueError(f"unknown parameter {name!r} (known: {', '.join([*PARAMETERS, THETA])})")
     group, field = PARAMETERS[name]
     sub = getattr(params, group)
     if sub is None:
@@ -62,15 +64,26 @@ def _group(params, name):
 
 
 def parameter(params, name):
-    """The value of contact parameter `name` (a key of PARAMETERS) in `params`."""
+    """The value of contact parameter `name` (a key of PARAMETERS) in `params`, or with
+    name THETA the tilt angle (degrees) of its gravity g = |g| (sin theta, 0, -cos theta)."""
+    if name == THETA:
+        g = params.gravity
+        return jnp.rad2deg(jnp.arctan2(g[..., 0], -g[..., 2]))
     _, field, sub = _group(params, name)
     return getattr(sub, field)
 
 
 def with_parameters(params, values: dict):
     """`params` with the contact parameters in `values` (name -> value) replaced (k_t is
-    not tied to k_n here: it keeps its value)."""
+    not tied to k_n here: it keeps its value); THETA turns gravity to that tilt (degrees)
+    at its magnitude."""
     for name, v in values.items():
+        if name == THETA:
+            g = params.gravity
+            t = jnp.deg2rad(jnp.asarray(v, g.dtype))
+            norm = jnp.linalg.norm(g, axis=-1)
+            params = params.replace(gravity=jnp.stack([norm * jnp.sin(t), g[..., 1] * 0, -norm * jnp.cos(t)], axis=-1))
+            continue
         group, field, sub = _group(params, name)
         old = getattr(sub, field)
         params = params.replace(**{group: dataclasses.replace(sub, **{field: jnp.asarray(v, old.dtype)})})
@@ -326,4 +339,160 @@ def paired_implicit_gradient(scene, params, state, name: str = "mu", delta: floa
                              t=dt * sample_every * np.arange(1, v.shape[1] + 1)),
                         4 * window_steps, 4 * m * window_steps * dt, 4 * m * window_steps * _n_mobile(state), wall,
                         dict(delta=delta, eps=eps, window=window_steps, window_tau=window_steps * dt, members=m,
+                             by_window=by_window))
+
+
+def hold_mean_vx(state, target):
+    """The state with the mobile grains' x velocities shifted by one constant so that
+    their mean is `target` (d/tau), and that shift (d/tau, scalar)."""
+    shift = target - mean_vx(state)
+    vx = state.velocity[:, 0] + jnp.where(state.frozen, 0.0, shift)
+    return state.replace(velocity=state.velocity.at[:, 0].set(vx)), shift
+
+
+def _slabs(state, dz, n_slabs):
+    """One-hot slab of every mobile grain (N, n_slabs): slabs [k dz, (k + 1) dz) in z,
+    the grains above the last in the last; frozen grains in none."""
+    k = jnp.clip(jnp.floor(state.position[:, 2] / dz).astype(jnp.int32), 0, n_slabs - 1)
+    return (k[:, None] == jnp.arange(n_slabs)) & ~state.frozen[:, None]
+
+
+def velocity_profile(state, dz: float, n_slabs: int):
+    """Mean x velocity of the mobile grains per slab of `dz` (d) from z = 0, (n_slabs,)
+    in d/tau; an empty slab takes the value of the nearest occupied slab below it (above
+    it, under the lowest), so that a grain entering it is held to its neighbours' flow."""
+    one = _slabs(state, dz, n_slabs)
+    count = one.sum(axis=0)
+    mean = (one * state.velocity[:, 0:1]).sum(axis=0) / jnp.maximum(count, 1)
+    index = jnp.arange(n_slabs)
+    below = jax.lax.cummax(jnp.where(count > 0, index, -1))
+    first = jnp.argmax(count > 0)
+    return mean[jnp.where(below >= 0, below, first)]
+
+
+def hold_profile(state, target, dz: float):
+    """The state with each slab's mobile grains' x velocities shifted by one constant so
+    that the slab's mean is `target` (n_slabs,) (`velocity_profile`'s slabs), and the mean
+    shift of the mobile grains (d/tau, scalar: the change of V)."""
+    one = _slabs(state, dz, target.shape[0])
+    count = one.sum(axis=0)
+    mean = (one * state.velocity[:, 0:1]).sum(axis=0) / jnp.maximum(count, 1)
+    shift = (one * (target - mean)).sum(axis=1)  # per grain; 0 for frozen grains
+    held = state.replace(velocity=state.velocity.at[:, 0].set(state.velocity[:, 0] + shift))
+    return held, jnp.sum(shift) / jnp.maximum(jnp.sum(~state.frozen), 1)
+
+
+@functools.partial(jax.jit, static_argnames=("scene", "segments", "hold_every", "dz"))
+def held_accelerations(scene, params, state, target, segments: int, hold_every: int, dz: Optional[float] = None):
+    """Runs every member with its flow held: after each `hold_every` steps the mobile
+    grains' x velocities are shifted back to the target, by one constant (dz None:
+    `hold_mean_vx`, target (M,) the mean V) or one per slab of dz (`hold_profile`, target
+    (M, n_slabs) the velocity profile). The held flow's mean acceleration over a segment,
+    A = -(mean shift) / (hold_every dt), is what the basal traction and gravity would do to
+    V if it were free.
+
+    Args: params, state with a leading member axis (M members); target in d/tau.
+    Returns: (final state, A (segments, M) in d/tau^2, neighbour error codes (M,)).
+    """
+    hold = hold_mean_vx if dz is None else functools.partial(hold_profile, dz=dz)
+
+    def segment(s, _):
+        s, _ = jd.rollout(scene, params, s, hold_every, ensemble=True, scan=False)
+        s, shift = jax.vmap(hold)(s, target)
+        return s, -shift / (hold_every * params.dt)
+
+    final, accel = jax.lax.scan(segment, state, None, length=segments)
+    return final, accel, jax.vmap(_overflow)(final)
+
+
+def held_implicit_gradient(scene, params, state, names=("mu",), rel_delta: float = 0.2, theta_delta: float = 0.5,
+                           eps: float = 0.1,
+                           window_steps: int = 16_000, settle_steps: int = 3200, hold_every: int = 16,
+                           dz: Optional[float] = None, windows=None, groups=None) -> FlowGradient:
+    """dV/dp = -(dA/dp)/(dA/dV) with the slow variable held: every member runs with its
+    mean flow velocity V held at its start value V0 (`held_accelerations`) at
+    p +- rel_delta p for each name (THETA: +- theta_delta degrees) and, at p, held at
+    V0 (1 +- eps) (its velocities and
+    spins scaled to match at the start); 2 len(names) + 2 runs per member, one ensemble.
+    Holding V stops the slow relaxation of V itself (tens of tau on a flat mu(I): the
+    free paired differences need 50-100 tau), so the held flow's other variables (profile
+    shape, packing, contact network) settle to the held steady state in a few tau; A is
+    the held flow's mean acceleration averaged over (settle_steps, window_steps]:
+      dA/dp = (A(p + delta) - A(p - delta)) / (2 delta),
+      dA/dV = (A(V0 (1 + eps)) - A(V0 (1 - eps))) / (2 eps V0),
+    ratio of ensemble means, jackknife error over members or `groups`. With `dz` the
+    whole velocity profile is held instead (per slab of dz from z = 0: `hold_profile`; the
+    scaled runs hold the start profile times 1 +- eps): no slow shape mode either, and
+    dA/dV is the response to scaling the profile as a whole (a Bagnold flow's response to
+    a change of its inertial number).
+
+    Args: windows: (settle, end) step pairs (multiples of hold_every) at which the ratio and
+      its parts are also reported (settings["by_window"]: a list of dicts), to show whether
+      it has stopped moving.
+    Returns: FlowGradient; members hold V0, dA_dp (M, len(names)), dA_dV (M,) and the
+      held accelerations A (runs, samples, M) with their times t (tau after the start).
+    """
+    names = tuple(names)
+    if window_steps % hold_every or settle_steps % hold_every or not 0 <= settle_steps < window_steps:
+        raise ValueError("window_steps and settle_steps must be multiples of hold_every, 0 <= settle < window")
+    m = int(np.asarray(state.position).shape[0])
+    runs, factors = [], []
+    def step_of(n):  # (M,) per member
+        p0 = np.asarray(parameter(params, n))
+        return np.full_like(p0, theta_delta) if n == THETA else rel_delta * p0
+    for n in names:
+        p0 = np.asarray(parameter(params, n))
+        for sign in (1.0, -1.0):
+            runs.append(with_parameters(params, {n: jnp.asarray(p0 + sign * step_of(n))}))
+            factors.append(1.0)
+    runs += [params, params]
+    factors += [1.0 + eps, 1.0 - eps]
+    n_runs = len(runs)
+    all_params = jax.tree.map(lambda *a: jnp.concatenate(a), *runs)
+    scale = jnp.asarray(np.repeat(factors, m), state.velocity.dtype)
+    all_state = jax.vmap(scale_flow)(jax.tree.map(lambda a: jnp.concatenate([a] * n_runs), state), scale)
+    v0 = np.asarray(jax.vmap(mean_vx)(state))
+    if dz is None:
+        start = v0
+    else:
+        mobile_top = np.where(np.asarray(state.frozen), -np.inf, np.asarray(state.position[..., 2])).max()
+        n_slabs = int(np.ceil(mobile_top / dz)) + 2
+        start = np.asarray(jax.vmap(lambda s: velocity_profile(s, dz, n_slabs))(state))  # (M, n_slabs)
+    scale_of = np.repeat(factors, m).reshape((-1,) + (1,) * (start.ndim - 1))
+    target = jnp.asarray(np.concatenate([start] * n_runs) * scale_of, state.velocity.dtype)
+    t0 = time.perf_counter()
+    _, accel, code = held_accelerations(scene, all_params, all_state, target, window_steps // hold_every,
+                                        hold_every, dz)
+    accel = np.asarray(accel, float).T.reshape(n_runs, m, -1)  # (runs, M, segments)
+    wall = time.perf_counter() - t0
+    _check_overflow(code, "held_implicit_gradient")
+    dt = _dt(params)
+    deltas = np.stack([step_of(n) for n in names], axis=-1)  # (M, names)
+
+    def parts(lo, hi):
+        a = accel[:, :, lo // hold_every:hi // hold_every].mean(axis=2)  # (runs, M)
+        dA_dp = np.stack([(a[2 * i] - a[2 * i + 1]) for i in range(len(names))], axis=-1) / (2 * deltas)
+        dA_dV = (a[-2] - a[-1]) / (2 * eps * v0)
+        return dA_dp, dA_dV
+
+    ratio = lambda num, den: -num / den
+    dA_dp, dA_dV = parts(settle_steps, window_steps)
+    value, sem = jackknife(ratio, [dA_dp, dA_dV], groups)
+    by_window = []
+    for lo, hi in windows or ():
+        num, den = parts(lo, hi)
+        v, se = jackknife(ratio, [num, den], groups)
+        by_window.append(dict(settle=int(lo), end=int(hi), value=np.atleast_1d(v).tolist(),
+                              sem=np.atleast_1d(se).tolist(), dA_dp=num.mean(axis=0).tolist(),
+                              dA_dp_sem=(num.std(axis=0, ddof=1) / np.sqrt(m)).tolist(), dA_dV=float(den.mean()),
+                              dA_dV_sem=float(den.std(ddof=1) / np.sqrt(m))))
+    steps = n_runs * window_steps
+    return FlowGradient("held_implicit", names, dict(zip(names, np.atleast_1d(value).tolist())),
+                        dict(zip(names, np.atleast_1d(sem).tolist())),
+                        dict(V0=v0, dA_dp=dA_dp, dA_dV=dA_dV, A=np.swapaxes(accel, 1, 2),
+                             t=dt * hold_every * np.arange(1, accel.shape[2] + 1)),
+                        steps, m * steps * dt, m * steps * _n_mobile(state), wall,
+                        dict(rel_delta=rel_delta, theta_delta=theta_delta, eps=eps, window=window_steps,
+                             settle=settle_steps, window_tau=window_steps * dt, settle_tau=settle_steps * dt,
+                             hold_every=hold_every, hold="mean" if dz is None else "profile", dz=dz, members=m,
                              by_window=by_window))

@@ -122,3 +122,102 @@ def test_paired_implicit_numerator_is_the_paired_difference(flowing):
     np.testing.assert_allclose(est.members["num"], (fd.members["V_plus"] - fd.members["V_minus"]) / 0.1, rtol=1e-9)
     np.testing.assert_allclose(est.value["mu"], -est.members["num"].mean() / est.members["den"].mean(), rtol=1e-12)
     assert np.all(np.isfinite(est.members["den"]))
+
+
+def test_held_accelerations_hold_V_and_measure_the_free_acceleration(flowing):
+    """Each held segment is the free steps followed by one uniform shift of the mobile
+    grains' x velocities back to the target: its A is the free window acceleration from
+    the held state, and the mean velocity ends at the target."""
+    scene, params, state = flowing
+    k = 40
+    v0 = jax.vmap(FG.mean_vx)(state)
+    final, accel, code = FG.held_accelerations(scene, params, state, v0, 3, k)
+    np.testing.assert_allclose(jax.vmap(FG.mean_vx)(final), v0, rtol=0, atol=1e-12)
+    held = state
+    for seg in range(3):
+        np.testing.assert_allclose(accel[seg], _window_accel(scene, params, held, k), rtol=1e-9, atol=1e-12)
+        moved, _ = jd.rollout(scene, params, held, k, ensemble=True, scan=False)
+        held, shift = jax.vmap(FG.hold_mean_vx)(moved, v0)
+        np.testing.assert_allclose(-shift / (k * DT), accel[seg], rtol=1e-12)
+        frozen_v = np.asarray(held.velocity)[np.asarray(held.frozen)]
+        np.testing.assert_array_equal(frozen_v, np.asarray(moved.velocity)[np.asarray(moved.frozen)])
+    assert int(np.max(np.asarray(code))) == 0
+    assert np.all(np.abs(np.asarray(accel)) > 0)  # a flowing chute is never exactly balanced
+
+
+def test_held_implicit_gradient_is_built_from_its_runs(flowing):
+    """The held implicit estimate is -<dA/dmu>/<dA/dV> of the held accelerations of its
+    runs: mu +- 20% held at V0, and the flow scaled by 1 +- eps held at V0 (1 +- eps)
+    (each run recomputed here with held_accelerations)."""
+    scene, params, state = flowing
+    k, n, settle, eps = 40, 400, 80, 0.1
+    g = FG.held_implicit_gradient(scene, params, state, ("mu",), rel_delta=0.2, eps=eps, window_steps=n,
+                                  settle_steps=settle, hold_every=k, windows=[(0, n), (settle, n)])
+    v0 = np.asarray(jax.vmap(FG.mean_vx)(state))
+    mu0 = np.asarray(FG.parameter(params, "mu"))
+
+    def held_mean(p, s, target):
+        _, a, _ = FG.held_accelerations(scene, p, s, jnp.asarray(target), n // k, k)
+        return np.asarray(a)[settle // k:].mean(axis=0)
+
+    a_plus, a_minus = (held_mean(FG.with_parameters(params, {"mu": mu0 * (1 + s * 0.2)}), state, v0) for s in (1, -1))
+    e_plus, e_minus = (held_mean(params, jax.vmap(FG.scale_flow)(state, jnp.full(2, 1 + s * eps)), v0 * (1 + s * eps))
+                       for s in (1, -1))
+    dA_dmu = (a_plus - a_minus) / (2 * 0.2 * mu0)
+    dA_dV = (e_plus - e_minus) / (2 * eps * v0)
+    np.testing.assert_allclose(g.members["dA_dp"][:, 0], dA_dmu, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(g.members["dA_dV"], dA_dV, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(g.value["mu"], -dA_dmu.mean() / dA_dV.mean(), rtol=1e-8)
+    assert g.settings["by_window"][1]["value"][0] == pytest.approx(g.value["mu"], rel=1e-12)
+    assert np.isfinite(g.sem["mu"]) and g.particle_steps == 2 * 4 * n * int(np.sum(~np.asarray(state.frozen)[0]))
+
+
+def test_theta_is_the_tilt_of_gravity_and_its_held_response_is_g_cos_theta(flowing):
+    """THETA reads and sets the tilt of Params.gravity (degrees, |g| kept). With V held,
+    the first k steps' response of A to the tilt is gravity's, g cos(theta) per radian,
+    times 1 - 1/(2k): the state's stored force, which the first half kick of velocity
+    Verlet uses, still has the old gravity (closed form; the contacts have not moved yet,
+    their damping adds < 1e-3 at k = 4)."""
+    scene, params, state = flowing
+    np.testing.assert_allclose(FG.parameter(params, "theta"), [26.0, 26.0], rtol=1e-12)
+    turned = FG.with_parameters(params, {"theta": jnp.asarray([24.0, 30.0])})
+    np.testing.assert_allclose(turned.gravity, CH.gravity(jnp.asarray([24.0, 30.0])), atol=1e-15)
+    for k in (2, 4):
+        g = FG.held_implicit_gradient(scene, params, state, ("mu", "theta"), theta_delta=0.5, window_steps=k,
+                                      settle_steps=0, hold_every=k)
+        np.testing.assert_allclose(g.members["dA_dp"][:, 1], np.cos(np.deg2rad(26.0)) * np.pi / 180 * (1 - 0.5 / k),
+                                   rtol=1e-3)
+
+
+def test_hold_profile_sets_every_slab_mean_and_reports_the_change_of_V(flowing):
+    """After `hold_profile` every occupied slab's mean x velocity is its target (the
+    start profile scaled by 1.1 here), the mean shift is the change of V, frozen grains
+    and the other velocity components are untouched; empty slabs take the nearest
+    occupied slab's value below them."""
+    scene, params, state = flowing
+    s = jax.tree.map(lambda a: a[0], state)
+    z = np.asarray(s.position[:, 2])[~np.asarray(s.frozen)]
+    n = int(np.ceil(z.max())) + 3
+    profile = FG.velocity_profile(s, 1.0, n)
+    occupied = np.bincount(np.clip(np.floor(z).astype(int), 0, n - 1), minlength=n) > 0
+    assert not occupied[-1] and profile[-1] == profile[np.flatnonzero(occupied)[-1]]
+    held, dv = FG.hold_profile(s, 1.1 * profile, 1.0)
+    np.testing.assert_allclose(np.asarray(FG.velocity_profile(held, 1.0, n))[occupied],
+                               1.1 * np.asarray(profile)[occupied], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(dv, FG.mean_vx(held) - FG.mean_vx(s), rtol=1e-12)
+    frozen = np.asarray(s.frozen)
+    np.testing.assert_array_equal(np.asarray(held.velocity)[frozen], np.asarray(s.velocity)[frozen])
+    np.testing.assert_array_equal(np.asarray(held.velocity)[:, 1:], np.asarray(s.velocity)[:, 1:])
+    # a held segment: the free steps, then each grain shifted by its slab's target minus its
+    # slab's mean (numpy, slabs of the moved grains); A = -(mean shift) / (k dt)
+    k = 40
+    target = jax.vmap(lambda t: FG.velocity_profile(t, 1.0, n))(state)
+    _, accel, _ = FG.held_accelerations(scene, params, state, target, 1, k, 1.0)
+    moved, _ = jd.rollout(scene, params, state, k, ensemble=True, scan=False)
+    for b in range(2):
+        mobile = ~np.asarray(moved.frozen[b])
+        vx = np.asarray(moved.velocity[b])[mobile, 0]
+        slab = np.clip(np.floor(np.asarray(moved.position[b])[mobile, 2]).astype(int), 0, n - 1)
+        means = {j: vx[slab == j].mean() for j in np.unique(slab)}
+        shift = np.mean([np.asarray(target[b])[j] - means[j] for j in slab])
+        np.testing.assert_allclose(accel[0, b], -shift / (k * DT), rtol=1e-9)
