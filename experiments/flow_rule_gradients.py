@@ -48,12 +48,16 @@ FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, 
             relax_tau=25.0,
             average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
             paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS,
-            long_points=POINTS, long_relax_tau=50.0, long_average_tau=50.0)
+            long_points=POINTS, long_relax_tau=50.0, long_average_tau=50.0,
+            held_every=4, held_window_tau=16.0, held_settle_tau=2.0, held_theta_delta=0.5, held_dz=1.0,
+            held_windows_tau=((0.0, 1.0), (2.0, 4.0), (2.0, 8.0), (4.0, 8.0), (4.0, 16.0), (8.0, 16.0)))
 QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0,
              relax_tau=0.5,
              average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
              paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)],
-             long_points=[(26.0, 4.0, 0.5)], long_relax_tau=1.0, long_average_tau=1.0)
+             long_points=[(26.0, 4.0, 0.5)], long_relax_tau=1.0, long_average_tau=1.0,
+             held_every=2, held_window_tau=0.5, held_settle_tau=0.1, held_theta_delta=0.5, held_dz=1.0,
+             held_windows_tau=((0.1, 0.3), (0.1, 0.5)))
 SAMPLE_TAU = 0.25
 
 
@@ -197,15 +201,37 @@ def paired_implicit(cfg, cache, point, starts):
     return cached(os.path.join(cache, f"paired_implicit_{tag(point)}.json"), compute)
 
 
-def reference(cfg, cache, point, starts, relax_tau, average_tau, name):
-    """The paired FD of a point from its FD members (cached as `name`)."""
+def held_implicit(cfg, cache, point, starts, profile=False):
+    """The held implicit estimate of a point from a start every `held_every` tau (cached):
+    V held (profile False) or the velocity profile held in slabs of held_dz."""
     from calibrate import flow_gradients as FG
+
+    def compute():
+        scene, params, state, info = starts()
+        groups = np.asarray(info["groups"])
+        idx = np.arange(0, len(groups), cfg["held_every"])
+        dt = MATERIAL["dt"]
+        return FG.held_implicit_gradient(
+            scene, subset(params, idx), subset(state, idx), ("mu",), rel_delta=cfg["rel_delta"], eps=cfg["eps"],
+            window_steps=steps_of(cfg["held_window_tau"], dt), settle_steps=steps_of(cfg["held_settle_tau"], dt),
+            windows=[(steps_of(a, dt), steps_of(b, dt)) for a, b in cfg["held_windows_tau"]], groups=groups[idx],
+            dz=cfg["held_dz"] if profile else None)
+
+    name = "held_profile" if profile else "held_implicit"
+    return cached(os.path.join(cache, f"{name}_{tag(point)}.json"), compute)
+
+
+def reference(cfg, cache, point, starts, relax_tau, average_tau, name, parameter="mu"):
+    """The paired FD in `parameter` (mu: +- rel_delta mu; theta: +- held_theta_delta
+    degrees) of a point from its FD members (cached as `name`)."""
+    from calibrate import flow_gradients as FG
+    delta = cfg["rel_delta"] * point[2] if parameter == "mu" else cfg["held_theta_delta"]
 
     def compute():
         scene, params, state, info = starts()
         idx = info["fd_members"]
         return FG.paired_difference(
-            scene, subset(params, idx), subset(state, idx), "mu", delta=cfg["rel_delta"] * point[2],
+            scene, subset(params, idx), subset(state, idx), parameter, delta=delta,
             relax_steps=steps_of(relax_tau, MATERIAL["dt"]), average_steps=steps_of(average_tau, MATERIAL["dt"]),
             sample_every=steps_of(SAMPLE_TAU, MATERIAL["dt"]))
 
@@ -248,9 +274,15 @@ def estimate_point(cfg, cache, point):
           f"{out['windowed']['value']['mu']:.3g}; {long_w} steps {out['windowed_long']['value']['mu']:.3g}", flush=True)
     out["paired_implicit"] = pi = paired_implicit(cfg, cache, point, starts)
     print(f"{tag(point)}: paired implicit {pi['value']['mu']:.3f} +- {pi['sem']['mu']:.3f}", flush=True)
+    out["held_implicit"] = hi = held_implicit(cfg, cache, point, starts)
+    print(f"{tag(point)}: held implicit {hi['value']['mu']:.3f} +- {hi['sem']['mu']:.3f}", flush=True)
+    out["held_profile"] = hp = held_implicit(cfg, cache, point, starts, profile=True)
+    print(f"{tag(point)}: held profile {hp['value']['mu']:.3f} +- {hp['sem']['mu']:.3f}", flush=True)
     if tuple(point) in [tuple(q) for q in cfg["long_points"]]:
         out["fd_long"] = reference(cfg, cache, point, starts, cfg["long_relax_tau"], cfg["long_average_tau"], "fd_long")
         out["fd"] = early_reference(out["fd_long"], cfg["relax_tau"], cfg["average_tau"])
+        out["fd_theta_long"] = reference(cfg, cache, point, starts, cfg["long_relax_tau"], cfg["long_average_tau"],
+                                         "fd_theta_long", "theta")
     else:
         out["fd"] = reference(cfg, cache, point, starts, cfg["relax_tau"], cfg["average_tau"], "fd")
     print(f"{tag(point)}: FD {out['fd']['value']['mu']:.3f} +- {out['fd']['sem']['mu']:.3f}", flush=True)
@@ -276,6 +308,93 @@ def early_reference(rec, relax_tau, average_tau):
                 particle_steps=int(round(rec["particle_steps"] * share)), wall_s=rec["wall_s"] * share,
                 settings=dict(rec["settings"], relax_tau=relax_tau, average_tau=average_tau,
                               read_from_longer_run=True))
+
+
+TILT_WINDOWS = ((0.02, 0.1), (0.02, 0.2), (0.1, 0.2), (0.2, 0.4), (0.25, 0.5), (0.5, 1.0))  # of the run
+TILT_R_WINDOW = (0.1, 0.2)  # of the run: R of the tilt-referenced estimate (10-20 tau of 100)
+
+
+def _responses(rec):
+    """Times (tau after the change) and per-member (V+ - V-)/(2 delta) of a paired FD record."""
+    m = rec["members"]
+    return np.asarray(m["t"]), (np.asarray(m["series_plus"]) - np.asarray(m["series_minus"])) / (
+        2 * rec["settings"]["delta"])
+
+
+def tilt_check(point, th, mu, held_records=()):
+    """The paired FD in theta (record `th`) against the one in mu (`mu`: the long
+    reference, or a shorter run from the same members) at `point`: steady dV/dtheta (per
+    degree), the ratio R = (dV/dmu)/(dV/dtheta) of the two responses per window of tau
+    after the change (jackknife over members; windows past the mu run's end left out),
+    the held runs' ratio (dA/dmu)/(dA/dtheta) with dA/dtheta = g cos theta per degree
+    (gravity's), and the tilt-referenced estimate dV/dmu = R(TILT_R_WINDOW) dV/dtheta: if
+    mu acts on the flow as a change of tilt does (one slow variable), R is the same at
+    every time, so a short window gives it, and dV/dtheta is what a calibration's sweep
+    over angles supplies."""
+    from calibrate import flow_gradients as FG
+    t, a = _responses(th)
+    t_mu, b = _responses(mu)
+    run = th["settings"]["relax_tau"] + th["settings"]["average_tau"]
+
+    def ratio(lo, hi):
+        sel = (t > lo + 1e-9) & (t <= hi + 1e-9)
+        if hi > t_mu[-1] + 1e-9:
+            return None
+        return FG.jackknife(lambda x, y: x / y, [b[:, sel].mean(axis=1), a[:, sel].mean(axis=1)])
+
+    windows = []
+    for lo, hi in (np.asarray(TILT_WINDOWS) * run).tolist():
+        r = ratio(lo, hi)
+        windows.append(dict(lo=lo, hi=hi, R=None if r is None else float(r[0]), se=None if r is None else float(r[1])))
+    g_cos = np.cos(np.deg2rad(point[0])) * np.pi / 180
+    held = {rec["settings"].get("hold", "mean"): FG.jackknife(lambda x: x / g_cos, [
+        np.asarray(rec["members"]["dA_dp"])[:, 0]]) for rec in held_records}
+    slope, slope_se = th["value"]["theta"], th["sem"]["theta"]
+    lo, hi = (np.asarray(TILT_R_WINDOW) * run).tolist()
+    r, r_se = ratio(lo, hi)
+    est = float(r * slope)
+    est_se = float(abs(est) * np.hypot(r_se / r, slope_se / slope))
+    share = hi / (mu["settings"]["relax_tau"] + mu["settings"]["average_tau"])
+    cost = dict(tau=2 * share * mu["simulated_tau"], particle_steps=2 * share * mu["particle_steps"],
+                wall_s=share * mu["wall_s"] + hi / run * th["wall_s"])
+    estimate = dict(estimator=f"tilt-referenced: R over {lo:g}-{hi:g} tau x dV/dtheta", method="tilt",
+                    value=est, se=est_se, cost=cost, settings=dict(R=float(r), R_se=float(r_se), window=[lo, hi]))
+    return dict(dV_dtheta=slope, dV_dtheta_se=slope_se, settings=th["settings"],
+                cost=dict(tau=th["simulated_tau"], particle_steps=th["particle_steps"], wall_s=th["wall_s"]),
+                R_by_window=windows, held_R={k: [float(v), float(e)] for k, (v, e) in held.items()},
+                estimate=estimate)
+
+
+def tilt_of_earlier_point(cfg, cache, p):
+    """The tilt check of a point carried from an earlier results file, from the cache's
+    theta FD and first-20-tau mu FD of its FD members (/tmp/s17-style runs), if the cache
+    has them and its steady starts are those of the earlier run (same V over the start
+    window); else None."""
+    point = (p["theta"], p["h"], p["mu"])
+    paths = [os.path.join(cache, f"{n}_{tag(point)}.json") for n in ("fd_theta_long", "fd_first20", "starts")]
+    if not all(os.path.exists(x) for x in paths):
+        return None
+    th, mu, info = (json.load(open(x)) for x in paths)
+    if not np.allclose(info["V_snap_window"], p["steady"]["V_start_window"], rtol=1e-6, atol=0):
+        return None
+    return tilt_check(point, th, mu)
+
+
+def add_tilt_rows(cfg, cache, summary):
+    """Puts every point's tilt check (computed, or for a carried point from the cache)
+    and its tilt-referenced estimate in the estimator rows and verdicts."""
+    for p in summary["points"]:
+        if p.get("tilt") is None:
+            p["tilt"] = tilt_of_earlier_point(cfg, cache, p)
+        if p["tilt"] is None or any(e["method"] == "tilt" for e in p["estimators"]):
+            continue
+        e = dict(p["tilt"]["estimate"])
+        e["verdict"] = verdict(e["value"], e["se"], p["fd"], p["fd_se"])
+        p["estimators"].append(e)
+        if p["fd_long"] is not None:
+            p["fd_long"]["verdicts"][e["estimator"]] = verdict(e["value"], e["se"], p["fd_long"]["fd"],
+                                                               p["fd_long"]["fd_se"])
+    return dict(summary, passed_everywhere=passed_everywhere(summary["points"]))
 
 
 def verdict(est, se_est, fd, se_fd):
@@ -307,6 +426,12 @@ def estimators(cfg, r):
     rows = [(f"implicit AD, W = {w} steps ({w * dt:.3g} tau)" + (" [pre-registered]" if w == cfg["window"] else ""),
              r["implicit"][w]) for w in cfg["windows"]]
     rows.append((f"paired implicit, T = {cfg['paired_window_tau']:g} tau", r["paired_implicit"]))
+    if "held_implicit" in r:
+        rows.append((f"held implicit, V held, A over {cfg['held_settle_tau']:g}-{cfg['held_window_tau']:g} tau",
+                     r["held_implicit"]))
+    if "held_profile" in r:
+        rows.append((f"held implicit, profile held, A over {cfg['held_settle_tau']:g}-{cfg['held_window_tau']:g} tau",
+                     r["held_profile"]))
     rows.append((f"direct AD of V (baseline), W = {cfg['window']} steps", r["windowed"]))
     rows.append((f"direct AD of V (baseline), W = {cfg['long_window_tau']:g} tau", r["windowed_long"]))
     return rows
@@ -338,6 +463,9 @@ def summarize(cfg, results, wall_total):
                         verdicts={e["estimator"]: verdict(e["value"], e["se"], lf, lse)
                                   for e in est_rows if e["method"] != "windowed"})
         points.append(dict(theta=theta, h=h, mu=mu, n_mobile=r["info"]["n_mobile"], fd_long=long,
+                           tilt=(tilt_check(r["point"], r["fd_theta_long"], r["fd_long"],
+                                            [r[k] for k in ("held_implicit", "held_profile") if k in r])
+                                 if "fd_theta_long" in r else None),
                            V=float(np.mean(r["implicit"][cfg["window"]]["members"]["V0"])),
                            V_plus=float(np.mean(fd["members"]["V_plus"])),
                            V_minus=float(np.mean(fd["members"]["V_minus"])),
@@ -351,13 +479,21 @@ def summarize(cfg, results, wall_total):
                                              for w in cfg["windows"]},
                            paired_by_window={int(w): v for w, v in
                                              r["paired_implicit"]["settings"]["by_window"].items()},
+                           held_by_window={r[k]["settings"].get("hold", "mean"): r[k]["settings"]["by_window"]
+                                           for k in ("held_implicit", "held_profile") if k in r},
+                           held_members=(r["held_implicit"]["settings"]["members"] if "held_implicit" in r else None),
                            estimators=est_rows,
                            prep=dict(tau=r["info"]["prep_tau"], particle_steps=r["info"]["prep_particle_steps"],
                                      wall_s=r["info"]["prep_wall_s"]),
                            steady=dict(V_start_window=r["info"]["V_snap_window"], drift=r["info"]["snap_drift"])))
     return dict(config={k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}, material=MATERIAL,
                 sample_tau=SAMPLE_TAU, points=points, passed_everywhere=passed_everywhere(points),
-                wall_total_s=wall_total, points_from_earlier_runs=[])
+                wall_total_s=wall_total, points_from_earlier_runs=[], cpu_devices=_devices())
+
+
+def _devices():
+    import jax
+    return jax.device_count()
 
 
 def passed_everywhere(points):
@@ -378,7 +514,9 @@ def merge_earlier(summary, path):
         return summary
     with open(path) as f:
         earlier = json.load(f)
-    same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items() if k != "long_points"}
+    # the held-V estimator came later: earlier points are kept without its rows
+    same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items()
+                      if k != "long_points" and not k.startswith("held_")}
     if same(earlier["config"]) != same(summary["config"]) or earlier["material"] != summary["material"]:
         return summary
     key = lambda p: (p["theta"], p["h"], p["mu"])
@@ -394,6 +532,7 @@ def merge_earlier(summary, path):
 def write_markdown(summary, path):
     cfg = summary["config"]
     dt = MATERIAL["dt"]
+    long_run = cfg["long_relax_tau"] + cfg["long_average_tau"]
     yes = lambda b: "yes" if b else "**no**"
     lines = [
         "# dV/dmu of steady chute flow: estimators against paired finite differences",
@@ -417,6 +556,24 @@ def write_markdown(summary, path):
         f"{cfg['rel_delta']:g} mu; velocities x (1 +- {cfg['eps']:g})) of V averaged over T = "
         f"{cfg['paired_window_tau']:g} tau, from a start every {cfg['paired_every']} tau; added after the first "
         "point's implicit AD failed (T chosen then, before its result); jackknife as above.",
+        f"**Held implicit**: the same ratio with the slow variable held: every run keeps the flowing grains' mean "
+        "x velocity at its start value (a uniform shift every 16 steps), so V cannot relax and the rest of the "
+        f"flow settles at fixed V; A is the held flow's mean acceleration (minus the shift rate) over "
+        f"{cfg['held_settle_tau']:g}-{cfg['held_window_tau']:g} tau, dA/dmu from mu +- {cfg['rel_delta']:g} mu, "
+        f"dA/dV from V held at V0 (1 +- {cfg['eps']:g}); from a start every {cfg['held_every']} tau; added in "
+        "session 17 after every free-window estimator failed, settings fixed before its first result; run at the "
+        "points whose cache held their steady starts (the others are carried from earlier runs without it); "
+        f"on {summary.get('cpu_devices', 1)} XLA CPU device(s). **Profile held**: the same with the whole "
+        f"velocity profile held (each {cfg['held_dz']:g} d slab's mean x velocity shifted back to its start value; "
+        "dA/dV from the profile held at 1 +- eps times its start), added after the V-held runs showed their dA/dV "
+        "fading over 16 tau (the shape of the profile is a slow variable of its own).",
+        f"**Tilt-referenced**: dV/dmu = R dV/dtheta, R = (dV/dmu)/(dV/dtheta) the ratio of the paired responses to "
+        f"mu +- {cfg['rel_delta']:g} mu and theta +- {cfg['held_theta_delta']:g} deg from the FD members over "
+        f"{TILT_R_WINDOW[0] * long_run:g}-{TILT_R_WINDOW[1] * long_run:g} tau after the change, dV/dtheta here from "
+        f"the paired theta FD over {cfg['long_relax_tau']:g}-{long_run:g} tau (in a calibration: from the sweep "
+        "over the targets' angles; its cost is not in the "
+        "row's); R's window was chosen from the h = 10 points' data (session 17), the h = 8 points were run after "
+        "that choice and are its test.",
         "**Direct AD** (baseline): d/dmu of the window mean of V (not an estimate of dV/dmu).",
         "Acceptance per point: the FD's sign, |est - FD| <= 2 sqrt(se^2 + se_FD^2) and <= 25% of |FD|; "
         "z = |est - FD| / sqrt(se^2 + se_FD^2), rel. diff = (est - FD)/|FD|.",
@@ -444,8 +601,16 @@ def write_markdown(summary, path):
                 "| | | | | (not an estimate)"
             lines.append(f"| | | | | | {e['estimator']} | {e['value']:.4g} +- {e['se']:.2g} | | {checks} | "
                          f"{c['tau']:.3g} | {c['particle_steps']:.3g} | {c['wall_s']:.1f} |")
-    lines += ["", "Passed at every point in this table: " + "; ".join(f"{k}: **{'yes' if v else 'no'}**"
-                                                     for k, v in summary["passed_everywhere"].items()) + ".", "",
+    long_passed = {}
+    for p in summary["points"]:
+        for k, v in (p["fd_long"] or {}).get("verdicts", {}).items():
+            long_passed.setdefault(k, []).append(v["passed"])
+    n_long = sum(p["fd_long"] is not None for p in summary["points"])
+    lines += ["", "Passed at every point in this table (against the 25-50 tau FD): " + "; ".join(
+                  f"{k}: **{'yes' if v else 'no'}**" for k, v in summary["passed_everywhere"].items()) + ".",
+              f"Against the long (50-100 tau) reference, at the {n_long} points that have it: " + "; ".join(
+                  f"{k}: **{'yes' if all(v) and len(v) == n_long else 'no'}** ({sum(v)} of {len(v)})"
+                  for k, v in long_passed.items()) + ".", "",
               "Cost columns: simulated tau summed over members (an AD window counts its W steps once: the tangents "
               "ride along), mobile particle-steps, wall seconds including compilation. The steady states every "
               "estimate starts from are shared and listed below.", "",
@@ -472,6 +637,44 @@ def write_markdown(summary, path):
         q = p["prep"]
         lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {a} | {b} | {c} | {st} | "
                      f"{q['tau']:.4g}, {q['particle_steps']:.3g}, {q['wall_s']:.0f} |")
+    held = [p for p in summary["points"] if p.get("held_by_window")]
+    if held:
+        lines += ["", "Held implicit's parts against the averaging window (tau after the start; ensemble means, one "
+                  "standard error over members). 'dA/dV the FD implies' is -(dA/dmu)/FD with the long reference "
+                  "where there is one: the restoring rate of V that the held dA/dmu would need to agree.", "",
+                  "| theta | h | mu | held | members | window (tau) | dA/dmu | dA/dV | dA/dV the FD implies | dV/dmu |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for p in held:
+            fd = p["fd_long"]["fd"] if p["fd_long"] else p["fd"]
+            for hold, w in [(k, w) for k, ws in p["held_by_window"].items() for w in ws]:
+                lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {hold} | {p['held_members']} | "
+                             f"{w['settle'] * dt:g}-{w['end'] * dt:g} | "
+                             f"{w['dA_dp'][0]:.4f} +- {w['dA_dp_sem'][0]:.4f} | "
+                             f"{w['dA_dV']:.4f} +- {w['dA_dV_sem']:.4f} | {-w['dA_dp'][0] / fd:.4f} | "
+                             f"{w['value'][0]:.3g} +- {w['sem'][0]:.2g} |")
+    tilted = [p for p in summary["points"] if p.get("tilt")]
+    if tilted:
+        lines += ["", "## Tilt check: does mu act on the flow as a change of tilt?", "",
+                  f"Paired FD in theta (+- {tilted[0]['tilt']['settings']['delta']:g} deg) from the same members as "
+                  f"the long mu reference, V over {tilted[0]['tilt']['settings']['relax_tau']:g}-"
+                  f"{tilted[0]['tilt']['settings']['relax_tau'] + tilted[0]['tilt']['settings']['average_tau']:g} "
+                  "tau. R = (dV/dmu)/(dV/dtheta), the ratio of the two paired "
+                  "responses averaged over windows of tau after the change (jackknife over members); with one slow "
+                  "variable R is the same in every window and equals the held runs' (dA/dmu)/(dA/dtheta), "
+                  "dA/dtheta = g cos theta per degree (gravity's). Then dV/dmu = R dV/dtheta, with dV/dtheta a "
+                  "calibration's sweep over angles would supply.", "",
+                  "| theta | h | mu | dV/dtheta (1/deg) | cost: tau, wall s | " + " | ".join(
+                      f"R, {w['lo']:g}-{w['hi']:g} tau" for w in tilted[0]["tilt"]["R_by_window"]) +
+                  " | held R (V held) | held R (profile held) |",
+                  "|---|---|---|---|---|" + "---|" * (len(tilted[0]["tilt"]["R_by_window"]) + 2)]
+        for p in tilted:
+            q = p["tilt"]
+            held = [q["held_R"].get(k) for k in ("mean", "profile")]
+            lines.append(f"| {p['theta']:g} | {p['h']:g} | {p['mu']:g} | {q['dV_dtheta']:.3f} +- "
+                         f"{q['dV_dtheta_se']:.3f} | {q['cost']['tau']:.4g}, {q['cost']['wall_s']:.0f} | " +
+                         " | ".join("-" if w["R"] is None else f"{w['R']:.2f} +- {w['se']:.2f}"
+                                    for w in q["R_by_window"]) + " | " +
+                         " | ".join("-" if x is None else f"{x[0]:.2f} +- {x[1]:.2f}" for x in held) + " |")
     for p in summary["points"]:
         lg = p["fd_long"]
         if lg is None:
@@ -510,10 +713,11 @@ def plot(summary, cfg, path):
         ax[0].errorbar([k - 0.27 for k, _ in lg], [q["fd"] for _, q in lg], [2 * q["fd_se"] for _, q in lg], fmt="kD",
                        mfc="w", label=f"paired FD, {cfg['long_relax_tau']:g}-"
                                       f"{cfg['long_relax_tau'] + cfg['long_average_tau']:g} tau")
-    shown = [(k, e["estimator"]) for k, e in enumerate(pts[0]["estimators"]) if e["method"] != "windowed"]
-    for j, (k, label) in enumerate(shown):
-        ax[0].errorbar(x - 0.1 + 0.3 * j / max(len(shown) - 1, 1), [p["estimators"][k]["value"] for p in pts],
-                       [2 * p["estimators"][k]["se"] for p in pts], fmt="o", color=f"C{j}", ms=4, label=label)
+    shown = list(dict.fromkeys(e["estimator"] for p in pts for e in p["estimators"] if e["method"] != "windowed"))
+    for j, label in enumerate(shown):
+        rows = [(k, e) for k, p in enumerate(pts) for e in p["estimators"] if e["estimator"] == label]
+        ax[0].errorbar([k - 0.1 + 0.3 * j / max(len(shown) - 1, 1) for k, _ in rows], [e["value"] for _, e in rows],
+                       [2 * e["se"] for _, e in rows], fmt="o", color=f"C{j}", ms=4, label=label)
     ax[0].axhline(0, color="0.7", lw=0.8)
     ax[0].set_ylim(-8, 2)
     ax[0].set_xticks(x, labels, fontsize=8)
@@ -553,6 +757,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny end-to-end run (not a validation)")
     ap.add_argument("--points", type=int, nargs="*", help="indices into the point list (default: all)")
     args = ap.parse_args()
+    from jaxdem import backend
+    backend.use_cpu_devices(len(os.sched_getaffinity(0)))  # one XLA device per core for the ensembles
     cfg = QUICK if args.quick else FULL
     cache = os.path.join(RESULTS, "cache", "flow_rule_gradients", "quick" if args.quick else "full")
     os.makedirs(cache, exist_ok=True)
@@ -568,6 +774,7 @@ def main():
     summary = summarize(cfg, results, time.perf_counter() - t0)
     if not args.quick:
         summary = merge_earlier(summary, out + ".json")
+    summary = add_tilt_rows(cfg, cache, summary)
     with open(out + ".json", "w") as f:
         json.dump(summary, f, indent=1)
     write_markdown(summary, out + ".md")
