@@ -3,7 +3,7 @@
 V is the mean x velocity of the flowing (mobile) grains in steady flow (d/tau), a long-time
 average of a chaotic flow: the derivative of one long trajectory does not estimate dV/dp
 (its tangent grows exponentially, and contact onset makes the step map non-smooth;
-README, "Measured: gradients of steady chute flow"). Four functions of an ensemble of steady
+README, "Measured: gradients of steady chute flow"). Five functions of an ensemble of steady
 states (M members of one scene: params and state with a leading member axis, as
 `jaxdem.scenes.chute.ensemble` stacks them; each member one compiled `lax.map` iteration):
 
@@ -24,8 +24,12 @@ states (M members of one scene: params and state with a leading member axis, as
 - `windowed_gradient` (the failing baseline): AD of the window mean of V itself. Over a
   short window it measures the response of the acceleration, ~(W dt / 2) dA/dp, not
   dV/dp; over a long one the tangent grows with the Lyapunov rate.
+- `held_implicit_gradient`: the same ratio with V (or the whole velocity profile) held
+  at its start value by a uniform shift every few steps (`held_accelerations`), A the
+  rate of that shift: the slow variable cannot relax while the rest of the flow adapts.
 - `paired_difference` (the reference): central finite differences of steady V from runs
   at p + delta and p - delta started from the same states, averaged after a relaxation.
+  The tilt angle (THETA) is a parameter too: dV/dtheta, the response to a body force.
 
 experiments/flow_rule_gradients.py validates them against `paired_difference` (its
 results table says which passed where). Error bars are one standard error from a
@@ -82,7 +86,8 @@ def with_parameters(params, values: dict):
             g = params.gravity
             t = jnp.deg2rad(jnp.asarray(v, g.dtype))
             norm = jnp.linalg.norm(g, axis=-1)
-            params = params.replace(gravity=jnp.stack([norm * jnp.sin(t), g[..., 1] * 0, -norm * jnp.cos(t)], axis=-1))
+            params = params.replace(gravity=jnp.stack([norm * jnp.sin(t), jnp.zeros_like(norm), -norm * jnp.cos(t)],
+                                                      axis=-1))
             continue
         group, field, sub = _group(params, name)
         old = getattr(sub, field)
@@ -412,12 +417,12 @@ def held_implicit_gradient(scene, params, state, names=("mu",), rel_delta: float
     """dV/dp = -(dA/dp)/(dA/dV) with the slow variable held: every member runs with its
     mean flow velocity V held at its start value V0 (`held_accelerations`) at
     p +- rel_delta p for each name (THETA: +- theta_delta degrees) and, at p, held at
-    V0 (1 +- eps) (its velocities and
-    spins scaled to match at the start); 2 len(names) + 2 runs per member, one ensemble.
-    Holding V stops the slow relaxation of V itself (tens of tau on a flat mu(I): the
-    free paired differences need 50-100 tau), so the held flow's other variables (profile
-    shape, packing, contact network) settle to the held steady state in a few tau; A is
-    the held flow's mean acceleration averaged over (settle_steps, window_steps]:
+    V0 (1 +- eps) (its velocities and spins scaled to match at the start); 2 len(names)
+    + 2 runs per member, one ensemble. The premise: holding V stops the slow relaxation
+    of V itself (the free paired differences need 50-100 tau), so that the held flow's
+    other variables settle in a few tau (measured: dA/dV still fades over 16 tau;
+    experiments/results/flow_rule_gradients.md). A is the held flow's mean acceleration
+    averaged over (settle_steps, window_steps]:
       dA/dp = (A(p + delta) - A(p - delta)) / (2 delta),
       dA/dV = (A(V0 (1 + eps)) - A(V0 (1 - eps))) / (2 eps V0),
     ratio of ensemble means, jackknife error over members or `groups`. With `dz` the

@@ -337,10 +337,10 @@ def tilt_check(point, th, mu, held_records=()):
     run = th["settings"]["relax_tau"] + th["settings"]["average_tau"]
 
     def ratio(lo, hi):
-        sel = (t > lo + 1e-9) & (t <= hi + 1e-9)
         if hi > t_mu[-1] + 1e-9:
             return None
-        return FG.jackknife(lambda x, y: x / y, [b[:, sel].mean(axis=1), a[:, sel].mean(axis=1)])
+        inside = lambda times: (times > lo + 1e-9) & (times <= hi + 1e-9)
+        return FG.jackknife(lambda x, y: x / y, [b[:, inside(t_mu)].mean(axis=1), a[:, inside(t)].mean(axis=1)])
 
     windows = []
     for lo, hi in (np.asarray(TILT_WINDOWS) * run).tolist():
