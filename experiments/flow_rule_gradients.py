@@ -27,6 +27,7 @@ Acceptance (per point): the estimate has the FD's sign, and |est - FD| <= 2 sqrt
 
     python experiments/flow_rule_gradients.py            # everything (resumes from the cache)
     python experiments/flow_rule_gradients.py --points 0 1   # only these points of POINTS
+    python experiments/flow_rule_gradients.py --points 3 4 --tilt-only 0 1 2   # as in session 17
     python experiments/flow_rule_gradients.py --quick    # a tiny end-to-end check (cache/.../quick, /tmp output)
 """
 from __future__ import annotations
@@ -367,9 +368,9 @@ def tilt_check(point, th, mu, held_records=()):
 
 def tilt_of_earlier_point(cfg, cache, p):
     """The tilt check of a point carried from an earlier results file, from the cache's
-    theta FD and first-20-tau mu FD of its FD members (/tmp/s17-style runs), if the cache
-    has them and its steady starts are those of the earlier run (same V over the start
-    window); else None."""
+    theta FD and first-20-tau mu FD of its FD members (`--tilt-only`), if the cache has
+    them and its steady starts are those of the earlier run (same V over the start window:
+    the starts are recomputed bit for bit from the seeds); else None."""
     point = (p["theta"], p["h"], p["mu"])
     paths = [os.path.join(cache, f"{n}_{tag(point)}.json") for n in ("fd_theta_long", "fd_first20", "starts")]
     if not all(os.path.exists(x) for x in paths):
@@ -378,6 +379,25 @@ def tilt_of_earlier_point(cfg, cache, p):
     if not np.allclose(info["V_snap_window"], p["steady"]["V_start_window"], rtol=1e-6, atol=0):
         return None
     return tilt_check(point, th, mu)
+
+
+def tilt_only(cfg, cache, point):
+    """For a point carried from an earlier results file: its steady starts, the paired
+    theta FD (long) and the first 20 tau of the paired mu FD (the same trajectories as the
+    long reference's first 20 tau: same members, same chunks), all cached."""
+    loaded = {}
+
+    def starts():
+        if not loaded:
+            loaded["starts"] = steady_starts(cfg, cache, point)
+        return loaded["starts"]
+
+    th = reference(cfg, cache, point, starts, cfg["long_relax_tau"], cfg["long_average_tau"], "fd_theta_long",
+                   "theta")
+    run = cfg["long_relax_tau"] + cfg["long_average_tau"]
+    mu = reference(cfg, cache, point, starts, 0.0, TILT_R_WINDOW[1] * run, "fd_first20", "mu")
+    print(f"{tag(point)}: dV/dtheta {th['value']['theta']:.3f} +- {th['sem']['theta']:.3f} per degree; mu FD over "
+          f"0-{TILT_R_WINDOW[1] * run:g} tau {mu['value']['mu']:.3f} +- {mu['sem']['mu']:.3f}", flush=True)
 
 
 def add_tilt_rows(cfg, cache, summary):
@@ -665,8 +685,8 @@ def write_markdown(summary, path):
                   "calibration's sweep over angles would supply.", "",
                   "| theta | h | mu | dV/dtheta (1/deg) | cost: tau, wall s | " + " | ".join(
                       f"R, {w['lo']:g}-{w['hi']:g} tau" for w in tilted[0]["tilt"]["R_by_window"]) +
-                  " | held R (V held) | held R (profile held) |",
-                  "|---|---|---|---|---|" + "---|" * (len(tilted[0]["tilt"]["R_by_window"]) + 2)]
+                  " | steady R = FD (long) / dV/dtheta | held R (V held) | held R (profile held) |",
+                  "|---|---|---|---|---|" + "---|" * (len(tilted[0]["tilt"]["R_by_window"]) + 3)]
         for p in tilted:
             q = p["tilt"]
             held = [q["held_R"].get(k) for k in ("mean", "profile")]
@@ -674,6 +694,7 @@ def write_markdown(summary, path):
                          f"{q['dV_dtheta_se']:.3f} | {q['cost']['tau']:.4g}, {q['cost']['wall_s']:.0f} | " +
                          " | ".join("-" if w["R"] is None else f"{w['R']:.2f} +- {w['se']:.2f}"
                                     for w in q["R_by_window"]) + " | " +
+                         (f"{p['fd_long']['fd'] / q['dV_dtheta']:.2f} | " if p["fd_long"] else "- | ") +
                          " | ".join("-" if x is None else f"{x[0]:.2f} +- {x[1]:.2f}" for x in held) + " |")
     for p in summary["points"]:
         lg = p["fd_long"]
@@ -756,6 +777,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny end-to-end run (not a validation)")
     ap.add_argument("--points", type=int, nargs="*", help="indices into the point list (default: all)")
+    ap.add_argument("--tilt-only", type=int, nargs="*", default=[],
+                    help="first run only the tilt check's stages of these points (carried ones), then the rest")
     args = ap.parse_args()
     from jaxdem import backend
     backend.use_cpu_devices(len(os.sched_getaffinity(0)))  # one XLA device per core for the ensembles
@@ -766,6 +789,8 @@ def main():
            else os.path.join(RESULTS, "flow_rule_gradients"))
     points = [cfg["points"][i] for i in args.points] if args.points else cfg["points"]
     t0 = time.perf_counter()
+    for i in args.tilt_only:
+        tilt_only(cfg, cache, cfg["points"][i])
     results = []
     for point in points:
         t1 = time.perf_counter()
