@@ -50,15 +50,16 @@ FULL = dict(lx=10.0, ly=5.0, polydispersity=0.15, seeds=(0, 1), spin_tau=100.0, 
             average_tau=25.0, rel_delta=0.2, window=48, windows=(16, 48, 160, 480), long_window_tau=1.0,
             paired_every=4, eps=0.1, paired_window_tau=4.0, paired_windows_tau=(1.0, 2.0, 3.0, 4.0), points=POINTS,
             long_points=POINTS, long_relax_tau=50.0, long_average_tau=50.0,
-            held_every=4, held_window_tau=16.0, held_settle_tau=2.0, held_theta_delta=0.5, held_dz=1.0,
-            held_windows_tau=((0.0, 1.0), (2.0, 4.0), (2.0, 8.0), (4.0, 8.0), (4.0, 16.0), (8.0, 16.0)))
+            held_every=4, held_window_tau=16.0, held_settle_tau=2.0, held_dz=1.0,
+            held_windows_tau=((0.0, 1.0), (2.0, 4.0), (2.0, 8.0), (4.0, 8.0), (4.0, 16.0), (8.0, 16.0)),
+            tilt_delta=0.5)
 QUICK = dict(lx=4.0, ly=4.0, polydispersity=0.15, seeds=(0, 1), spin_tau=2.0, snap_tau=2.0, block_tau=1.0,
              relax_tau=0.5,
              average_tau=0.5, rel_delta=0.2, window=48, windows=(16, 48), long_window_tau=0.1,
              paired_every=2, eps=0.1, paired_window_tau=0.5, paired_windows_tau=(0.25, 0.5), points=[(26.0, 4.0, 0.5)],
              long_points=[(26.0, 4.0, 0.5)], long_relax_tau=1.0, long_average_tau=1.0,
-             held_every=2, held_window_tau=0.5, held_settle_tau=0.1, held_theta_delta=0.5, held_dz=1.0,
-             held_windows_tau=((0.1, 0.3), (0.1, 0.5)))
+             held_every=2, held_window_tau=0.5, held_settle_tau=0.1, held_dz=1.0,
+             held_windows_tau=((0.1, 0.3), (0.1, 0.5)), tilt_delta=0.5)
 SAMPLE_TAU = 0.25
 
 
@@ -223,10 +224,10 @@ def held_implicit(cfg, cache, point, starts, profile=False):
 
 
 def reference(cfg, cache, point, starts, relax_tau, average_tau, name, parameter="mu"):
-    """The paired FD in `parameter` (mu: +- rel_delta mu; theta: +- held_theta_delta
+    """The paired FD in `parameter` (mu: +- rel_delta mu; theta: +- tilt_delta
     degrees) of a point from its FD members (cached as `name`)."""
     from calibrate import flow_gradients as FG
-    delta = cfg["rel_delta"] * point[2] if parameter == "mu" else cfg["held_theta_delta"]
+    delta = cfg["rel_delta"] * point[2] if parameter == "mu" else cfg["tilt_delta"]
 
     def compute():
         scene, params, state, info = starts()
@@ -534,9 +535,9 @@ def merge_earlier(summary, path):
         return summary
     with open(path) as f:
         earlier = json.load(f)
-    # the held-V estimator came later: earlier points are kept without its rows
+    # the held and tilt stages came later: earlier points are kept without their rows
     same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items()
-                      if k != "long_points" and not k.startswith("held_")}
+                      if k != "long_points" and not k.startswith(("held_", "tilt_"))}
     if same(earlier["config"]) != same(summary["config"]) or earlier["material"] != summary["material"]:
         return summary
     key = lambda p: (p["theta"], p["h"], p["mu"])
@@ -588,7 +589,7 @@ def write_markdown(summary, path):
         "dA/dV from the profile held at 1 +- eps times its start), added after the V-held runs showed their dA/dV "
         "fading over 16 tau (the shape of the profile is a slow variable of its own).",
         f"**Tilt-referenced**: dV/dmu = R dV/dtheta, R = (dV/dmu)/(dV/dtheta) the ratio of the paired responses to "
-        f"mu +- {cfg['rel_delta']:g} mu and theta +- {cfg['held_theta_delta']:g} deg from the FD members over "
+        f"mu +- {cfg['rel_delta']:g} mu and theta +- {cfg['tilt_delta']:g} deg from the FD members over "
         f"{TILT_R_WINDOW[0] * long_run:g}-{TILT_R_WINDOW[1] * long_run:g} tau after the change, dV/dtheta here from "
         f"the paired theta FD over {cfg['long_relax_tau']:g}-{long_run:g} tau (in a calibration: from the sweep "
         "over the targets' angles; its cost is not in the "
