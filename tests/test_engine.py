@@ -475,3 +475,29 @@ def test_dt_warning_and_force():
     with pytest.warns(UserWarning, match="t_c/20"):  # forced past t_c/5: built, and still warned
         s = _two(dt=2e-3, force_dt=True)
     assert s.position.shape == (2, 3)
+
+
+def test_stack_states_gives_every_member_the_room_its_rebuilt_list_needs():
+    """Member A's list is full (no spare slot), B's has one more slot than A needs but B
+    needs fewer: rebuilt with the allocation's spare slots, A needs more than either had.
+    The batch gets A's need for both (it used to give them different capacities, and the
+    stack failed), and each member keeps its own pairs."""
+    sc, p, a = bumpy_chute(0.1)
+    lifted = np.asarray(a.position).copy()
+    lifted[36:, 2] += 3.0  # B: the same grains, the mobile ones clear of the base
+    b = jd.init_state(sc, p, lifted, 0.5, frozen=np.asarray(a.frozen))
+    need_a = nb.allocate(sc, a.position, extra_capacity=0).max_occupancy
+    need_b = nb.allocate(sc, b.position, extra_capacity=0).max_occupancy
+    assert need_b + 2 <= need_a + 1  # B's rebuilt list fits in what it has, A's does not
+    def relisted(s, new):  # the history carried by partner id, as the engine does
+        hist = None if s.history is None else nb.remap_history(s.neighbor.idx, new.idx, s.history)
+        return s.replace(neighbor=new, history=hist)
+
+    a = relisted(a, nb.allocate(sc, a.position, extra_capacity=0))
+    b = relisted(b, nb.allocate(sc, b.position, extra_capacity=0, min_capacity=need_a + 1))
+    batch = stack_states(sc, [a, b])
+    assert batch.neighbor.max_occupancy == need_a + 2
+    for k, s in enumerate((a, b)):
+        n = s.position.shape[0]
+        pairs = lambda idx: {(i, int(j)) for i, row in enumerate(np.asarray(idx)) for j in row if j < n}
+        assert pairs(batch.neighbor.idx[k]) == pairs(s.neighbor.idx)

@@ -283,14 +283,22 @@ def _grow(scene, state, ensemble):
 
 def stack_states(scene: Scene, states):
     """Stacks states into a batch with common neighbour capacities (lists rebuilt at
-    each member's reference positions, history carried by partner id)."""
-    nbrs = [s.neighbor for s in states]
-    if nbrs[0] is not None:
-        cap = max(n.max_occupancy for n in nbrs)
-        cell = None if nbrs[0].cell_list_capacity is None else max(n.cell_list_capacity for n in nbrs)
-        states = [_with_neighbor(s, nb.allocate(scene, s.position, min_capacity=cap, min_cell_capacity=cell or 0,
-                                                reference=s.neighbor.reference_position))
-                  for s in states]
+    each member's reference positions, history carried by partner id). A rebuilt list
+    can need more room than any member had (its occupancy at the reference plus the
+    allocation's spare slots): the members are then rebuilt once more at the largest."""
+    if states[0].neighbor is not None:
+        def largest(lists):
+            cells = [n.cell_list_capacity for n in lists]
+            return max(n.max_occupancy for n in lists), None if cells[0] is None else max(cells)
+
+        def rebuilt(cap, cell):
+            return [nb.allocate(scene, s.position, min_capacity=cap, min_cell_capacity=cell or 0,
+                                reference=s.neighbor.reference_position) for s in states]
+
+        lists = rebuilt(*largest([s.neighbor for s in states]))
+        if len({(n.max_occupancy, n.cell_list_capacity) for n in lists}) > 1:
+            lists = rebuilt(*largest(lists))
+        states = [_with_neighbor(s, n) for s, n in zip(states, lists)]
     return jax.tree.map(lambda *a: jnp.stack(a), *states)
 
 
