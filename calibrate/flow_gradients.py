@@ -362,13 +362,18 @@ def _slabs(state, dz, n_slabs):
     return (k[:, None] == jnp.arange(n_slabs)) & ~state.frozen[:, None]
 
 
+def _slab_mean_vx(state, dz, n_slabs):
+    """(slab one-hot (N, n_slabs), grains per slab, mean x velocity per slab; 0 where empty)."""
+    one = _slabs(state, dz, n_slabs)
+    count = one.sum(axis=0)
+    return one, count, (one * state.velocity[:, 0:1]).sum(axis=0) / jnp.maximum(count, 1)
+
+
 def velocity_profile(state, dz: float, n_slabs: int):
     """Mean x velocity of the mobile grains per slab of `dz` (d) from z = 0, (n_slabs,)
     in d/tau; an empty slab takes the value of the nearest occupied slab below it (above
     it, under the lowest), so that a grain entering it is held to its neighbours' flow."""
-    one = _slabs(state, dz, n_slabs)
-    count = one.sum(axis=0)
-    mean = (one * state.velocity[:, 0:1]).sum(axis=0) / jnp.maximum(count, 1)
+    _, count, mean = _slab_mean_vx(state, dz, n_slabs)
     index = jnp.arange(n_slabs)
     below = jax.lax.cummax(jnp.where(count > 0, index, -1))
     first = jnp.argmax(count > 0)
@@ -379,9 +384,7 @@ def hold_profile(state, target, dz: float):
     """The state with each slab's mobile grains' x velocities shifted by one constant so
     that the slab's mean is `target` (n_slabs,) (`velocity_profile`'s slabs), and the mean
     shift of the mobile grains (d/tau, scalar: the change of V)."""
-    one = _slabs(state, dz, target.shape[0])
-    count = one.sum(axis=0)
-    mean = (one * state.velocity[:, 0:1]).sum(axis=0) / jnp.maximum(count, 1)
+    one, _, mean = _slab_mean_vx(state, dz, target.shape[0])
     shift = (one * (target - mean)).sum(axis=1)  # per grain; 0 for frozen grains
     held = state.replace(velocity=state.velocity.at[:, 0].set(state.velocity[:, 0] + shift))
     return held, jnp.sum(shift) / jnp.maximum(jnp.sum(~state.frozen), 1)
@@ -446,9 +449,9 @@ def held_implicit_gradient(scene, params, state, names=("mu",), rel_delta: float
         p0 = np.asarray(parameter(params, n))
         return np.full_like(p0, theta_delta) if n == THETA else rel_delta * p0
     for n in names:
-        p0 = np.asarray(parameter(params, n))
+        p0, step = np.asarray(parameter(params, n)), step_of(n)
         for sign in (1.0, -1.0):
-            runs.append(with_parameters(params, {n: jnp.asarray(p0 + sign * step_of(n))}))
+            runs.append(with_parameters(params, {n: jnp.asarray(p0 + sign * step)}))
             factors.append(1.0)
     runs += [params, params]
     factors += [1.0 + eps, 1.0 - eps]

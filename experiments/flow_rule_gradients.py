@@ -431,9 +431,7 @@ def verdict(est, se_est, fd, se_fd):
 def fd_windows(fd, edges):
     """The FD's member-mean (V+ - V-)/(2 delta) over windows (lo, hi] of tau after the
     change, with its standard error: the relaxation of the reference."""
-    m = fd["members"]
-    t = np.asarray(m["t"])
-    d = (np.asarray(m["series_plus"]) - np.asarray(m["series_minus"])) / (2 * fd["settings"]["delta"])
+    t, d = _responses(fd)
     out = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         per = d[:, (t > lo + 1e-9) & (t <= hi + 1e-9)].mean(axis=1)
