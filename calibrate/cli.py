@@ -1,4 +1,4 @@
-"""`jaxdem calibrate restitution|impacts`: fits from the command line (registered with
+"""`jaxdem calibrate restitution|impacts|flow-rule`: fits from the command line (registered with
 the `jaxdem` command through the `jaxdem.commands` entry point; the library does not
 import this package). Every value is checked before any simulation; `--json` prints
 one JSON object as the last line (keys are a contract)."""
@@ -52,6 +52,9 @@ def add_commands(subparsers):
     _material(i, friction=True)
     _common(i)
     i.set_defaults(func=_impacts)
+
+    from .flow_rule_cli import add_flow_rule
+    add_flow_rule(kinds, formatter)
 
 
 def _material(p, friction):

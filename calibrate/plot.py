@@ -97,3 +97,40 @@ def plot_result_file(path: str, out_dir=None):
     folder = os.path.abspath(out_dir or os.path.dirname(os.path.abspath(path)))
     stem = os.path.join(folder, os.path.splitext(os.path.basename(path))[0])
     return plot_result(result, stem)
+
+
+def plot_flow_rule(summary: dict, stem: str) -> list:
+    """A flow-rule fit's figures: stem_vx.png (mean_vx against theta per h: data with
+    their sigma, predictions at the fitted mu with their sem) and stem_mu.png (mu and
+    loss per iteration). Returns their paths."""
+    import numpy as np
+
+    from jaxdem.app.plot import pyplot
+    plt = pyplot()
+    rows = summary["predicted"]
+    fig, ax = plt.subplots(figsize=(5, 3.8))
+    for k, h in enumerate(sorted({r["h"] for r in rows})):
+        sel = sorted((r for r in rows if r["h"] == h), key=lambda r: r["theta_deg"])
+        t = np.asarray([r["theta_deg"] for r in sel])
+        color = f"C{k}"
+        ax.errorbar(t, [r["measured"] for r in sel], yerr=[r["sigma"] or 0.0 for r in sel], fmt="o", color=color,
+                    mfc="none", label=f"data, h = {h:g} d")
+        ax.errorbar(t, [r["mean_vx"] for r in sel], yerr=[r["sem"] for r in sel], fmt="x-", color=color,
+                    label=f"fit, h = {h:g} d")
+    ax.set(xlabel="theta (deg)", ylabel="mean_vx (d/tau)",
+           title=f"mu = {summary['mu']:.4g}: {'converged' if summary['converged'] else 'not converged'}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths = [f"{stem}_vx.png", f"{stem}_mu.png"]
+    fig.savefig(paths[0], dpi=120)
+    plt.close(fig)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2))
+    k = np.arange(1, len(summary["mu_history"]) + 1)
+    a1.plot(k, summary["mu_history"], "k.-")
+    a1.set(xlabel="iteration", ylabel="mu")
+    a2.semilogy(k, np.maximum(summary["loss_history"], 1e-300), "k.-")
+    a2.set(xlabel="iteration", ylabel="loss (mean weighted r^2)")
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=120)
+    plt.close(fig)
+    return paths

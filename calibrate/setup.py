@@ -1,9 +1,10 @@
 """What collides and how it is simulated (`ImpactSetup`), and the material parameters
-of a setup. Plain Python (no jax): the command line checks a fit against it before the
-engine is imported."""
+of a setup; what the chutes of a flow-rule fit share (`ChuteSetup`). Plain Python (no
+jax): the command line checks a fit against it before the engine is imported."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Literal, Optional
 
@@ -63,3 +64,30 @@ def material_names(setup: ImpactSetup) -> tuple:
     if setup.friction:
         names += ("k_t_ratio", "mu") + (("gamma_t",) if setup.tangential_damping else ())
     return names
+
+
+@dataclasses.dataclass(frozen=True)
+class ChuteSetup:
+    """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
+    seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments,
+    friction's mu excepted), and the run lengths in steps (multiples of sample_every)."""
+
+    lx: float = 10.0
+    ly: float = 5.0
+    base: str = "rough"
+    polydispersity: float = 0.0
+    seeds: tuple = (0, 1)
+    material: dict = dataclasses.field(default_factory=dict)
+    settle_steps: int = 100_000
+    develop_steps: int = 200_000
+    relax_steps: int = 50_000
+    average_steps: int = 100_000
+    sample_every: int = 1000
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> "ChuteSetup":
+        d = json.loads(text)
+        return cls(**{**d, "seeds": tuple(d["seeds"])})

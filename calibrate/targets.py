@@ -24,6 +24,15 @@ incidence angle from the normal, without spin (Chung & Ooi 2011, tests 6 and 7).
   sigma              error of rebound_angle_deg (degrees), > 0                      (optional)
   sigma_vt_ratio, sigma_spin_out                                                    (optional)
 
+`FlowRuleTargets`: steady flow of a layer down a rough incline (Pouliquen 1999; Silbert et
+al. 2001), one row per (angle, thickness). CSV columns:
+  theta_deg     tilt angle of the incline, degrees, in (0, 90)                  (required)
+  h             thickness of the flowing layer, d, > MIN_FLOW_HEIGHT             (flow rows)
+  mean_vx       mean x velocity of the flowing grains in steady flow, d/tau, > 0 (flow rows)
+  sigma         its measurement error, d/tau, > 0                               (optional)
+  h_stop        thickness at which the flow at theta_deg stops, d, > 0          (h_stop rows)
+A row is a flow row (h and mean_vx, h_stop empty) or an h_stop row (h_stop alone).
+
 An empty cell in an optional column means "not measured in this row" and is left out of
 the fit; text that is not a number, NaN and inf are refused wherever they appear.
 """
@@ -270,3 +279,94 @@ def observed(targets, name) -> Optional[np.ndarray]:
         return None
     mask = ~np.isnan(v)
     return mask if mask.any() else None
+
+
+# A flow row's layer must be thicker than this (d): the steady-flow verdict
+# (`jaxdem.analysis.steady_flow`) needs bulk slabs 3 d from both base and surface.
+MIN_FLOW_HEIGHT = 6.0
+
+FLOW_RULE_COLUMNS = (
+    Column("theta_deg", "degrees", True, 0.0, 90.0),
+    _positive("h", "d"),
+    Column("mean_vx", "d/tau", False, 0.0),
+    _positive("sigma", "d/tau"),
+    _positive("h_stop", "d"),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowRuleTargets:
+    """Steady chute flows: per flow row the tilt `theta_deg` (degrees), the layer
+    thickness `h` (d) and its steady mean velocity `mean_vx` (d/tau), optionally `sigma`
+    (d/tau); h_stop rows (thickness `h_stop` (d) at which the flow at `theta_deg`
+    stops) are kept apart in `stop_theta_deg`, `stop_h`. `source` names the data in messages."""
+
+    theta_deg: np.ndarray
+    h: np.ndarray
+    mean_vx: np.ndarray
+    sigma: Optional[np.ndarray] = None
+    stop_theta_deg: Optional[np.ndarray] = None
+    stop_h: Optional[np.ndarray] = None
+    source: str = "flow-rule targets"
+    lines: Optional[tuple] = None  # the CSV line of each flow row (for messages)
+
+    def __post_init__(self):
+        _as_columns(self, FLOW_RULE_COLUMNS[:4])
+        for r in np.flatnonzero(self.h <= MIN_FLOW_HEIGHT):
+            raise TargetError(f"{self.where(r)}, column 'h': {self.h[r]:g} d is too thin to simulate here: a layer "
+                              f"of at most {MIN_FLOW_HEIGHT:g} d has no bulk slabs 3 d from base and surface, so its "
+                              f"flow can never be judged steady (h > {MIN_FLOW_HEIGHT:g} d)")
+        for name in ("stop_theta_deg", "stop_h"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, np.atleast_1d(np.asarray(getattr(self, name), dtype=float)))
+
+    @classmethod
+    def from_csv(cls, path: str) -> "FlowRuleTargets":
+        v = read_csv(path, FLOW_RULE_COLUMNS)
+        lines = _data_lines(path)
+        n = len(v["theta_deg"])
+        missing = lambda name: np.isnan(v[name]) if name in v else np.ones(n, bool)
+        stop = ~missing("h_stop")
+        for r in range(n):
+            where = f"{path}: line {lines[r]}, row {r + 1}"
+            if stop[r]:
+                extra = [c for c in ("h", "mean_vx", "sigma") if not missing(c)[r]]
+                if extra:
+                    raise TargetError(f"{where}: an h_stop row takes theta_deg and h_stop only; column "
+                                      f"{extra[0]!r} must be empty there (put the flow in a row of its own)")
+            else:
+                absent = [c for c in ("h", "mean_vx") if missing(c)[r]]
+                if absent:
+                    raise TargetError(f"{where}, column {absent[0]!r}: empty; a flow row needs h and mean_vx "
+                                      "(an h_stop row needs h_stop)")
+        flow = ~stop
+        if not flow.any():
+            raise TargetError(f"{path}: no flow rows (h, mean_vx); h_stop rows alone cannot be fitted")
+        sigma = v["sigma"][flow] if "sigma" in v else None
+        return cls(v["theta_deg"][flow], v["h"][flow], v["mean_vx"][flow], sigma,
+                   v["theta_deg"][stop] if stop.any() else None, v["h_stop"][stop] if stop.any() else None,
+                   source=path, lines=tuple(np.asarray(lines)[flow].tolist()))
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.theta_deg)
+
+    def where(self, r: int) -> str:
+        """Row r of the flow rows, as messages name it."""
+        return f"{self.source}: " + (f"line {self.lines[r]}, " if self.lines else "") + f"flow row {r + 1}"
+
+    def check_unique(self):
+        """Refuses a (theta_deg, h) pair given twice (one simulated member answers both)."""
+        seen = {}
+        for r, key in enumerate(zip(self.theta_deg.tolist(), self.h.tolist())):
+            if key in seen:
+                raise TargetError(f"{self.where(r)}: theta_deg = {key[0]:g}, h = {key[1]:g} repeats "
+                                  f"{self.where(seen[key]).split(': ', 1)[1]}; give each (theta_deg, h) once")
+            seen[key] = r
+
+
+def _data_lines(path):
+    """The file line of each data row (after the header; blank lines skipped), as read_csv counts them."""
+    with open(path, newline="") as f:
+        rows = [i + 1 for i, row in enumerate(csv.reader(f)) if any(c.strip() for c in row)]
+    return rows[1:]

@@ -982,7 +982,9 @@ def main(argv=None) -> int:
             print(f"jaxdem {args.command}: error: {err}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print(f"jaxdem {args.command}: interrupted{_resume_hint(args)}", file=sys.stderr)
+            hint = getattr(args, "interrupt_hint", None)  # a plugin command's own (its file names the resume)
+            print(f"jaxdem {args.command}: interrupted{hint if hint is not None else _resume_hint(args)}",
+                  file=sys.stderr)
             return 130
     return 0
 

@@ -268,20 +268,36 @@ class RunFile:
         or an ensemble (leading member axis on every array, attrs batch = members),
         plus the caller's `extra` arrays (name -> array, e.g. measurement accumulators)
         under /checkpoint/extra, read back by `load_checkpoint_extra`."""
-        batched = state.position.ndim == 3
-        step = np.asarray(state.step)
-        if batched and np.any(step != step.reshape(-1)[0]):
-            raise ValueError(f"ensemble members are at different steps {step.tolist()}")
-        attrs = {"": {"step": int(step.reshape(-1)[0])}}
-        if batched:
-            attrs[""]["batch"] = int(state.position.shape[0])
-        if state.neighbor is not None:
-            attrs["neighbor"] = {"max_occupancy": state.neighbor.max_occupancy}
-            if state.neighbor.cell_list_capacity is not None:
-                attrs["neighbor"]["cell_list_capacity"] = state.neighbor.cell_list_capacity
-        arrays = _state_arrays(state)
+        arrays, attrs = _state_payload(state)
         arrays.update({f"extra/{k}": np.asarray(v) for k, v in (extra or {}).items()})
         self._write_group("checkpoint", arrays, attrs)
+
+
+def _state_payload(state: State):
+    """(arrays by relative path, attrs by relative group path) of a state's checkpoint."""
+    batched = state.position.ndim == 3
+    step = np.asarray(state.step)
+    if batched and np.any(step != step.reshape(-1)[0]):
+        raise ValueError(f"ensemble members are at different steps {step.tolist()}")
+    attrs = {"": {"step": int(step.reshape(-1)[0])}}
+    if batched:
+        attrs[""]["batch"] = int(state.position.shape[0])
+    if state.neighbor is not None:
+        attrs["neighbor"] = {"max_occupancy": state.neighbor.max_occupancy}
+        if state.neighbor.cell_list_capacity is not None:
+            attrs["neighbor"]["cell_list_capacity"] = state.neighbor.cell_list_capacity
+    return _state_arrays(state), attrs
+
+
+def write_state(group: h5py.Group, state: State):
+    """Writes a `State` (one system, or an ensemble's batched state) into an open HDF5
+    group, in the /checkpoint layout of the run file schema; `read_state` gives it back
+    bit-identically. For files of the caller's own layout (e.g. a calibration's run file)."""
+    arrays, attrs = _state_payload(state)
+    for k, a in arrays.items():
+        group.create_dataset(k, data=a).attrs["units"] = _units(k.rsplit("/", 1)[-1], None)
+    for sub in sorted(attrs, reverse=True):
+        (group[sub] if sub else group).attrs.update(attrs[sub])
 
 
 def load_checkpoint(path, scene: Optional[Scene] = None):
@@ -304,20 +320,33 @@ def load_checkpoint(path, scene: Optional[Scene] = None):
         g = f["checkpoint"] if "checkpoint" in f else f.get("checkpoint.partial")
         if g is None or "step" not in g.attrs:
             raise ValueError(f"{path} has no complete checkpoint")
-        a = {k: g[k][()] for k in g if k not in ("neighbor", "extra")}
-        batch = g.attrs.get("batch")
-        h = g["neighbor"] if "neighbor" in g else None
-        nbr = None if h is None else dict(
-            idx=h["idx"][()], ref=h["reference_position"][()], error=h["error_code"][()],
-            cap=int(h.attrs["max_occupancy"]),
-            cell_cap=None if h.attrs.get("cell_list_capacity") is None else int(h.attrs["cell_list_capacity"]))
+        return scene, params, _read_state(g, scene, path)
+
+
+def read_state(group: h5py.Group, scene: Scene) -> State:
+    """The `State` that `write_state` wrote into `group` (batched if it was), for
+    `scene`: neighbour lists reallocated with the saved capacities, then their idx,
+    reference positions and error codes set to the saved arrays."""
+    if "step" not in group.attrs:
+        raise ValueError(f"{group.file.filename}:{group.name} holds no complete state")
+    return _read_state(group, scene, f"{group.file.filename}:{group.name}")
+
+
+def _read_state(g, scene: Scene, path) -> State:
+    a = {k: g[k][()] for k in g if k not in ("neighbor", "extra")}
+    batch = g.attrs.get("batch")
+    h = g["neighbor"] if "neighbor" in g else None
+    nbr = None if h is None else dict(
+        idx=h["idx"][()], ref=h["reference_position"][()], error=h["error_code"][()],
+        cap=int(h.attrs["max_occupancy"]),
+        cell_cap=None if h.attrs.get("cell_list_capacity") is None else int(h.attrs["cell_list_capacity"]))
     if batch is None:
-        return scene, params, _checkpoint_state(path, scene, a, nbr)
+        return _checkpoint_state(path, scene, a, nbr)
     members = []
     for b in range(int(batch)):
         member = lambda d, b=b: {k: v[b] for k, v in d.items() if k not in ("cap", "cell_cap")}
         members.append(_checkpoint_state(path, scene, member(a), None if nbr is None else {**nbr, **member(nbr)}))
-    return scene, params, jax.tree.map(lambda *x: jnp.stack(x), *members)
+    return jax.tree.map(lambda *x: jnp.stack(x), *members)
 
 
 def _checkpoint_state(path, scene: Scene, a: dict, nbr: Optional[dict]) -> State:

@@ -1,0 +1,199 @@
+"""The forward model of a flow-rule fit: steady chute flows at the targets' (theta, h),
+one compiled ensemble per height (every seed's pile at each of that height's angles),
+warm-started from the previous evaluation's states.
+
+An evaluation at friction mu sets mu in every member and runs `relax_steps` (the first
+evaluation: `develop_steps`, the flow developing from the settled pile) and then
+`average_steps` with `jaxdem.run_chute`; each member's V is the mean of its mean x
+velocity samples over the last `average_steps`, sem_i that mean's error
+(`analysis.correlated_mean_error`), and its regime `jaxdem.analysis.steady_flow`'s verdict
+(on the run's averaging window, the same last `average_steps`). A target's
+prediction is the mean over its seeds' members, with the standard error
+
+    sem = sqrt(max(s^2, mean(sem_i^2)) / n_seeds),
+
+s the spread of the seeds' V (ddof 1) and sem_i each member's own error over its window
+(with one seed sem = sem_1): independent piles differ by more than one
+run's noise (a 10 x 5 d box: +-25% seed to seed, README). It is steady only when every
+member is. The flow time before an evaluation counts towards the steady verdict's
+duration test; its drift test over the window is what sees a flow still relaxing to the
+new mu.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdem import io
+from jaxdem.analysis.statistics import correlated_mean_error
+from jaxdem.app.chute_run import run_chute
+from jaxdem.scenes import chute as CH
+
+from .flow_gradients import with_parameters
+from .setup import ChuteSetup
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """The predictions at one mu: per target mean_vx (d/tau), sem, steady and the first
+    non-steady member's regime and reason ('' when steady); the simulated particle-steps
+    (mobile grains x steps, all members), simulated tau per member, wall time (s)."""
+
+    mu: float
+    mean_vx: np.ndarray
+    sem: np.ndarray
+    steady: np.ndarray
+    reasons: tuple
+    particle_steps: int
+    simulations: int
+    tau: float
+    wall_time: float
+
+    def to_dict(self) -> dict:
+        return dict(mu=self.mu, mean_vx=self.mean_vx.tolist(), sem=self.sem.tolist(), steady=self.steady.tolist(),
+                    reasons=list(self.reasons), particle_steps=self.particle_steps, simulations=self.simulations,
+                    tau=self.tau, wall_time=self.wall_time)
+
+    @classmethod
+    def from_dict(cls, d) -> "Evaluation":
+        return cls(float(d["mu"]), np.asarray(d["mean_vx"], float), np.asarray(d["sem"], float),
+                   np.asarray(d["steady"], bool), tuple(d["reasons"]), int(d["particle_steps"]),
+                   int(d["simulations"]), float(d["tau"]), float(d["wall_time"]))
+
+
+class ChuteModel:
+    """Steady chute flows at the targets' (theta_deg, h) rows for a friction mu.
+
+    Build it with `ChuteModel.build(targets, setup, mu)` (settles one pile per height and
+    seed: the cold start) or from a fit's run file (`read`). `members[g]` are the
+    `Chute`s of height group g, seed-major over `angles[g]`; `row_of[g][j]` the target
+    row member j answers."""
+
+    def __init__(self, targets, setup: ChuteSetup, heights, angles, members, settle_particle_steps: int):
+        self.targets, self.setup = targets, setup
+        self.heights, self.angles, self.members = list(heights), [list(a) for a in angles], list(members)
+        self.settle_particle_steps = int(settle_particle_steps)
+        self.evaluations = 0
+        self.row_of = []
+        for h, angles_h in zip(self.heights, self.angles):
+            rows = {(t, hh): r for r, (t, hh) in enumerate(zip(targets.theta_deg.tolist(), targets.h.tolist()))}
+            self.row_of.append([rows[(t, h)] for _ in setup.seeds for t in angles_h])
+
+    @staticmethod
+    def groups(targets):
+        """(heights, angles per height) of the targets, in the order of first appearance."""
+        heights = list(dict.fromkeys(targets.h.tolist()))
+        return heights, [[t for t, hh in zip(targets.theta_deg.tolist(), targets.h.tolist()) if hh == h]
+                         for h in heights]
+
+    @classmethod
+    def build(cls, targets, setup: ChuteSetup, mu: float, progress=None) -> "ChuteModel":
+        heights, angles = cls.groups(targets)
+        members, settle = [], 0
+        for h, angles_h in zip(heights, angles):
+            piles = []
+            for seed in setup.seeds:
+                if progress is not None:
+                    progress(f"building the pile h = {h:g} d, seed {seed}")
+                config = CH.ChuteConfig(theta=angles_h[0], height=h, lx=setup.lx, ly=setup.ly, base=setup.base,
+                                        polydispersity=setup.polydispersity, seed=seed)
+                pile = CH.build(config, **setup.material, mu=mu, settle_steps=setup.settle_steps)
+                settle += pile.settle_steps * int(np.asarray(pile.state.position).shape[0])
+                piles.append(pile)
+            members.append(CH.ensemble_members(piles, angles_h))
+        return cls(targets, setup, heights, angles, members, settle)
+
+    @property
+    def n_simulations(self) -> int:
+        return sum(len(m) for m in self.members)
+
+    def evaluate(self, mu: float, progress=None) -> Evaluation:
+        """Runs every member at friction mu from its current state (the warm start) and
+        measures; the members keep their final states for the next evaluation."""
+        s = self.setup
+        lead = s.develop_steps if self.evaluations == 0 else s.relax_steps
+        n_steps = lead + s.average_steps
+        n = self.targets.n_rows
+        values = [[] for _ in range(n)]
+        errors = [[] for _ in range(n)]
+        reasons = [""] * n
+        steady = np.ones(n, bool)
+        particle_steps, t0 = 0, time.perf_counter()
+        for g, chutes in enumerate(self.members):
+            if progress is not None:
+                progress(f"mu = {mu:.6g}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
+            chutes = [dataclasses.replace(c, params=with_parameters(c.params, {"mu": mu})) for c in chutes]
+            res = run_chute(chutes[0], n_steps, sample_every=s.sample_every, seeds=chutes[1:] or None,
+                            average_last=s.average_steps / n_steps)
+            series = np.asarray(res["series"]["mean_vx"]).reshape(n_steps // s.sample_every, -1)
+            window = series[-(s.average_steps // s.sample_every):]
+            if len(chutes) == 1:  # one member: run_chute's scalars
+                res = {k: [res[k]] for k in ("regime", "regime_reason")} | \
+                      dict(state=jax.tree.map(lambda a: a[None], res["state"]), n_mobile=res["n_mobile"])
+            dt = float(np.asarray(chutes[0].params.dt))
+            final = res["state"]
+            new = []
+            for j, c in enumerate(chutes):
+                r = self.row_of[g][j]
+                values[r].append(float(np.mean(window[:, j])))
+                errors[r].append(correlated_mean_error(window[:, j]))
+                if res["regime"][j] != "steady":
+                    steady[r] = False
+                    reasons[r] = reasons[r] or f"seed {s.seeds[j // len(self.angles[g])]}: {res['regime'][j]} " \
+                                               f"({res['regime_reason'][j]})"
+                state = jax.tree.map(lambda a, j=j: a[j], final)
+                new.append(dataclasses.replace(c, state=state.replace(step=jnp.zeros_like(state.step)),
+                                               flow_time=c.flow_time + n_steps * dt))
+            self.members[g] = new
+            particle_steps += res["n_mobile"] * n_steps * len(chutes)
+        self.evaluations += 1
+        v = np.asarray([np.mean(x) for x in values])
+        k = len(s.seeds)
+        within = np.asarray([np.mean(np.square(e)) for e in errors])
+        spread = np.asarray([np.var(x, ddof=1) if k > 1 else 0.0 for x in values])
+        sem = np.sqrt(np.maximum(spread, within) / k)
+        return Evaluation(float(mu), v, sem, steady, tuple(reasons), int(particle_steps), self.n_simulations,
+                          n_steps * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
+
+    # ------------------------------------------------------------ the run file's part
+    def write(self, f):
+        """Writes the members (scene, params, configs, z_base, flow times, the batched
+        state of each height group) under /members of an open HDF5 file."""
+        root = f.create_group("members")
+        root.attrs.update(heights=json.dumps(self.heights), angles=json.dumps(self.angles),
+                          settle_particle_steps=self.settle_particle_steps, evaluations=self.evaluations)
+        for g, chutes in enumerate(self.members):
+            grp = root.create_group(f"group{g}")
+            grp.attrs.update(scene=io.scene_to_json(chutes[0].scene),
+                             params=json.dumps([io.params_to_json(c.params) for c in chutes]),
+                             configs=json.dumps([dataclasses.asdict(c.config) for c in chutes]),
+                             z_base=json.dumps([float(c.z_base) for c in chutes]),
+                             flow_time=json.dumps([float(c.flow_time) for c in chutes]),
+                             settled=json.dumps([bool(c.settled) for c in chutes]),
+                             settle_steps=json.dumps([int(c.settle_steps) for c in chutes]))
+            state = jax.tree.map(lambda *a: jnp.stack(a), *[c.state for c in chutes])
+            io.write_state(grp.create_group("state"), state)
+
+    @classmethod
+    def read(cls, f, targets, setup: ChuteSetup) -> "ChuteModel":
+        """The model `write` stored under /members of an open HDF5 file, bit for bit."""
+        root = f["members"]
+        members = []
+        for g in range(len(json.loads(root.attrs["heights"]))):
+            grp = root[f"group{g}"]
+            scene = io.scene_from_json(grp.attrs["scene"])
+            state = io.read_state(grp["state"], scene)
+            items = zip(json.loads(grp.attrs["params"]), json.loads(grp.attrs["configs"]),
+                        json.loads(grp.attrs["z_base"]), json.loads(grp.attrs["flow_time"]),
+                        json.loads(grp.attrs["settled"]), json.loads(grp.attrs["settle_steps"]))
+            members.append([CH.Chute(CH.ChuteConfig(**config), scene, io.params_from_json(params),
+                                     jax.tree.map(lambda a, j=j: a[j], state), z, steps, settled, flow)
+                            for j, (params, config, z, flow, settled, steps) in enumerate(items)])
+        model = cls(targets, setup, json.loads(root.attrs["heights"]), json.loads(root.attrs["angles"]), members,
+                    int(root.attrs["settle_particle_steps"]))
+        model.evaluations = int(root.attrs["evaluations"])
+        return model

@@ -1,0 +1,95 @@
+"""The run file of `jaxdem calibrate flow-rule` (HDF5), rewritten whole after every
+iteration: written to `<path>.partial` and renamed over `<path>`, so an interruption at any
+point leaves the last complete iteration's file (the fit loses at most the iteration in
+flight).
+
+    /                attrs: job ("calibrate flow-rule"), format (int), settings (JSON: the
+                     fit's options: start, bounds, probe, max_step, memory, max_iterations,
+                     float64), setup (JSON of `chutes.ChuteSetup`), targets (JSON: theta_deg,
+                     h, mean_vx, sigma, source), evaluations (JSON list: one
+                     `chutes.Evaluation.to_dict` per iteration), and summary (JSON of the
+                     --json object) once the fit has ended.
+    /members         the members' scenes, params, configs and batched states per height
+                     group (`chutes.ChuteModel.write`): the warm start of the next iteration.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import h5py
+import numpy as np
+
+JOB = "calibrate flow-rule"
+FORMAT = 1
+
+
+def write(path, settings: dict, setup, targets, model, evaluations, summary=None):
+    tmp = path + ".partial"
+    with h5py.File(tmp, "w") as f:
+        f.attrs.update(job=JOB, format=FORMAT, settings=json.dumps(settings), setup=setup.to_json(),
+                       targets=json.dumps(targets_to_dict(targets)),
+                       evaluations=json.dumps([e.to_dict() for e in evaluations]))
+        if summary is not None:
+            f.attrs["summary"] = json.dumps(summary)
+        model.write(f)
+    os.replace(tmp, path)
+
+
+def targets_to_dict(t) -> dict:
+    sigma = None if t.sigma is None else [None if np.isnan(x) else float(x) for x in t.sigma]
+    return dict(theta_deg=t.theta_deg.tolist(), h=t.h.tolist(), mean_vx=t.mean_vx.tolist(), sigma=sigma,
+                source=t.source, lines=list(t.lines) if t.lines else None)
+
+
+def targets_from_dict(d):
+    from .targets import FlowRuleTargets
+    sigma = None if d["sigma"] is None else [np.nan if x is None else x for x in d["sigma"]]
+    return FlowRuleTargets(d["theta_deg"], d["h"], d["mean_vx"], sigma, source=d["source"],
+                           lines=tuple(d["lines"]) if d["lines"] else None)
+
+
+def check(path, option="--resume"):
+    """Refuses, in one line naming the option, what is not a flow-rule fit's run file."""
+    if not os.path.exists(path):
+        raise ValueError(f"{option} {path}: no such file")
+    if not os.path.isfile(path) or not h5py.is_hdf5(path):
+        raise ValueError(f"{option} {path}: not an HDF5 file")
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("job") != JOB:
+            raise ValueError(f"{option} {path}: not a run file of jaxdem {JOB} (job {f.attrs.get('job')!r})")
+        if int(f.attrs.get("format", 0)) != FORMAT:
+            raise ValueError(f"{option} {path}: run file format {f.attrs.get('format')}, this version reads {FORMAT}")
+
+
+def member_count(h, n_seeds: int) -> int:
+    """The largest height group's member count (seeds x its rows), from the rows' h alone
+    (no jax: the device split comes before jax's first computation)."""
+    h = list(h)
+    return max(h.count(x) for x in h) * n_seeds
+
+
+def stored_member_count(path) -> int:
+    """`member_count` of a fit's run file (checked by `check` first)."""
+    check(path)
+    with h5py.File(path, "r") as f:
+        return member_count(json.loads(f.attrs["targets"])["h"], len(json.loads(f.attrs["setup"])["seeds"]))
+
+
+def read(path):
+    """(settings, setup, targets, evaluations, summary or None, and a function that
+    reads the model back, to be called once jax's precision is set)."""
+    from .chutes import ChuteModel, Evaluation
+    from .setup import ChuteSetup
+    check(path)
+    with h5py.File(path, "r") as f:
+        settings = json.loads(f.attrs["settings"])
+        setup = ChuteSetup.from_json(f.attrs["setup"])
+        targets = targets_from_dict(json.loads(f.attrs["targets"]))
+        evaluations = [Evaluation.from_dict(d) for d in json.loads(f.attrs["evaluations"])]
+        summary = json.loads(f.attrs["summary"]) if "summary" in f.attrs else None
+
+    def model():
+        with h5py.File(path, "r") as f:
+            return ChuteModel.read(f, targets, setup)
+    return settings, setup, targets, evaluations, summary, model

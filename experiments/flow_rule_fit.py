@@ -1,0 +1,133 @@
+"""Recovery of friction from synthetic flow-rule data by the secant fit of `jaxdem calibrate
+flow-rule` (calibrate.chutes, calibrate.secant).
+
+For each held-out mu: the targets are the steady mean velocities of chutes at that mu
+built from other pile seeds (TARGET_SEEDS) than the fit uses (FIT_SEEDS), each target's
+sigma its seeds' standard error; the fit starts at mu = 0.5 and runs until converged or
+MAX_ITERATIONS evaluations. Table and JSON in experiments/results/flow_rule_fit.{md,json}.
+
+    python experiments/flow_rule_fit.py [--truths 0.3 0.7]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+import harness as H
+
+CONFIG = dict(lx=10.0, ly=5.0, base="rough", polydispersity=0.15, heights=(10.0,), thetas=(23.0, 24.0, 25.0),
+              material=dict(k_n=2e4, gamma_n=50.0, dt=6.25e-4, normal="hooke"),  # flow_rule_gradients' grain
+              settle_steps=100_000, develop_steps=96_000, relax_steps=24_000, average_steps=48_000,
+              sample_every=800, start=0.5, max_iterations=8, probe=0.1, max_step=0.2)
+TARGET_SEEDS = (10, 11)
+FIT_SEEDS = (0, 1)
+
+
+def _setup(seeds):
+    from calibrate.setup import ChuteSetup
+    c = CONFIG
+    return ChuteSetup(lx=c["lx"], ly=c["ly"], base=c["base"], polydispersity=c["polydispersity"], seeds=seeds,
+                      material=dict(c["material"]), settle_steps=c["settle_steps"], develop_steps=c["develop_steps"],
+                      relax_steps=c["relax_steps"], average_steps=c["average_steps"], sample_every=c["sample_every"])
+
+
+def _rows():
+    return [(t, h) for h in CONFIG["heights"] for t in CONFIG["thetas"]]
+
+
+def synthetic_targets(mu):
+    """Targets measured on TARGET_SEEDS' piles at friction mu: (FlowRuleTargets, the evaluation)."""
+    from calibrate.chutes import ChuteModel
+    from calibrate.targets import FlowRuleTargets
+    rows = _rows()
+    probe = FlowRuleTargets([t for t, _ in rows], [h for _, h in rows], np.ones(len(rows)), source="synthetic")
+    model = ChuteModel.build(probe, _setup(TARGET_SEEDS), mu)
+    ev = model.evaluate(mu)
+    return FlowRuleTargets(probe.theta_deg, probe.h, ev.mean_vx, ev.sem, source=f"synthetic mu = {mu:g}"), ev, model
+
+
+def recover(mu_true, log):
+    from calibrate.chutes import ChuteModel
+    from calibrate.secant import fit_mu
+    t0 = time.perf_counter()
+    targets, truth_ev, truth_model = synthetic_targets(mu_true)
+    log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
+        f"{np.round(targets.sigma, 4).tolist()}, steady {truth_ev.steady.tolist()} ({time.perf_counter() - t0:.0f} s)")
+    c = CONFIG
+    model = ChuteModel.build(targets, _setup(FIT_SEEDS), c["start"])
+    iterations = []
+
+    def progress(k, ev, p):
+        iterations.append(dict(iteration=k, mu=ev.mu, loss=p.loss, steady=int(ev.steady.sum()),
+                               mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_mu,
+                               step=p.step, sigma_mu=p.sigma_mu, reason=p.reason, wall_s=ev.wall_time,
+                               particle_steps=ev.particle_steps))
+        log(f"  iteration {k}: mu = {ev.mu:.4f}, loss {p.loss:.3g}, steady {int(ev.steady.sum())}/{len(ev.steady)}"
+            f", next {p.next_mu:.4f} ({p.reason}) [{ev.wall_time:.0f} s]")
+
+    evs, p = fit_mu(model, c["start"], targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
+                    progress=progress, probe=c["probe"], max_step=c["max_step"])
+    fitted = evs[-1].mu
+    return dict(mu_true=mu_true, targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
+                                              mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
+                                              steady=truth_ev.steady.tolist(), reasons=list(truth_ev.reasons)),
+                target_particle_steps=truth_model.settle_particle_steps + truth_ev.particle_steps,
+                fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma_mu, converged=p.converged,
+                reason=p.reason, iterations=iterations, simulations=sum(e.simulations for e in evs),
+                particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evs),
+                cold_particle_steps=model.settle_particle_steps + evs[0].particle_steps,
+                warm_particle_steps=evs[1].particle_steps if len(evs) > 1 else None,
+                fit_wall_s=sum(e.wall_time for e in evs), wall_s=time.perf_counter() - t0)
+
+
+def markdown(results, machine):
+    c = CONFIG
+    lines = ["# Recovery of mu from synthetic flow-rule data (secant fit)", "",
+             f"`python experiments/flow_rule_fit.py --truths {' '.join(str(r['mu_true']) for r in results)}`", "",
+             *H.machine_lines(machine), "",
+             f"Chutes: {c['lx']:g} x {c['ly']:g} d, {c['base']} base, polydispersity {c['polydispersity']:g}, "
+             f"h = {', '.join(f'{h:g}' for h in c['heights'])} d, theta = "
+             f"{', '.join(f'{t:g}' for t in c['thetas'])} deg; k_n = {c['material']['k_n']:g}, gamma_n = "
+             f"{c['material']['gamma_n']:g}, dt = {c['material']['dt']:g}. Targets from seeds {TARGET_SEEDS}, "
+             f"the fit on seeds {FIT_SEEDS}; first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
+             f"later ones {c['relax_steps']} + {c['average_steps']} (warm start); start mu = {c['start']}.", "",
+             *H.table(["mu true", "fitted", "error", "within 5%", "sigma_mu", "converged", "iterations",
+                       "simulations", "particle-steps", "fit wall s"],
+                      [[r["mu_true"], f"{r['fitted']:.4f}", f"{100 * r['error']:+.1f}%",
+                        "yes" if abs(r["error"]) <= 0.05 else "no",
+                        "n/a" if r["sigma_mu"] is None else f"{r['sigma_mu']:.3f}",
+                        "yes" if r["converged"] else "no", len(r["iterations"]), r["simulations"],
+                        f"{r['particle_steps']:.3g}", f"{r['fit_wall_s']:.0f}"] for r in results]), ""]
+    for r in results:
+        t = r["targets"]
+        lines += [f"## mu = {r['mu_true']}", "",
+                  "Targets: " + "; ".join(f"theta {a:g}, h {h:g}: {v:.4f} +- {s:.4f}{'' if st else ' (not steady)'}"
+                                          for a, h, v, s, st in zip(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"],
+                                                                    t["steady"])), "",
+                  f"Warm start: a cold evaluation (settling + development + averaging) {r['cold_particle_steps']:.3g} "
+                  f"particle-steps, a warm one {r['warm_particle_steps'] or float('nan'):.3g}.", "",
+                  *H.table(["iteration", "mu", "loss", "steady", "mean_vx", "next mu", "reason"],
+                           [[i["iteration"], f"{i['mu']:.4f}", f"{i['loss']:.3g}", i["steady"],
+                             ", ".join(f"{v:.3f}" for v in i["mean_vx"]), f"{i['next_mu']:.4f}", i["reason"]]
+                            for i in r["iterations"]]), ""]
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--truths", type=float, nargs="+", default=[0.3, 0.7])
+    args = ap.parse_args()
+    from jaxdem.backend import use_cpu_devices
+    use_cpu_devices(min(os.cpu_count() or 1, len(FIT_SEEDS) * len(_rows())))
+    machine = H.machine_info()
+    log = lambda text: print(text, flush=True)
+    results = [recover(mu, log) for mu in args.truths]
+    H.write_json(H.results_path("flow_rule_fit.json"), dict(config=CONFIG, machine=machine, results=results))
+    print(H.write_text(H.results_path("flow_rule_fit.md"), markdown(results, machine)))
+
+
+if __name__ == "__main__":
+    main()

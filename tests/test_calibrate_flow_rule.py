@@ -1,0 +1,218 @@
+"""Friction from steady chute flows (calibrate/: targets, the secant fit, the chute
+ensembles and `jaxdem calibrate flow-rule` with its run file and --resume).
+
+The secant fit's arithmetic is checked against its closed form on a linear model
+V_t(mu) = a_t + b_t mu (the Gauss-Newton step of a linear least-squares problem lands on
+its solution), its verdicts on evaluations that lack each piece of evidence, and the
+chute job end to end on a pile of ~100 grains: an interrupted fit resumed from its run
+file gives the uninterrupted fit's numbers bit for bit.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from calibrate import chutes as CM
+from calibrate.chutes import Evaluation
+from calibrate.secant import fit_mu, secant_step
+from calibrate.targets import FlowRuleTargets, TargetError
+from jaxdem.app.cli import main
+
+
+def _write(tmp_path, text, name="targets.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+# ---------------------------------------------------------------- targets
+FLOW_BAD = [
+    ("theta_deg,h,mean_vx\n24,10,1.0\n90,10,1.0\n", "line 3, row 2, column 'theta_deg': 90.0 is outside"),
+    ("theta_deg,h,mean_vx\n24,10,0\n", "column 'mean_vx': 0.0 is outside the valid range 0 < mean_vx"),
+    ("theta_deg,h,mean_vx\n24,5,1.0\n", "line 2, flow row 1, column 'h': 5 d is too thin"),
+    ("theta_deg,h,mean_vx\n24,10,\n", "line 2, row 1, column 'mean_vx': empty; a flow row needs h and mean_vx"),
+    ("theta_deg,h,mean_vx,h_stop\n24,10,1.0,4\n", "an h_stop row takes theta_deg and h_stop only; column 'h'"),
+    ("theta_deg,h_stop\n24,4\n", "no flow rows"),
+    ("theta_deg,h,mean_vx,depth\n24,10,1.0,3\n", "unknown column 'depth'"),
+    ("theta_deg,h,mean_vx,sigma\n24,10,1.0,-0.1\n", "column 'sigma': -0.1 is outside"),
+]
+
+
+@pytest.mark.parametrize("text, message", FLOW_BAD)
+def test_bad_flow_rule_csv_is_refused_naming_row_and_column(tmp_path, text, message):
+    with pytest.raises(TargetError, match=None) as err:
+        FlowRuleTargets.from_csv(_write(tmp_path, text))
+    assert message in str(err.value), str(err.value)
+
+
+def test_flow_rule_csv_reads_flow_and_h_stop_rows_apart(tmp_path):
+    t = FlowRuleTargets.from_csv(_write(tmp_path, "theta_deg,h,mean_vx,sigma,h_stop\n24,10,1.2,,\n\n"
+                                                  "22,,,,5.5\n26,12,2.5,0.1,\n"))
+    assert t.theta_deg.tolist() == [24.0, 26.0] and t.h.tolist() == [10.0, 12.0]
+    assert np.isnan(t.sigma[0]) and t.sigma[1] == 0.1
+    assert t.stop_theta_deg.tolist() == [22.0] and t.stop_h.tolist() == [5.5]
+    assert t.lines == (2, 5)
+    dup = FlowRuleTargets.from_csv(_write(tmp_path, "theta_deg,h,mean_vx\n24,10,1\n24,10,1.1\n", "dup.csv"))
+    with pytest.raises(TargetError, match="line 3, flow row 2: theta_deg = 24, h = 10 repeats line 2"):
+        dup.check_unique()
+
+
+# ---------------------------------------------------------------- the secant fit
+def _ev(mu, v, sem, steady=True):
+    n = len(v)
+    return Evaluation(mu, np.asarray(v, float), np.full(n, sem), np.full(n, steady),
+                      tuple("" if steady else "seed 0: transient (short)" for _ in range(n)), 1, n, 1.0, 0.0)
+
+
+A, B = np.array([2.0, 3.0, 1.5]), np.array([-2.0, -3.5, -1.0])  # V_t = A_t + B_t mu
+
+
+def test_first_step_is_a_probe_towards_more_friction_where_the_flow_is_too_fast():
+    target = A + B * 0.4
+    p = secant_step([_ev(0.3, A + B * 0.3, 0.01)], target, probe=0.1)  # too fast at 0.3
+    assert p.next_mu == pytest.approx(0.4) and p.step is None and not p.converged and not p.identifiable
+    p = secant_step([_ev(0.5, A + B * 0.5, 0.01)], target, probe=0.1)  # too slow at 0.5
+    assert p.next_mu == pytest.approx(0.4)
+
+
+def test_secant_step_on_a_linear_model_lands_on_the_least_squares_solution():
+    sigma = np.array([0.05, 0.1, np.nan])
+    target = A + B * 0.42 + np.array([0.03, -0.02, 0.01])  # not exactly on the line: a least-squares problem
+    evs = [_ev(0.3, A + B * 0.3, 0.02), _ev(0.5, A + B * 0.5, 0.02)]
+    p = secant_step(evs, target, sigma, max_step=1.0)
+    w = 1.0 / (np.nan_to_num(sigma) ** 2 + 0.02 ** 2)
+    best = np.sum(w * B * (target - A)) / np.sum(w * B * B)  # argmin sum w (A + B mu - target)^2
+    assert p.next_mu == pytest.approx(best, rel=1e-12)
+    assert p.sigma_mu == pytest.approx(1.0 / math.sqrt(np.sum(w * B * B)), rel=1e-12)
+    assert p.slope == pytest.approx(np.mean(B), rel=1e-12)  # equal errors: the plain mean of the slopes
+    assert p.loss == pytest.approx(np.mean(w * (A + B * 0.5 - target) ** 2), rel=1e-12)
+    assert p.identifiable and not p.converged  # 0.5 is many sigma_mu from the solution
+    at = secant_step(evs + [_ev(best, A + B * best, 0.02)], target, sigma)
+    assert at.converged and abs(at.step) < 1e-9, at.reason
+
+
+def test_converged_is_withheld_without_steady_flow_or_a_resolved_slope():
+    target = A + B * 0.4
+    evs = [_ev(0.3, A + B * 0.3, 0.02), _ev(0.4, A + B * 0.4, 0.02, steady=False)]
+    p = secant_step(evs, target)
+    assert p.identifiable and abs(p.step) < 1e-9 and not p.converged and "not steady" in p.reason
+    flat = [_ev(0.3, A, 0.5), _ev(0.4, A + 0.01, 0.5)]  # slope 0.1 +- 7: not resolved
+    p = secant_step(flat, A)
+    assert not p.identifiable and not p.converged and "not resolved" in p.reason
+
+
+def test_steps_are_capped_and_kept_in_bounds():
+    target = A + B * 1.9
+    p = secant_step([_ev(0.3, A + B * 0.3, 0.01), _ev(0.4, A + B * 0.4, 0.01)], target, max_step=0.2)
+    assert p.next_mu == pytest.approx(0.6) and "capped at 0.2" in p.reason
+    p = secant_step([_ev(1.9, A + B * 1.9, 0.01), _ev(2.0, A + B * 2.0, 0.01)], A + B * 2.5, bounds=(0.02, 2.0))
+    assert p.next_mu == 2.0 and "held at its bound" in p.reason and not p.converged
+
+
+class _Noisy:
+    """V_t(mu) = A_t + B_t mu + noise of standard deviation `sem` (seeded)."""
+
+    def __init__(self, sem, slope=B):
+        self.sem, self.slope, self.rng = sem, slope, np.random.default_rng(5)
+
+    def evaluate(self, mu):
+        return _ev(mu, A + self.slope * mu + self.rng.normal(0.0, self.sem, 3), self.sem)
+
+
+def test_fit_recovers_mu_within_its_error_and_says_converged():
+    truth = 0.62
+    evs, p = fit_mu(_Noisy(0.01), 0.5, A + B * truth, max_iterations=10)
+    assert p.converged, p.reason
+    assert abs(evs[-1].mu - truth) < 3 * p.sigma_mu + 1e-3, (evs[-1].mu, p.sigma_mu)
+    assert len(evs) <= 6
+
+
+def test_fit_of_data_that_do_not_depend_on_mu_is_never_converged():
+    evs, p = fit_mu(_Noisy(0.05, slope=np.zeros(3)), 0.5, A + 0.2, max_iterations=5)
+    assert len(evs) == 5 and not p.converged and not p.identifiable
+
+
+# ---------------------------------------------------------------- the job, end to end
+TINY = ["--lx", "4", "--ly", "4", "--base", "ordered", "--seeds", "0", "--settle-steps", "2000",
+        "--develop-steps", "2000", "--relax-steps", "1000", "--average-steps", "2000", "--sample-every", "200"]
+
+
+def _fit(capsys, argv):
+    capsys.readouterr()
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    whole = str(tmp_path / "whole.h5")
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "3",
+                                 "--out", whole, "--json"])
+    assert rc == 0, err
+    ref = json.loads(out.strip().splitlines()[-1])
+    assert ref["iterations"] == 3 and ref["simulations"] == 6 and len(ref["loss_history"]) == 3
+    assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
+                        "uncertainty", "converged"}
+    assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
+
+    part = str(tmp_path / "part.h5")
+    real = CM.ChuteModel.evaluate
+    calls = []
+
+    def stop_at_third(self, mu, progress=None):
+        calls.append(mu)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self, mu, progress)
+
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_third)
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "3",
+                                 "--out", part])
+    assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--lx", "5"])
+    assert rc == 2 and "--lx cannot apply" in err
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps", "warm_start"):
+        assert res[key] == ref[key], key
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
+    assert rc == 0 and "finished fit" in err and json.loads(out.strip().splitlines()[-1])["mu"] == ref["mu"]
+
+
+FLOW_CLI_BAD = [
+    (["--fit", "gamma_n"], "--fit gamma_n: gamma_n needs restitution targets"),
+    (["--fit", "mu,mu"], "--fit: give mu once"),
+    (["--init", "mu=5"], "--init mu must be in the --bounds [0.02, 2]"),
+    (["--init", "k_n=3"], "--init must be mu=VALUE"),
+    (["--bounds", "0.5,0.1"], "--bounds must satisfy 0 <= lowest < highest"),
+    (["--average-steps", "1000", "--sample-every", "200"], "must be at least 10 --sample-every"),
+    (["--relax-steps", "1500"], "--relax-steps (1500) must be a multiple of --sample-every (1000)"),
+    (["--dt", "0.01"], "dt"),
+]
+
+
+@pytest.mark.parametrize("extra, message", FLOW_CLI_BAD)
+def test_cli_flow_rule_refuses_bad_input_in_one_line(capsys, tmp_path, extra, message):
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,10,1.0\n")
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, "--out", str(tmp_path / "f.h5"), *extra])
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_cli_flow_rule_refuses_files_it_cannot_use(capsys, tmp_path):
+    stops = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,10,1.0,\n22,,,5\n")
+    rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--data", stops, "--out", str(tmp_path / "f.h5")])
+    assert rc == 2 and "1 h_stop row(s)" in err
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,10,1.0\n", "ok.csv")
+    taken = tmp_path / "taken.h5"
+    taken.write_text("x")
+    rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, "--out", str(taken)])
+    assert rc == 2 and "exists: pass --overwrite" in err and taken.read_text() == "x"
+    rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", str(taken)])
+    assert rc == 2 and "not an HDF5 file" in err
+    rc, _, err = _fit(capsys, ["calibrate", "flow-rule"])
+    assert rc == 2 and "--data CSV is required" in err
