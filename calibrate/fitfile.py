@@ -55,11 +55,16 @@ def check(path, option="--resume"):
         raise ValueError(f"{option} {path}: no such file")
     if not os.path.isfile(path) or not h5py.is_hdf5(path):
         raise ValueError(f"{option} {path}: not an HDF5 file")
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("job") != JOB:
-            raise ValueError(f"{option} {path}: not a run file of jaxdem {JOB} (job {f.attrs.get('job')!r})")
-        if int(f.attrs.get("format", 0)) != FORMAT:
-            raise ValueError(f"{option} {path}: run file format {f.attrs.get('format')}, this version reads {FORMAT}")
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+            f.visititems(lambda _, obj: obj[()] if isinstance(obj, h5py.Dataset) else None)  # every dataset reads
+    except OSError as err:
+        raise ValueError(f"{option} {path}: truncated or corrupt HDF5 file ({err})") from None
+    if attrs.get("job") != JOB:
+        raise ValueError(f"{option} {path}: not a run file of jaxdem {JOB} (job {attrs.get('job')!r})")
+    if int(attrs.get("format", 0)) != FORMAT:
+        raise ValueError(f"{option} {path}: run file format {attrs.get('format')}, this version reads {FORMAT}")
 
 
 def member_count(h, n_seeds: int) -> int:

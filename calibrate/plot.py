@@ -1,5 +1,6 @@
 """PNG figures of a fit result (matplotlib, Agg): the loss per iteration, the fitted
-curve against the data, and the loss with its gradient along each fitted parameter.
+curve against the data, and the loss with its gradient along each fitted parameter; for
+a flow-rule fit, mean_vx against theta (data and fit) and mu and loss per iteration.
 `plot_result_file` is what `jaxdem plot` calls for a saved result (`jaxdem.plotters`
 entry point); it returns None for files that are not fit results, having imported
 nothing heavy (numpy, matplotlib and the engine only when it draws)."""
@@ -86,17 +87,37 @@ def read_result(path: str):
     return result if isinstance(result, dict) and result.get("format") == FORMAT else None
 
 
+def _flow_rule_summary(path: str):
+    """The summary of a `jaxdem calibrate flow-rule` run file, None if `path` is not one;
+    refuses one whose fit has not ended (nothing to draw yet)."""
+    import h5py
+    if not os.path.isfile(path) or not h5py.is_hdf5(path):
+        return None
+    from .fitfile import JOB
+    try:
+        with h5py.File(path, "r") as f:
+            job, summary = f.attrs.get("job"), f.attrs.get("summary")
+    except OSError:  # unreadable (e.g. truncated): `jaxdem plot`'s own check names it
+        return None
+    if job != JOB:
+        return None
+    if summary is None:
+        raise ValueError(f"{path}: the fit has not ended (continue it: jaxdem calibrate flow-rule --resume {path})")
+    return json.loads(summary)
+
+
 def plot_result_file(path: str, out_dir=None):
-    """`jaxdem plot` hook: figures of a saved fit result next to it (or in out_dir);
-    None when `path` is not a fit result."""
+    """`jaxdem plot` hook: figures of a saved fit result (a collision fit's JSON, or a
+    flow-rule fit's run file) next to it (or in out_dir); None when `path` is neither."""
     result = read_result(path)
-    if result is None:
+    summary = None if result is not None else _flow_rule_summary(path)
+    if result is None and summary is None:
         return None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
     folder = os.path.abspath(out_dir or os.path.dirname(os.path.abspath(path)))
     stem = os.path.join(folder, os.path.splitext(os.path.basename(path))[0])
-    return plot_result(result, stem)
+    return plot_result(result, stem) if result is not None else plot_flow_rule(summary, stem)
 
 
 def plot_flow_rule(summary: dict, stem: str) -> list:

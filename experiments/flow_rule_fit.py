@@ -1,10 +1,11 @@
 """Recovery of friction from synthetic flow-rule data by the secant fit of `jaxdem calibrate
 flow-rule` (calibrate.chutes, calibrate.secant).
 
-For each held-out mu: the targets are the steady mean velocities of chutes at that mu
-built from other pile seeds (TARGET_SEEDS) than the fit uses (FIT_SEEDS), each target's
-sigma its seeds' standard error; the fit starts at mu = 0.5 and runs until converged or
-MAX_ITERATIONS evaluations. Table and JSON in experiments/results/flow_rule_fit.{md,json}.
+For each held-out mu: the targets are the mean velocities of chutes at that mu built from
+other pile seeds (TARGET_SEEDS) than the fit uses (FIT_SEEDS), run 200 tau before their
+average, each target's sigma its seeds' standard error (their steady verdicts reported);
+the fit starts at mu = 0.5 and runs until converged or max_iterations evaluations. Table
+and JSON in experiments/results/flow_rule_fit.{md,json}.
 
     python experiments/flow_rule_fit.py [--truths 0.3 0.7]
 """
@@ -21,16 +22,17 @@ import harness as H
 CONFIG = dict(lx=10.0, ly=5.0, base="rough", polydispersity=0.15, heights=(10.0,), thetas=(23.0, 24.0, 25.0),
               material=dict(k_n=2e4, gamma_n=50.0, dt=6.25e-4, normal="hooke"),  # flow_rule_gradients' grain
               settle_steps=100_000, develop_steps=96_000, relax_steps=24_000, average_steps=48_000,
-              sample_every=800, start=0.5, max_iterations=8, probe=0.1, max_step=0.2)
+              sample_every=800, start=0.5, max_iterations=7, probe=0.1, max_step=0.2,
+              target_develop_steps=320_000)  # 200 tau: 10 flow times h/V for V >= 0.5 (the steady verdict)
 TARGET_SEEDS = (10, 11)
 FIT_SEEDS = (0, 1)
 
 
-def _setup(seeds):
+def _setup(seeds, develop_steps):
     from calibrate.setup import ChuteSetup
     c = CONFIG
     return ChuteSetup(lx=c["lx"], ly=c["ly"], base=c["base"], polydispersity=c["polydispersity"], seeds=seeds,
-                      material=dict(c["material"]), settle_steps=c["settle_steps"], develop_steps=c["develop_steps"],
+                      material=dict(c["material"]), settle_steps=c["settle_steps"], develop_steps=develop_steps,
                       relax_steps=c["relax_steps"], average_steps=c["average_steps"], sample_every=c["sample_every"])
 
 
@@ -44,7 +46,7 @@ def synthetic_targets(mu):
     from calibrate.targets import FlowRuleTargets
     rows = _rows()
     probe = FlowRuleTargets([t for t, _ in rows], [h for _, h in rows], np.ones(len(rows)), source="synthetic")
-    model = ChuteModel.build(probe, _setup(TARGET_SEEDS), mu)
+    model = ChuteModel.build(probe, _setup(TARGET_SEEDS, CONFIG["target_develop_steps"]), mu)
     ev = model.evaluate(mu)
     return FlowRuleTargets(probe.theta_deg, probe.h, ev.mean_vx, ev.sem, source=f"synthetic mu = {mu:g}"), ev, model
 
@@ -57,7 +59,7 @@ def recover(mu_true, log):
     log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
         f"{np.round(targets.sigma, 4).tolist()}, steady {truth_ev.steady.tolist()} ({time.perf_counter() - t0:.0f} s)")
     c = CONFIG
-    model = ChuteModel.build(targets, _setup(FIT_SEEDS), c["start"])
+    model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), c["start"])
     iterations = []
 
     def progress(k, ev, p):
@@ -92,7 +94,8 @@ def markdown(results, machine):
              f"h = {', '.join(f'{h:g}' for h in c['heights'])} d, theta = "
              f"{', '.join(f'{t:g}' for t in c['thetas'])} deg; k_n = {c['material']['k_n']:g}, gamma_n = "
              f"{c['material']['gamma_n']:g}, dt = {c['material']['dt']:g}. Targets from seeds {TARGET_SEEDS}, "
-             f"the fit on seeds {FIT_SEEDS}; first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
+             f"({c['target_develop_steps']} + {c['average_steps']} steps), the fit on seeds {FIT_SEEDS}; "
+             f"first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
              f"later ones {c['relax_steps']} + {c['average_steps']} (warm start); start mu = {c['start']}.", "",
              *H.table(["mu true", "fitted", "error", "within 5%", "sigma_mu", "converged", "iterations",
                        "simulations", "particle-steps", "fit wall s"],

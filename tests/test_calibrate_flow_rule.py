@@ -9,6 +9,7 @@ file gives the uninterrupted fit's numbers bit for bit.
 """
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -172,6 +173,8 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
                                  "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
     monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
+    rc, out, err = _fit(capsys, ["plot", part])
+    assert rc == 2 and "the fit has not ended" in err
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--lx", "5"])
     assert rc == 2 and "--lx cannot apply" in err
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
@@ -179,6 +182,12 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     res = json.loads(out.strip().splitlines()[-1])
     for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps", "warm_start"):
         assert res[key] == ref[key], key
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes((tmp_path / "part.h5").read_bytes()[:5000])
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", str(cut)])
+    assert rc == 2 and "truncated or corrupt" in err and len(err.strip().splitlines()) == 1, err
+    rc, out, err = _fit(capsys, ["plot", part, "--json"])
+    assert rc == 0 and all(os.path.getsize(p) > 0 for p in json.loads(out.strip())["figures"])
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
     assert rc == 0 and "finished fit" in err and json.loads(out.strip().splitlines()[-1])["mu"] == ref["mu"]
 

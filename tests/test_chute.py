@@ -300,9 +300,11 @@ def test_built_chute(chute):
 
 
 def test_another_run_of_the_chute_reuses_its_compiled_chunk(chute):
-    """Run again, and at another tilt, a chute traces and compiles no new chunk (its
-    observation is one function per scene, contact material and slabs), and the rerun's
-    numbers are the first run's; another material is another observation."""
+    """Run again, at another tilt or with another material, a chute traces and compiles
+    no new chunk (its observation is one object per scene and slabs, reading each run's
+    params), and the rerun's numbers are the first run's; the other material's contact
+    stress is computed with that material (one profile sample: the final state's slab
+    sums with the softer params, not with the first run's)."""
     from jaxdem.engine import rollout
     compiled = rollout._CHUNK_JIT[chute.scene.friction]
     first = CR.run_chute(chute, 1000, sample_every=500)
@@ -317,7 +319,19 @@ def test_another_run_of_the_chute_reuses_its_compiled_chunk(chute):
     softer = dataclasses.replace(chute, params=chute.params.replace(
         normal=dataclasses.replace(chute.params.normal, k_n=0.5 * chute.params.normal.k_n)))
     CR.run_chute(softer, 1000, sample_every=500)
+    assert compiled._cache_size() == size
+    # one profile sample per run (a chunk of another shape: compiled once for both materials)
+    one = lambda c: CR.run_chute(c, 500, sample_every=500, profile_every=500, average_last=1.0)
+    soft, stiff = one(softer), one(chute)
     assert compiled._cache_size() == size + 1
+    n_bins, area = len(soft["profiles"]["z"]), SMALL.lx * SMALL.ly
+
+    def direct(params, res):
+        sums = M.slab_sums(chute.scene, params, res["state"], chute.z_base, 1.0, n_bins)
+        return M.profiles(sums, 1, chute.z_base, 1.0, area)["sigma_zz"]
+    for res, c in ((soft, softer), (stiff, chute)):
+        np.testing.assert_allclose(res["profiles"]["sigma_zz"], direct(c.params, res), rtol=1e-12, atol=1e-12)
+    assert not np.allclose(soft["profiles"]["sigma_zz"], direct(chute.params, soft), rtol=1e-3)
 
 
 @pytest.mark.slow

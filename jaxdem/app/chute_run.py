@@ -23,7 +23,7 @@ import numpy as np
 from .. import analysis as A
 from .. import io
 from ..backend import shard_batch
-from ..engine.rollout import run
+from ..engine.rollout import ObserveWithParams, run
 from ..io import jsonable
 from ..scenes.chute import Chute, ChuteConfig, ensemble, ensemble_members, tilt
 
@@ -112,21 +112,11 @@ class _Recorder:
 
 
 @functools.lru_cache(maxsize=8)
-def _observer_of(scene, treedef, leaves, z_base, dz, n_bins):
-    material = jax.tree.unflatten(treedef, [np.frombuffer(b, dtype=t).reshape(shape) for t, shape, b in leaves])
-    return lambda s: A.slab_sums(scene, material, s, z_base, dz, n_bins)
-
-
-def _slab_observer(scene, material, z_base, dz, n_bins):
-    """The chunk's observation (`analysis.slab_sums` with the run's material), one function
-    object per (scene, contact material values, slabs), so that another run of the same
-    scene and material, at any tilt, reuses the compiled chunk instead of tracing and
-    compiling it anew (a compiled program is keyed by the observation function's
-    identity). Gravity and dt are zeroed: the contact virial uses neither."""
-    material = material.replace(gravity=np.zeros_like(material.gravity), dt=np.zeros_like(material.dt))
-    leaves, treedef = jax.tree.flatten(material)
-    key = tuple((a.dtype.str, a.shape, a.tobytes()) for a in leaves)
-    return _observer_of(scene, treedef, key, z_base, dz, n_bins)
+def _slab_observer(scene, z_base, dz, n_bins):
+    """The chunk's observation (`analysis.slab_sums` with each member's own params), one
+    object per (scene, slabs), so that another run of the same scene at any material and
+    tilt reuses the compiled chunk instead of tracing and compiling it anew."""
+    return ObserveWithParams(lambda params, s: A.slab_sums(scene, params, s, z_base, dz, n_bins))
 
 
 def _profiles(sums, n, z_base, dz, area, batch: _Batch):
@@ -191,9 +181,7 @@ def run_chute(chute: Chute, n_steps: int, *, sample_every: int = 1000, dz: float
     area = cfg.lx * cfg.ly
     n_bins = int(np.ceil((chute.scene.box[2] + 2.0) / dz))
     batch = _batch(chute, thetas, seeds, resume)
-    # host copies: inside the sharded map a device array's sharding would not match
-    material = jax.tree.map(lambda a: np.asarray(a)[0] if batch.batched else np.asarray(a), batch.params)
-    observe = _slab_observer(batch.scene, material, float(chute.z_base), float(dz), n_bins)
+    observe = _slab_observer(batch.scene, float(chute.z_base), float(dz), n_bins)
     series_fn = jax.vmap(lambda s: A.bulk_series(s, area)) if batch.batched else (lambda s: A.bulk_series(s, area))
     per_sample = sample_every // profile_every
     n_samples = n_steps // sample_every

@@ -11,6 +11,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, Optional
 
@@ -179,6 +180,17 @@ def _while_steps(scene: Scene, params: Params, state: State, n_steps: int):
     return lax.while_loop(lambda c: c[0] < n_steps, rebuild_then_run, c)[1]
 
 
+@dataclasses.dataclass(frozen=True)
+class ObserveWithParams:
+    """An observation that reads the parameters as well: `fn(params, state) -> pytree`,
+    passed as `observe` to `rollout` or `run`. The parameters are then arguments of the
+    compiled chunk, not constants of the observation, so runs with other parameter
+    values (another friction, another tilt) reuse the compiled program: a compiled chunk
+    is keyed by the observation's identity (keep one instance per observation)."""
+
+    fn: Callable
+
+
 def rollout(scene: Scene, params: Params, state: State, n_steps: int,
             observe: Optional[Callable] = None, checkpoint: bool = False, ensemble: bool = False,
             observe_every: int = 1, scan: bool = True):
@@ -186,7 +198,8 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
 
     Args:
       observe: `observe(state) -> pytree`, recorded after every `observe_every`-th step
-        (None: nothing); `n_steps` must be a multiple of `observe_every`.
+        (None: nothing), or an `ObserveWithParams` (then `fn(params, state)`, each
+        member's own params in an ensemble); `n_steps` must be a multiple of `observe_every`.
       checkpoint: wrap the step in `jax.checkpoint` (reverse-mode memory O(state) per step).
       ensemble: params and state carry a leading batch axis; members run one after
         another inside the compiled call (`lax.map` over the batch), each rebuilding
@@ -204,6 +217,8 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of observe_every ({observe_every}) >= 1")
     if ensemble:
         return _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every, scan)
+    if isinstance(observe, ObserveWithParams):
+        observe = functools.partial(observe.fn, params)
     if not scan:
         if checkpoint:
             raise ValueError("checkpoint=True needs scan=True (reverse mode)")
