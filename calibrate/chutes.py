@@ -161,8 +161,8 @@ class ChuteModel:
 
     # ------------------------------------------------------------ the run file's part
     def write(self, f):
-        """Writes the members (scene, params, configs, z_base, flow times, the batched
-        state of each height group) under /members of an open HDF5 file."""
+        """Writes the members (scene, params, configs, z_base, flow times and states of
+        each height group) under /members of an open HDF5 file."""
         root = f.create_group("members")
         root.attrs.update(heights=json.dumps(self.heights), angles=json.dumps(self.angles),
                           settle_particle_steps=self.settle_particle_steps, evaluations=self.evaluations)
@@ -175,8 +175,8 @@ class ChuteModel:
                              flow_time=json.dumps([float(c.flow_time) for c in chutes]),
                              settled=json.dumps([bool(c.settled) for c in chutes]),
                              settle_steps=json.dumps([int(c.settle_steps) for c in chutes]))
-            state = jax.tree.map(lambda *a: jnp.stack(a), *[c.state for c in chutes])
-            io.write_state(grp.create_group("state"), state)
+            for j, c in enumerate(chutes):  # one by one: the piles' lists differ in capacity
+                io.write_state(grp.create_group(f"state{j}"), c.state)
 
     @classmethod
     def read(cls, f, targets, setup: ChuteSetup) -> "ChuteModel":
@@ -186,12 +186,11 @@ class ChuteModel:
         for g in range(len(json.loads(root.attrs["heights"]))):
             grp = root[f"group{g}"]
             scene = io.scene_from_json(grp.attrs["scene"])
-            state = io.read_state(grp["state"], scene)
             items = zip(json.loads(grp.attrs["params"]), json.loads(grp.attrs["configs"]),
                         json.loads(grp.attrs["z_base"]), json.loads(grp.attrs["flow_time"]),
                         json.loads(grp.attrs["settled"]), json.loads(grp.attrs["settle_steps"]))
             members.append([CH.Chute(CH.ChuteConfig(**config), scene, io.params_from_json(params),
-                                     jax.tree.map(lambda a, j=j: a[j], state), z, steps, settled, flow)
+                                     io.read_state(grp[f"state{j}"], scene), z, steps, settled, flow)
                             for j, (params, config, z, flow, settled, steps) in enumerate(items)])
         model = cls(targets, setup, json.loads(root.attrs["heights"]), json.loads(root.attrs["angles"]), members,
                     int(root.attrs["settle_particle_steps"]))

@@ -9,8 +9,8 @@ flight).
                      h, mean_vx, sigma, source), evaluations (JSON list: one
                      `chutes.Evaluation.to_dict` per iteration), and summary (JSON of the
                      --json object) once the fit has ended.
-    /members         the members' scenes, params, configs and batched states per height
-                     group (`chutes.ChuteModel.write`): the warm start of the next iteration.
+    /members         the members' scenes, params, configs and states per height group
+                     (`chutes.ChuteModel.write`): the warm start of the next iteration.
 """
 from __future__ import annotations
 

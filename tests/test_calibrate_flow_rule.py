@@ -135,7 +135,7 @@ def test_fit_of_data_that_do_not_depend_on_mu_is_never_converged():
 
 
 # ---------------------------------------------------------------- the job, end to end
-TINY = ["--lx", "4", "--ly", "4", "--base", "ordered", "--seeds", "0", "--settle-steps", "2000",
+TINY = ["--lx", "4", "--ly", "4", "--base", "rough", "--seeds", "0,1", "--settle-steps", "2000",
         "--develop-steps", "2000", "--relax-steps", "1000", "--average-steps", "2000", "--sample-every", "200"]
 
 
@@ -153,7 +153,7 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
                                  "--out", whole, "--json"])
     assert rc == 0, err
     ref = json.loads(out.strip().splitlines()[-1])
-    assert ref["iterations"] == 3 and ref["simulations"] == 6 and len(ref["loss_history"]) == 3
+    assert ref["iterations"] == 3 and ref["simulations"] == 12 and len(ref["loss_history"]) == 3
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
                         "uncertainty", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
