@@ -250,7 +250,8 @@ def summarize(targets, model, evaluations, proposal, settings) -> dict:
                 simulations=sum(e.simulations for e in evaluations),
                 particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evaluations),
                 loss_history=losses, mu_history=[e.mu for e in evaluations], predicted=predicted,
-                uncertainty={"mu": proposal.sigma_mu}, identifiable={"mu": proposal.identifiable},
+                uncertainty={"mu": proposal.sigma_mu if proposal.identifiable else None},
+                identifiable={"mu": proposal.identifiable},
                 slope={"mu": proposal.slope}, slope_error={"mu": proposal.slope_error},
                 converged=proposal.converged, reason=proposal.reason,
                 warm_start=dict(cold_particle_steps=cold, warm_particle_steps=warm,
@@ -267,7 +268,7 @@ def _report(args, summary, path):
         print(json.dumps(out))
         return
     u = summary["uncertainty"]["mu"]
-    print(f"mu = {summary['mu']:.6g}" + (f" +- {u:.2g}" if u is not None else "")
+    print(f"mu = {summary['mu']:.6g}" + (f" +- {u:.2g}" if u is not None else " (no error: dV/dmu not resolved)")
           + f"  ({'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']})")
     n = summary["iterations"]
     print(f"{n} iteration{'' if n == 1 else 's'}, {summary['simulations']} simulations, "

@@ -12,6 +12,7 @@ and JSON in experiments/results/flow_rule_fit.{md,json}.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -85,6 +86,11 @@ def recover(mu_true, log):
                 fit_wall_s=sum(e.wall_time for e in evs), wall_s=time.perf_counter() - t0)
 
 
+def _identifiable(r):
+    """The last proposal resolved dV/dmu (secant.Proposal.identifiable, read from its reason)."""
+    return r["sigma_mu"] is not None and not r["reason"].startswith(("dV/dmu not resolved", "one evaluation"))
+
+
 def markdown(results, machine):
     c = CONFIG
     lines = ["# Recovery of mu from synthetic flow-rule data (secant fit)", "",
@@ -101,7 +107,7 @@ def markdown(results, machine):
                        "simulations", "particle-steps", "fit wall s"],
                       [[r["mu_true"], f"{r['fitted']:.4f}", f"{100 * r['error']:+.1f}%",
                         "yes" if abs(r["error"]) <= 0.05 else "no",
-                        "n/a" if r["sigma_mu"] is None else f"{r['sigma_mu']:.3f}",
+                        f"{r['sigma_mu']:.3f}" if _identifiable(r) else "n/a (slope not resolved)",
                         "yes" if r["converged"] else "no", len(r["iterations"]), r["simulations"],
                         f"{r['particle_steps']:.3g}", f"{r['fit_wall_s']:.0f}"] for r in results]), ""]
     for r in results:
@@ -122,7 +128,13 @@ def markdown(results, machine):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--truths", type=float, nargs="+", default=[0.3, 0.7])
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the saved .json")
     args = ap.parse_args()
+    if args.markdown_only:
+        with open(H.results_path("flow_rule_fit.json")) as f:
+            saved = json.load(f)
+        print(H.write_text(H.results_path("flow_rule_fit.md"), markdown(saved["results"], saved["machine"])))
+        return
     from jaxdem.backend import use_cpu_devices
     use_cpu_devices(min(os.cpu_count() or 1, len(FIT_SEEDS) * len(_rows())))
     machine = H.machine_info()

@@ -157,6 +157,7 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
                         "uncertainty", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
+    assert (ref["uncertainty"]["mu"] is None) == (not ref["identifiable"]["mu"])
 
     part = str(tmp_path / "part.h5")
     real = CM.ChuteModel.evaluate
