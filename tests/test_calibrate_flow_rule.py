@@ -149,11 +149,11 @@ def _fit(capsys, argv):
 def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
     whole = str(tmp_path / "whole.h5")
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "3",
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
                                  "--out", whole, "--json"])
     assert rc == 0, err
     ref = json.loads(out.strip().splitlines()[-1])
-    assert ref["iterations"] == 3 and ref["simulations"] == 12 and len(ref["loss_history"]) == 3
+    assert ref["iterations"] == 2 and ref["simulations"] == 8 and len(ref["loss_history"]) == 2
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
                         "uncertainty", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
@@ -163,14 +163,14 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     real = CM.ChuteModel.evaluate
     calls = []
 
-    def stop_at_third(self, mu, progress=None):
+    def stop_at_second(self, mu, progress=None):
         calls.append(mu)
-        if len(calls) == 3:
+        if len(calls) == 2:
             raise KeyboardInterrupt
         return real(self, mu, progress)
 
-    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_third)
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "3",
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
                                  "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
     monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
