@@ -188,6 +188,7 @@ def _flow_rule(args):
         _use_devices(args, fitfile.stored_member_count(args.resume))
         settings, setup, targets, evaluations, summary, read_model = fitfile.read(args.resume)
         path = args.resume
+        _x64(settings)
         if summary is not None:
             print(f"jaxdem calibrate flow-rule: {path} is a finished fit; nothing to resume, the file is left as "
                   "it is (its summary follows)", file=sys.stderr)
@@ -200,7 +201,6 @@ def _flow_rule(args):
         _check_dt(args, setup, settings["start"])
     args.interrupt_hint = (f"; {path} keeps every finished iteration: continue with jaxdem calibrate flow-rule "
                            f"--resume {path}")
-    _x64(settings)
     from .chutes import ChuteModel
     from .secant import fit_mu
     say = (lambda text: None) if args.quiet else (lambda text: print(f"calibrate flow-rule: {text}",
