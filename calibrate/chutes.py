@@ -2,7 +2,8 @@
 one compiled ensemble per height (every seed's pile at each of that height's angles),
 warm-started from the previous evaluation's states.
 
-An evaluation at friction mu sets mu in every member and runs `relax_steps` (the first
+An evaluation at a point (the fitted coefficients: mu, mu_roll) sets them in every
+member and runs `relax_steps` (the first
 evaluation: `develop_steps`, the flow developing from the settled pile) and then
 `average_steps` with `jaxdem.run_chute`; each member's V is the mean of its mean x
 velocity samples over the last `average_steps`, sem_i that mean's error
@@ -39,11 +40,12 @@ from .setup import ChuteSetup
 
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
-    """The predictions at one mu: per target mean_vx (d/tau), sem, steady and the first
-    non-steady member's regime and reason ('' when steady); the simulated particle-steps
-    (mobile grains x steps, all members), simulated tau per member, wall time (s)."""
+    """The predictions at one point (name -> value of the fitted coefficients): per target
+    mean_vx (d/tau), sem, steady and the first non-steady member's regime and reason (''
+    when steady); the simulated particle-steps (mobile grains x steps, all members),
+    simulated tau per member, wall time (s)."""
 
-    mu: float
+    point: dict
     mean_vx: np.ndarray
     sem: np.ndarray
     steady: np.ndarray
@@ -54,21 +56,21 @@ class Evaluation:
     wall_time: float
 
     def to_dict(self) -> dict:
-        return dict(mu=self.mu, mean_vx=self.mean_vx.tolist(), sem=self.sem.tolist(), steady=self.steady.tolist(),
-                    reasons=list(self.reasons), particle_steps=self.particle_steps, simulations=self.simulations,
-                    tau=self.tau, wall_time=self.wall_time)
+        return dict(point=dict(self.point), mean_vx=self.mean_vx.tolist(), sem=self.sem.tolist(),
+                    steady=self.steady.tolist(), reasons=list(self.reasons), particle_steps=self.particle_steps,
+                    simulations=self.simulations, tau=self.tau, wall_time=self.wall_time)
 
     @classmethod
     def from_dict(cls, d) -> "Evaluation":
-        return cls(float(d["mu"]), np.asarray(d["mean_vx"], float), np.asarray(d["sem"], float),
-                   np.asarray(d["steady"], bool), tuple(d["reasons"]), int(d["particle_steps"]),
-                   int(d["simulations"]), float(d["tau"]), float(d["wall_time"]))
+        return cls({k: float(v) for k, v in d["point"].items()}, np.asarray(d["mean_vx"], float),
+                   np.asarray(d["sem"], float), np.asarray(d["steady"], bool), tuple(d["reasons"]),
+                   int(d["particle_steps"]), int(d["simulations"]), float(d["tau"]), float(d["wall_time"]))
 
 
 class ChuteModel:
-    """Steady chute flows at the targets' (theta_deg, h) rows for a friction mu.
+    """Steady chute flows at the targets' (theta_deg, h) rows for given contact coefficients.
 
-    Build it with `ChuteModel.build(targets, setup, mu)` (settles one pile per height and
+    Build it with `ChuteModel.build(targets, setup, start)` (settles one pile per height and
     seed: the cold start) or from a fit's run file (`read`). `members[g]` are the
     `Chute`s of height group g, seed-major over `angles[g]`; `row_of[g][j]` the target
     row member j answers."""
@@ -91,8 +93,14 @@ class ChuteModel:
                          for h in heights]
 
     @classmethod
-    def build(cls, targets, setup: ChuteSetup, mu: float, progress=None) -> "ChuteModel":
+    def build(cls, targets, setup: ChuteSetup, start: dict, progress=None) -> "ChuteModel":
+        """Settles the piles with the material of `setup` at the point `start` (name ->
+        value: mu and/or mu_roll)."""
         heights, angles = cls.groups(targets)
+        material = dict(setup.material)
+        resistance = dict(material.pop("resistance", None) or {})
+        material.update({k: v for k, v in start.items() if k not in resistance})
+        resistance.update({k: v for k, v in start.items() if k in resistance})
         members, settle = [], 0
         for h, angles_h in zip(heights, angles):
             piles = []
@@ -101,7 +109,7 @@ class ChuteModel:
                     progress(f"building the pile h = {h:g} d, seed {seed}")
                 config = CH.ChuteConfig(theta=angles_h[0], height=h, lx=setup.lx, ly=setup.ly, base=setup.base,
                                         polydispersity=setup.polydispersity, seed=seed)
-                pile = CH.build(config, **setup.material, mu=mu, settle_steps=setup.settle_steps)
+                pile = CH.build(config, **material, resistance=resistance, settle_steps=setup.settle_steps)
                 settle += pile.settle_steps * int(np.asarray(pile.state.position).shape[0])
                 piles.append(pile)
             members.append(CH.ensemble_members(piles, angles_h))
@@ -111,8 +119,8 @@ class ChuteModel:
     def n_simulations(self) -> int:
         return sum(len(m) for m in self.members)
 
-    def evaluate(self, mu: float, progress=None) -> Evaluation:
-        """Runs every member at friction mu from its current state (the warm start) and
+    def evaluate(self, point: dict, progress=None) -> Evaluation:
+        """Runs every member at the point (name -> value) from its current state (the warm start) and
         measures; the members keep their final states for the next evaluation."""
         s = self.setup
         lead = s.develop_steps if self.evaluations == 0 else s.relax_steps
@@ -125,8 +133,9 @@ class ChuteModel:
         particle_steps, t0 = 0, time.perf_counter()
         for g, chutes in enumerate(self.members):
             if progress is not None:
-                progress(f"mu = {mu:.6g}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
-            chutes = [dataclasses.replace(c, params=with_parameters(c.params, {"mu": mu})) for c in chutes]
+                at = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
+                progress(f"{at}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
+            chutes = [dataclasses.replace(c, params=with_parameters(c.params, point)) for c in chutes]
             res = run_chute(chutes[0], n_steps, sample_every=s.sample_every, seeds=chutes[1:] or None,
                             average_last=s.average_steps / n_steps)
             series = np.asarray(res["series"]["mean_vx"]).reshape(n_steps // s.sample_every, -1)
@@ -156,7 +165,8 @@ class ChuteModel:
         within = np.asarray([np.mean(np.square(e)) for e in errors])
         spread = np.asarray([np.var(x, ddof=1) if k > 1 else 0.0 for x in values])
         sem = np.sqrt(np.maximum(spread, within) / k)
-        return Evaluation(float(mu), v, sem, steady, tuple(reasons), int(particle_steps), self.n_simulations,
+        return Evaluation({k: float(x) for k, x in point.items()}, v, sem, steady, tuple(reasons), int(particle_steps),
+                          self.n_simulations,
                           n_steps * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
 
     # ------------------------------------------------------------ the run file's part

@@ -4,11 +4,12 @@ point leaves the last complete iteration's file (the fit loses at most the itera
 flight).
 
     /                attrs: job ("calibrate flow-rule"), format (int), settings (JSON: the
-                     fit's options: start, bounds, probe, max_step, memory, max_iterations,
-                     float64), setup (JSON of `chutes.ChuteSetup`), targets (JSON: theta_deg,
-                     h, mean_vx, sigma, source), evaluations (JSON list: one
-                     `chutes.Evaluation.to_dict` per iteration), and summary (JSON of the
-                     --json object) once the fit has ended.
+                     fit's options: fit (the fitted names), start (name -> value), bounds,
+                     probe, max_step, memory, max_iterations, float64), setup (JSON of
+                     `chutes.ChuteSetup`), targets (JSON: theta_deg, h, mean_vx, sigma,
+                     source), evaluations (JSON list: one `chutes.Evaluation.to_dict` per
+                     iteration), and summary (JSON of the --json object) once the fit has
+                     ended.
     /members         the members' scenes, params, configs and states per height group
                      (`chutes.ChuteModel.write`): the warm start of the next iteration.
 """
@@ -21,7 +22,7 @@ import h5py
 import numpy as np
 
 JOB = "calibrate flow-rule"
-FORMAT = 1
+FORMAT = 2  # 2: several fitted coefficients (1: mu alone)
 
 
 def write(path, settings: dict, setup, targets, model, evaluations, summary=None):
@@ -64,7 +65,8 @@ def check(path, option="--resume"):
     if attrs.get("job") != JOB:
         raise ValueError(f"{option} {path}: not a run file of jaxdem {JOB} (job {attrs.get('job')!r})")
     if int(attrs.get("format", 0)) != FORMAT:
-        raise ValueError(f"{option} {path}: run file format {attrs.get('format')}, this version reads {FORMAT}")
+        raise ValueError(f"{option} {path}: run file format {attrs.get('format')}, this version reads {FORMAT} "
+                         "(start the fit again)")
 
 
 def member_count(h, n_seeds: int) -> int:

@@ -1,5 +1,5 @@
-"""`jaxdem calibrate flow-rule`: friction mu fitted to steady chute-flow data (theta, h,
-mean_vx) by a derivative-free secant fit (`secant`) through ensembles of chutes
+"""`jaxdem calibrate flow-rule`: friction mu and/or rolling friction mu_roll fitted to steady
+chute-flow data (theta, h, mean_vx) by a derivative-free secant fit (`secant`) through ensembles of chutes
 (`chutes`), checkpointed every iteration in a run file (`fitfile`) that `--resume`
 continues. Every option and the target table are checked before any simulation."""
 from __future__ import annotations
@@ -9,19 +9,19 @@ import math
 import os
 import sys
 
-from jaxdem.app.cli import _real, _seeds, _whole
+from jaxdem.app.cli import _material, _material_arguments, _real, _seeds, _whole
 
 # the options a resumed fit takes from the command line; the rest is the run file's
 RESUME_OPTIONS = ("--resume", "--json", "--quiet", "--plot", "--devices")
-FIT_NAMES = ("mu",)
-NOT_YET = {"gamma_n": "gamma_n needs restitution targets beside the flows (calibrate restitution fits it alone)",
-           "mu_roll": "rolling resistance is not yet part of the chute scene's fit", "k_n": None}
+FIT_NAMES = ("mu", "mu_roll")
+NOT_YET = {"gamma_n": "gamma_n needs restitution targets beside the flows (calibrate restitution fits it alone)"}
 
 
 def add_flow_rule(kinds, formatter):
     f = kinds.add_parser("flow-rule", formatter_class=formatter,
-                         help="mu from steady chute flows: mean velocity against tilt and layer thickness",
-                         description="Fit the friction coefficient mu to steady chute-flow data (the mean x "
+                         help="mu, mu_roll from steady chute flows: mean velocity against tilt and layer thickness",
+                         description="Fit the friction coefficient mu, the rolling friction mu_roll (with "
+                                     "--rolling sds), or both, to steady chute-flow data (the mean x "
                                      "velocity of layers of thickness h at tilt theta) by a secant fit through "
                                      "ensembles of simulated chutes, warm-started from iteration to iteration. "
                                      "Derivative-free: no gradient estimator of steady V has passed its "
@@ -29,8 +29,11 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--data", default=None, metavar="CSV",
                    help="columns theta_deg, h, mean_vx and optional sigma (degrees, d, d/tau); required unless "
                         "--resume")
-    f.add_argument("--fit", default="mu", help="fitted parameters (mu only, for now)")
-    f.add_argument("--init", default="mu=0.5", help="start value, name=value (mu in the --bounds)")
+    f.add_argument("--fit", default="mu", help="fitted coefficients: mu, mu_roll (needs --rolling sds) or mu,mu_roll; "
+                                                "the others keep their option's value")
+    f.add_argument("--init", default=None,
+                   help="start values, name=value[,name=value] of fitted names, in the --bounds (default: the "
+                        "--mu, --mu-roll values; mu 0.5)")
     f.add_argument("--lx", type=_real(3.5), default=10.0, help="box length along the flow (d), >= 3.5")
     f.add_argument("--ly", type=_real(3.5), default=5.0, help="box width (d), >= 3.5")
     f.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough", help="chute base")
@@ -38,17 +41,8 @@ def add_flow_rule(kinds, formatter):
                    help="diameters uniform in [1-p, 1+p], 0 <= p < 0.5")
     f.add_argument("--seeds", type=_seeds, default=[0, 1],
                    help="pile seeds: every target runs on each; their spread is the prediction's error")
-    f.add_argument("--model", choices=["hooke", "hertz", "hertz_lammps"], default="hooke", help="normal force law")
-    f.add_argument("--k-n", type=_real(0.0, low_open=True), default=2e5, help="normal stiffness (mg/d), > 0")
-    f.add_argument("--gamma-n", type=_real(0.0), default=50.0, help="normal damping rate (1/tau), >= 0")
-    f.add_argument("--k-t", type=_real(0.0), default=None, help="tangential stiffness (mg/d), >= 0 (default 2/7 k_n)")
-    f.add_argument("--gamma-t", type=_real(0.0), default=0.0, help="tangential damping rate (1/tau), >= 0")
-    f.add_argument("--dt", type=_real(0.0, low_open=True), default=2e-4,
-                   help="time step (tau), > 0; refused above t_c/5 unless --force")
-    f.add_argument("--integrator", choices=["extrapolated", "lammps"], default="extrapolated")
-    f.add_argument("--limit-damping", action="store_true", help="clamp F_n >= 0 (LAMMPS limit_damping)")
+    _material_arguments(f, 2e-4)  # the contact law, --float64, --json
     f.add_argument("--force", action="store_true", help="accept dt > t_c/5")
-    f.add_argument("--float64", action="store_true", help="double precision")
     f.add_argument("--settle-steps", type=_whole(0), default=100_000, help="bound on each pile's settling run")
     f.add_argument("--develop-steps", type=_whole(1), default=200_000,
                    help="first iteration: steps of flow from the settled pile before the averaging")
@@ -57,9 +51,12 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--average-steps", type=_whole(1), default=100_000,
                    help="steps averaged for each member's mean_vx, at least 10 --sample-every")
     f.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per series sample")
-    f.add_argument("--probe", type=_real(0.0, low_open=True), default=0.1, help="first step of mu, > 0")
-    f.add_argument("--max-step", type=_real(0.0, low_open=True), default=0.2, help="largest step of mu, > 0")
-    f.add_argument("--bounds", default="0.02,2.0", help="lowest,highest mu, 0 <= lowest < highest")
+    f.add_argument("--probe", type=_real(0.0, low_open=True), default=0.1,
+                   help="first step of each fitted coefficient, > 0")
+    f.add_argument("--max-step", type=_real(0.0, low_open=True), default=0.2,
+                   help="largest step of any fitted coefficient, > 0")
+    f.add_argument("--bounds", default="0.02,2.0",
+                   help="lowest,highest value of every fitted coefficient, 0 <= lowest < highest")
     f.add_argument("--max-iterations", type=_whole(1), default=8, help="evaluations of the ensemble, >= 1")
     f.add_argument("--devices", type=_whole(1), default=None,
                    help="XLA CPU devices the members run on (default: one per core, at most one per member)")
@@ -70,7 +67,6 @@ def add_flow_rule(kinds, formatter):
                         "--devices apply)")
     f.add_argument("--plot", action="store_true", help="write PNG figures beside the run file")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    f.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     f.set_defaults(func=_flow_rule)
 
 
@@ -91,18 +87,44 @@ def _options_given(argv):
     return [flag for dest, flag in flags.items() if getattr(given, dest, marker) is not marker]
 
 
-def _start(args):
-    name, _, value = args.init.partition("=")
-    if name.strip() != "mu" or not value:
-        raise ValueError(f"--init must be mu=VALUE (the fitted parameter), got {args.init!r}")
-    try:
-        mu = float(value)
-    except ValueError:
-        raise ValueError(f"--init: {value!r} is not a number") from None
+def _fitted(args):
+    """The fitted names of --fit, in its order (checked)."""
+    fit = [n.strip() for n in args.fit.split(",") if n.strip()]
+    for n in fit:
+        if n not in FIT_NAMES:
+            why = NOT_YET.get(n) or "not a coefficient a flow-rule fit takes"
+            raise ValueError(f"--fit {n}: {why}; fit {', '.join(FIT_NAMES)}")
+    if not fit or len(set(fit)) != len(fit):
+        raise ValueError(f"--fit: give each of {', '.join(FIT_NAMES)} at most once, got {args.fit!r}")
+    if "mu_roll" in fit and args.rolling is None:
+        raise ValueError("--fit mu_roll needs rolling resistance: --rolling sds with --k-roll, --gamma-roll")
+    return fit
+
+
+def _start(args, fit):
+    """The start point (name -> value) from --init, else the fitted names' options."""
     lo, hi = _bounds(args)
-    if not (math.isfinite(mu) and lo <= mu <= hi):
-        raise ValueError(f"--init mu must be in the --bounds [{lo:g}, {hi:g}], got {value}")
-    return mu
+    given = {}
+    for item in [] if args.init is None else args.init.split(","):
+        name, _, value = item.partition("=")
+        name = name.strip()
+        if name not in fit or not value or name in given:
+            raise ValueError(f"--init must be name=VALUE[,name=VALUE] of the fitted {', '.join(fit)}, each once, "
+                             f"got {args.init!r}")
+        try:
+            given[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--init {name}: {value!r} is not a number") from None
+    start = {}
+    for name in fit:
+        option = getattr(args, name)
+        value = given.get(name, 0.5 if name == "mu" and option is None else option)
+        if value is None:
+            raise ValueError(f"--fit {name} needs a start value: --init {name}=VALUE or --{name.replace('_', '-')}")
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise ValueError(f"--init {name} must be in the --bounds [{lo:g}, {hi:g}], got {value:g}")
+        start[name] = value
+    return start
 
 
 def _bounds(args):
@@ -125,15 +147,13 @@ def _checks(args):
     from .targets import FlowRuleTargets
     if args.data is None:
         raise ValueError("--data CSV is required (or --resume FILE)")
-    fit = [n.strip() for n in args.fit.split(",") if n.strip()]
-    for n in fit:
-        if n not in FIT_NAMES:
-            why = NOT_YET.get(n) or "not a parameter a flow-rule fit takes"
-            raise ValueError(f"--fit {n}: {why}; fit mu")
-    if fit != ["mu"]:
-        raise ValueError(f"--fit: give mu once, got {args.fit!r}")
+    if args.frictionless:
+        raise ValueError("--frictionless: a flow-rule fit needs friction (it fits mu or mu_roll on rotating grains)")
+    fit = _fitted(args)
     lo, hi = _bounds(args)
-    start = _start(args)
+    start = _start(args, fit)
+    if "mu_roll" in start and args.mu_roll is None:
+        args.mu_roll = start["mu_roll"]  # the fitted value rules; --rolling sds needs one
     for option, steps in (("--develop-steps", args.develop_steps), ("--relax-steps", args.relax_steps),
                           ("--average-steps", args.average_steps)):
         if steps % args.sample_every:
@@ -147,15 +167,13 @@ def _checks(args):
                          "velocity of flowing layers only, h_stop is not fitted yet (remove those rows)")
     targets.check_unique()
     _check_out(args.out, args.overwrite)
-    material = dict(k_n=args.k_n, gamma_n=args.gamma_n, k_t=args.k_t, gamma_t=args.gamma_t, dt=args.dt,
-                    friction=True, limit_damping=args.limit_damping, integrator=args.integrator, normal=args.model,
-                    force_dt=args.force)
+    material = dict(_material(args), normal=args.model, force_dt=args.force)
     setup = ChuteSetup(lx=args.lx, ly=args.ly, base=args.base, polydispersity=args.polydispersity,
                        seeds=tuple(args.seeds), material=material, settle_steps=args.settle_steps,
                        develop_steps=args.develop_steps, relax_steps=args.relax_steps,
                        average_steps=args.average_steps, sample_every=args.sample_every)
-    settings = dict(start=start, bounds=[lo, hi], probe=args.probe, max_step=args.max_step, memory=3,
-                    max_iterations=args.max_iterations, float64=args.float64)
+    settings = dict(fit=fit, start=start, bounds=[lo, hi], probe=args.probe, max_step=args.max_step,
+                    memory=len(fit) + 2, max_iterations=args.max_iterations, float64=args.float64)
     return targets, setup, settings
 
 
@@ -169,7 +187,10 @@ def _x64(settings):
 
 def _check_dt(args, setup, start):
     from jaxdem.app.cli import _check_time_step
-    _check_time_step(args, dict(setup.material, mu=start, resistance={}, rolling=None, twisting=None))
+    material = dict(setup.material)
+    resistance = dict(material["resistance"], **{k: v for k, v in start.items() if k in material["resistance"]})
+    _check_time_step(args, dict(material, **{k: v for k, v in start.items() if k not in resistance},
+                                resistance=resistance))
 
 
 # ---------------------------------------------------------------- the job
@@ -202,7 +223,7 @@ def _flow_rule(args):
     args.interrupt_hint = (f"; {path} keeps every finished iteration: continue with jaxdem calibrate flow-rule "
                            f"--resume {path}")
     from .chutes import ChuteModel
-    from .secant import fit_mu
+    from .secant import fit
     say = (lambda text: None) if args.quiet else (lambda text: print(f"calibrate flow-rule: {text}",
                                                                        file=sys.stderr))
     if resumed:
@@ -211,18 +232,17 @@ def _flow_rule(args):
     else:
         model = ChuteModel.build(targets, setup, settings["start"], progress=say)
         fitfile.write(path, settings, setup, targets, model, evaluations)
-    step_options = dict(probe=settings["probe"], max_step=settings["max_step"], bounds=tuple(settings["bounds"]),
-                        memory=settings["memory"])
+    step_options = _step_options(settings)
 
     def progress(k, ev, proposal):
         n_steady = int(ev.steady.sum())
-        say(f"iteration {k}: mu = {ev.mu:.6g}  loss {proposal.loss:.4g}  steady {n_steady}/{len(ev.steady)}  "
-            f"{ev.wall_time:.0f} s  -> next mu {proposal.next_mu:.6g} ({proposal.reason})")
+        say(f"iteration {k}: {_point(ev.point)}  loss {proposal.loss:.4g}  steady {n_steady}/{len(ev.steady)}  "
+            f"{ev.wall_time:.0f} s  -> next {_point(proposal.next_point)} ({proposal.reason})")
 
     def checkpoint(evs, proposal):
         fitfile.write(path, settings, setup, targets, model, evs)
 
-    evaluations, proposal = fit_mu(model, settings["start"], targets.mean_vx, targets.sigma,
+    evaluations, proposal = fit(model, settings["start"], targets.mean_vx, targets.sigma,
                                    max_iterations=settings["max_iterations"], history=evaluations,
                                    checkpoint=checkpoint, progress=progress, **step_options)
     summary = summarize(targets, model, evaluations, proposal, settings)
@@ -230,10 +250,22 @@ def _flow_rule(args):
     return _report(args, summary, path)
 
 
+def _step_options(settings) -> dict:
+    return dict(names=tuple(settings["fit"]), probe=settings["probe"], max_step=settings["max_step"],
+                bounds=tuple(settings["bounds"]), memory=settings["memory"])
+
+
+def _point(point) -> str:
+    return ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
+
+
 def summarize(targets, model, evaluations, proposal, settings) -> dict:
-    """The --json object (keys are a contract)."""
+    """The --json object (keys are a contract): each fitted name's last value and its
+    `<name>_history`, and per name `uncertainty` (None unless identifiable),
+    `identifiable`, `slope`, `slope_error`."""
     last = evaluations[-1]
     sigma = targets.sigma
+    names = settings["fit"]
     predicted = [dict(theta_deg=float(t), h=float(h), mean_vx=float(v), sem=float(e), steady=bool(st),
                       measured=float(m), sigma=None if sigma is None or math.isnan(sigma[r]) else float(sigma[r]),
                       reason=why or None)
@@ -243,17 +275,17 @@ def summarize(targets, model, evaluations, proposal, settings) -> dict:
     cold = model.settle_particle_steps + evaluations[0].particle_steps
     warm = evaluations[1].particle_steps if len(evaluations) > 1 else None
     from .secant import secant_step
-    losses = [secant_step(evaluations[:k + 1], targets.mean_vx, sigma, probe=settings["probe"],
-                          max_step=settings["max_step"], bounds=tuple(settings["bounds"]),
-                          memory=settings["memory"]).loss for k in range(len(evaluations))]
-    return dict(mu=last.mu, fit=["mu"], method="secant", iterations=len(evaluations),
+    losses = [secant_step(evaluations[:k + 1], targets.mean_vx, sigma, **_step_options(settings)).loss
+              for k in range(len(evaluations))]
+    per_name = lambda d: {n: None if d is None else d[n] for n in names}
+    return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", iterations=len(evaluations),
                 simulations=sum(e.simulations for e in evaluations),
                 particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evaluations),
-                loss_history=losses, mu_history=[e.mu for e in evaluations], predicted=predicted,
-                uncertainty={"mu": proposal.sigma_mu if proposal.identifiable else None},
-                identifiable={"mu": proposal.identifiable},
-                slope={"mu": proposal.slope}, slope_error={"mu": proposal.slope_error},
-                converged=proposal.converged, reason=proposal.reason,
+                loss_history=losses, **{f"{n}_history": [e.point[n] for e in evaluations] for n in names},
+                predicted=predicted,
+                uncertainty={n: proposal.sigma[n] if proposal.identifiable[n] else None for n in names},
+                identifiable=dict(proposal.identifiable), slope=per_name(proposal.slope),
+                slope_error=per_name(proposal.slope_error), converged=proposal.converged, reason=proposal.reason,
                 warm_start=dict(cold_particle_steps=cold, warm_particle_steps=warm,
                                 saved_fraction=None if warm is None else 1.0 - warm / cold),
                 wall_time=sum(e.wall_time for e in evaluations), start=settings["start"])
@@ -267,9 +299,10 @@ def _report(args, summary, path):
     if args.json:
         print(json.dumps(out))
         return
-    u = summary["uncertainty"]["mu"]
-    print(f"mu = {summary['mu']:.6g}" + (f" +- {u:.2g}" if u is not None else " (no error: dV/dmu not resolved)")
-          + f"  ({'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']})")
+    for name in summary["fit"]:
+        u = summary["uncertainty"][name]
+        print(f"{name} = {summary[name]:.6g}" + (f" +- {u:.2g}" if u is not None else " (no error: not identifiable)"))
+    print(f"{'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']}")
     n = summary["iterations"]
     print(f"{n} iteration{'' if n == 1 else 's'}, {summary['simulations']} simulations, "
           f"{summary['particle_steps']:.3g} particle-steps, {summary['wall_time']:.0f} s")

@@ -1,6 +1,7 @@
 """PNG figures of a fit result (matplotlib, Agg): the loss per iteration, the fitted
 curve against the data, and the loss with its gradient along each fitted parameter; for
-a flow-rule fit, mean_vx against theta (data and fit) and mu and loss per iteration.
+a flow-rule fit, mean_vx against theta (data and fit) and the fitted coefficients and loss
+per iteration.
 `plot_result_file` is what `jaxdem plot` calls for a saved result (`jaxdem.plotters`
 entry point); it returns None for files that are not fit results, having imported
 nothing heavy (numpy, matplotlib and the engine only when it draws)."""
@@ -122,8 +123,8 @@ def plot_result_file(path: str, out_dir=None):
 
 def plot_flow_rule(summary: dict, stem: str) -> list:
     """A flow-rule fit's figures: stem_vx.png (mean_vx against theta per h: data with
-    their sigma, predictions at the fitted mu with their sem) and stem_mu.png (mu and
-    loss per iteration). Returns their paths."""
+    their sigma, predictions at the fitted point with their sem) and stem_iterations.png
+    (each fitted coefficient and the loss per iteration). Returns their paths."""
     import numpy as np
 
     from jaxdem.app.plot import pyplot
@@ -139,16 +140,20 @@ def plot_flow_rule(summary: dict, stem: str) -> list:
         ax.errorbar(t, [r["mean_vx"] for r in sel], yerr=[r["sem"] for r in sel], fmt="x-", color=color,
                     label=f"fit, h = {h:g} d")
     ax.set(xlabel="theta (deg)", ylabel="mean_vx (d/tau)",
-           title=f"mu = {summary['mu']:.4g}: {'converged' if summary['converged'] else 'not converged'}")
+           title=f"{', '.join(f'{n} = {summary[n]:.4g}' for n in summary['fit'])}: "
+                 f"{'converged' if summary['converged'] else 'not converged'}")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    paths = [f"{stem}_vx.png", f"{stem}_mu.png"]
+    paths = [f"{stem}_vx.png", f"{stem}_iterations.png"]
     fig.savefig(paths[0], dpi=120)
     plt.close(fig)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2))
-    k = np.arange(1, len(summary["mu_history"]) + 1)
-    a1.plot(k, summary["mu_history"], "k.-")
-    a1.set(xlabel="iteration", ylabel="mu")
+    names = summary["fit"]
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(4 * (len(names) + 1), 3.2))
+    k = np.arange(1, summary["iterations"] + 1)
+    for ax, n in zip(axes, names):
+        ax.plot(k, summary[f"{n}_history"], "k.-")
+        ax.set(xlabel="iteration", ylabel=n)
+    a2 = axes[-1]
     a2.semilogy(k, np.maximum(summary["loss_history"], 1e-300), "k.-")
     a2.set(xlabel="iteration", ylabel="loss (mean weighted r^2)")
     fig.tight_layout()

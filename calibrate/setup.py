@@ -69,8 +69,8 @@ def material_names(setup: ImpactSetup) -> tuple:
 @dataclasses.dataclass(frozen=True)
 class ChuteSetup:
     """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
-    seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments,
-    friction's mu excepted), and the run lengths in steps (multiples of sample_every)."""
+    seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
+    a fit's start point overrides the fitted ones), and the run lengths in steps (multiples of sample_every)."""
 
     lx: float = 10.0
     ly: float = 5.0

@@ -47,38 +47,41 @@ def synthetic_targets(mu):
     from calibrate.targets import FlowRuleTargets
     rows = _rows()
     probe = FlowRuleTargets([t for t, _ in rows], [h for _, h in rows], np.ones(len(rows)), source="synthetic")
-    model = ChuteModel.build(probe, _setup(TARGET_SEEDS, CONFIG["target_develop_steps"]), mu)
-    ev = model.evaluate(mu)
+    model = ChuteModel.build(probe, _setup(TARGET_SEEDS, CONFIG["target_develop_steps"]), {"mu": mu})
+    ev = model.evaluate({"mu": mu})
     return FlowRuleTargets(probe.theta_deg, probe.h, ev.mean_vx, ev.sem, source=f"synthetic mu = {mu:g}"), ev, model
 
 
 def recover(mu_true, log):
     from calibrate.chutes import ChuteModel
-    from calibrate.secant import fit_mu
+    from calibrate.secant import fit
     t0 = time.perf_counter()
     targets, truth_ev, truth_model = synthetic_targets(mu_true)
     log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
         f"{np.round(targets.sigma, 4).tolist()}, steady {truth_ev.steady.tolist()} ({time.perf_counter() - t0:.0f} s)")
     c = CONFIG
-    model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), c["start"])
+    model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), {"mu": c["start"]})
     iterations = []
 
     def progress(k, ev, p):
-        iterations.append(dict(iteration=k, mu=ev.mu, loss=p.loss, steady=int(ev.steady.sum()),
-                               mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_mu,
-                               step=p.step, sigma_mu=p.sigma_mu, reason=p.reason, wall_s=ev.wall_time,
+        iterations.append(dict(iteration=k, mu=ev.point["mu"], loss=p.loss, steady=int(ev.steady.sum()),
+                               mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_point["mu"],
+                               step=p.step and p.step["mu"], sigma_mu=p.sigma and p.sigma["mu"], reason=p.reason,
+                               wall_s=ev.wall_time,
                                particle_steps=ev.particle_steps))
-        log(f"  iteration {k}: mu = {ev.mu:.4f}, loss {p.loss:.3g}, steady {int(ev.steady.sum())}/{len(ev.steady)}"
-            f", next {p.next_mu:.4f} ({p.reason}) [{ev.wall_time:.0f} s]")
+        log(f"  iteration {k}: mu = {ev.point['mu']:.4f}, loss {p.loss:.3g}, "
+            f"steady {int(ev.steady.sum())}/{len(ev.steady)}, next {p.next_point['mu']:.4f} ({p.reason}) "
+            f"[{ev.wall_time:.0f} s]")
 
-    evs, p = fit_mu(model, c["start"], targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
+    evs, p = fit(model, {"mu": c["start"]}, targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
                     progress=progress, probe=c["probe"], max_step=c["max_step"])
-    fitted = evs[-1].mu
+    fitted = evs[-1].point["mu"]
     return dict(mu_true=mu_true, targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
                                               mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
                                               steady=truth_ev.steady.tolist(), reasons=list(truth_ev.reasons)),
                 target_particle_steps=truth_model.settle_particle_steps + truth_ev.particle_steps,
-                fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma_mu, converged=p.converged,
+                fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma and p.sigma["mu"],
+                converged=p.converged,
                 reason=p.reason, iterations=iterations, simulations=sum(e.simulations for e in evs),
                 particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evs),
                 cold_particle_steps=model.settle_particle_steps + evs[0].particle_steps,

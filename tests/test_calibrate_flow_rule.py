@@ -7,6 +7,7 @@ its solution), its verdicts on evaluations that lack each piece of evidence, and
 chute job end to end on a pile of ~100 grains: an interrupted fit resumed from its run
 file gives the uninterrupted fit's numbers bit for bit.
 """
+import dataclasses
 import json
 import math
 import os
@@ -16,7 +17,7 @@ import pytest
 
 from calibrate import chutes as CM
 from calibrate.chutes import Evaluation
-from calibrate.secant import fit_mu, secant_step
+from calibrate.secant import MAX_VARIANCE_INFLATION, fit, secant_step
 from calibrate.targets import FlowRuleTargets, TargetError
 from jaxdem.app.cli import main
 
@@ -62,7 +63,7 @@ def test_flow_rule_csv_reads_flow_and_h_stop_rows_apart(tmp_path):
 # ---------------------------------------------------------------- the secant fit
 def _ev(mu, v, sem, steady=True):
     n = len(v)
-    return Evaluation(mu, np.asarray(v, float), np.full(n, sem), np.full(n, steady),
+    return Evaluation({"mu": mu}, np.asarray(v, float), np.full(n, sem), np.full(n, steady),
                       tuple("" if steady else "seed 0: transient (short)" for _ in range(n)), 1, n, 1.0, 0.0)
 
 
@@ -72,9 +73,9 @@ A, B = np.array([2.0, 3.0, 1.5]), np.array([-2.0, -3.5, -1.0])  # V_t = A_t + B_
 def test_first_step_is_a_probe_towards_more_friction_where_the_flow_is_too_fast():
     target = A + B * 0.4
     p = secant_step([_ev(0.3, A + B * 0.3, 0.01)], target, probe=0.1)  # too fast at 0.3
-    assert p.next_mu == pytest.approx(0.4) and p.step is None and not p.converged and not p.identifiable
+    assert p.next_point["mu"] == pytest.approx(0.4) and p.step is None and not p.converged and not p.identifiable["mu"]
     p = secant_step([_ev(0.5, A + B * 0.5, 0.01)], target, probe=0.1)  # too slow at 0.5
-    assert p.next_mu == pytest.approx(0.4)
+    assert p.next_point["mu"] == pytest.approx(0.4)
 
 
 def test_secant_step_on_a_linear_model_lands_on_the_least_squares_solution():
@@ -84,31 +85,31 @@ def test_secant_step_on_a_linear_model_lands_on_the_least_squares_solution():
     p = secant_step(evs, target, sigma, max_step=1.0)
     w = 1.0 / (np.nan_to_num(sigma) ** 2 + 0.02 ** 2)
     best = np.sum(w * B * (target - A)) / np.sum(w * B * B)  # argmin sum w (A + B mu - target)^2
-    assert p.next_mu == pytest.approx(best, rel=1e-12)
-    assert p.sigma_mu == pytest.approx(1.0 / math.sqrt(np.sum(w * B * B)), rel=1e-12)
-    assert p.slope == pytest.approx(np.mean(B), rel=1e-12)  # equal errors: the plain mean of the slopes
+    assert p.next_point["mu"] == pytest.approx(best, rel=1e-12)
+    assert p.sigma["mu"] == pytest.approx(1.0 / math.sqrt(np.sum(w * B * B)), rel=1e-12)
+    assert p.slope["mu"] == pytest.approx(np.mean(B), rel=1e-12)  # equal errors: the plain mean of the slopes
     assert p.loss == pytest.approx(np.mean(w * (A + B * 0.5 - target) ** 2), rel=1e-12)
-    assert p.identifiable and not p.converged  # 0.5 is many sigma_mu from the solution
+    assert p.identifiable["mu"] and not p.converged  # 0.5 is many sigma_mu from the solution
     at = secant_step(evs + [_ev(best, A + B * best, 0.02)], target, sigma)
-    assert at.converged and abs(at.step) < 1e-9, at.reason
+    assert at.converged and abs(at.step["mu"]) < 1e-9, at.reason
 
 
 def test_converged_is_withheld_without_steady_flow_or_a_resolved_slope():
     target = A + B * 0.4
     evs = [_ev(0.3, A + B * 0.3, 0.02), _ev(0.4, A + B * 0.4, 0.02, steady=False)]
     p = secant_step(evs, target)
-    assert p.identifiable and abs(p.step) < 1e-9 and not p.converged and "not steady" in p.reason
+    assert p.identifiable["mu"] and abs(p.step["mu"]) < 1e-9 and not p.converged and "not steady" in p.reason
     flat = [_ev(0.3, A, 0.5), _ev(0.4, A + 0.01, 0.5)]  # slope 0.1 +- 7: not resolved
     p = secant_step(flat, A)
-    assert not p.identifiable and not p.converged and "not resolved" in p.reason
+    assert not p.identifiable["mu"] and not p.converged and "not resolved" in p.reason
 
 
 def test_steps_are_capped_and_kept_in_bounds():
     target = A + B * 1.9
     p = secant_step([_ev(0.3, A + B * 0.3, 0.01), _ev(0.4, A + B * 0.4, 0.01)], target, max_step=0.2)
-    assert p.next_mu == pytest.approx(0.6) and "capped at 0.2" in p.reason
+    assert p.next_point["mu"] == pytest.approx(0.6) and "capped at 0.2" in p.reason
     p = secant_step([_ev(1.9, A + B * 1.9, 0.01), _ev(2.0, A + B * 2.0, 0.01)], A + B * 2.5, bounds=(0.02, 2.0))
-    assert p.next_mu == 2.0 and "held at its bound" in p.reason and not p.converged
+    assert p.next_point["mu"] == 2.0 and "held at its bound" in p.reason and not p.converged
 
 
 class _Noisy:
@@ -117,21 +118,108 @@ class _Noisy:
     def __init__(self, sem, slope=B):
         self.sem, self.slope, self.rng = sem, slope, np.random.default_rng(5)
 
-    def evaluate(self, mu):
+    def evaluate(self, point):
+        mu = point["mu"]
         return _ev(mu, A + self.slope * mu + self.rng.normal(0.0, self.sem, 3), self.sem)
 
 
 def test_fit_recovers_mu_within_its_error_and_says_converged():
     truth = 0.62
-    evs, p = fit_mu(_Noisy(0.01), 0.5, A + B * truth, max_iterations=10)
+    evs, p = fit(_Noisy(0.01), {"mu": 0.5}, A + B * truth, max_iterations=10)
     assert p.converged, p.reason
-    assert abs(evs[-1].mu - truth) < 3 * p.sigma_mu + 1e-3, (evs[-1].mu, p.sigma_mu)
+    assert abs(evs[-1].point["mu"] - truth) < 3 * p.sigma["mu"] + 1e-3, (evs[-1].mu, p.sigma["mu"])
     assert len(evs) <= 6
 
 
 def test_fit_of_data_that_do_not_depend_on_mu_is_never_converged():
-    evs, p = fit_mu(_Noisy(0.05, slope=np.zeros(3)), 0.5, A + 0.2, max_iterations=5)
-    assert len(evs) == 5 and not p.converged and not p.identifiable
+    evs, p = fit(_Noisy(0.05, slope=np.zeros(3)), {"mu": 0.5}, A + 0.2, max_iterations=5)
+    assert len(evs) == 5 and not p.converged and not p.identifiable["mu"]
+
+
+# two coefficients: V_t = A_t + B_t mu + C_t mu_roll (C not parallel to B)
+C = np.array([-0.5, -3.0, -2.0])
+TWO = ("mu", "mu_roll")
+
+
+def _ev2(mu, mu_roll, sem, slope_roll=C, steady=True):
+    ev = _ev(mu, A + B * mu + slope_roll * mu_roll, sem, steady)
+    return Evaluation({"mu": mu, "mu_roll": mu_roll}, *dataclasses.astuple(ev)[1:])
+
+
+def test_two_coefficients_are_probed_one_after_the_other():
+    target = A + B * 0.4 + C * 0.2
+    p = secant_step([_ev2(0.3, 0.1, 0.01)], target, names=TWO, probe=0.1)  # too fast: more resistance
+    assert p.next_point == pytest.approx({"mu": 0.4, "mu_roll": 0.1}) and not p.converged
+    p = secant_step([_ev2(0.3, 0.1, 0.01), _ev2(0.4, 0.1, 0.01)], target, names=TWO, probe=0.1)
+    assert p.next_point == pytest.approx({"mu": 0.4, "mu_roll": 0.2}) and p.step is None
+    assert "dV/dmu_roll not measured yet" in p.reason
+
+
+def test_two_coefficient_step_lands_on_the_least_squares_solution():
+    sigma = np.array([0.05, 0.1, 0.08])
+    target = A + B * 0.45 + C * 0.25 + np.array([0.02, -0.03, 0.01])
+    evs = [_ev2(0.3, 0.1, 0.02), _ev2(0.4, 0.1, 0.02), _ev2(0.4, 0.2, 0.02)]
+    p = secant_step(evs, target, sigma, names=TWO, max_step=1.0)
+    w = 1.0 / (sigma ** 2 + 0.02 ** 2)
+    J = np.stack([B, C], axis=1)
+    info = J.T @ (w[:, None] * J)
+    best = np.linalg.solve(info, J.T @ (w * (target - A)))  # argmin sum w (A + J p - target)^2
+    cov = np.linalg.inv(info)
+    assert [p.next_point[n] for n in TWO] == pytest.approx(best.tolist(), rel=1e-10)
+    assert [p.sigma[n] for n in TWO] == pytest.approx(np.sqrt(np.diag(cov)).tolist(), rel=1e-10)
+    assert p.slope == pytest.approx({"mu": np.mean(B), "mu_roll": np.mean(C)}, rel=1e-10)
+    assert all(p.identifiable.values()) and not p.converged
+    at = secant_step(evs + [_ev2(*best, 0.02)], target, sigma, names=TWO)
+    assert at.converged and max(abs(x) for x in at.step.values()) < 1e-9, at.reason
+
+
+def test_coefficients_that_act_alike_are_not_identifiable():
+    """C nearly parallel to B: the flows cannot tell mu from mu_roll. Each slope is
+    resolved, but the variances are inflated far beyond MAX_VARIANCE_INFLATION, so
+    neither is identifiable and the fit is not converged even on the data's own line."""
+    alike = 0.5 * B + np.array([0.01, -0.01, 0.0])
+    target = A + B * 0.4 + alike * 0.2
+    evs = [_ev2(0.3, 0.1, 0.01, alike), _ev2(0.4, 0.1, 0.01, alike), _ev2(0.4, 0.2, 0.01, alike),
+           _ev2(0.4, 0.2, 0.01, alike)]
+    p = secant_step(evs, target, names=TWO)
+    assert not any(p.identifiable.values()) and not p.converged
+    assert "not told apart" in p.reason and all(abs(p.slope[n]) > 2 * p.slope_error[n] for n in TWO)
+    inflation = 1.0 / (1.0 - np.dot(B, alike) ** 2 / (np.dot(B, B) * np.dot(alike, alike)))  # 1 / (1 - rho^2)
+    assert inflation > 100 * MAX_VARIANCE_INFLATION
+
+
+def test_a_combination_the_targets_do_not_see_is_not_stepped_along():
+    """C = 0.5 B: V depends on mu + 0.5 mu_roll alone. The step moves along (1, 0.5) only,
+    onto the least-squares value of that combination, and nothing is identifiable."""
+    target = A + B * 0.45
+    evs = [_ev2(0.3, 0.1, 0.01, 0.5 * B), _ev2(0.4, 0.1, 0.01, 0.5 * B), _ev2(0.4, 0.2, 0.01, 0.5 * B)]
+    p = secant_step(evs, target, names=TWO, max_step=1.0)
+    d = np.array([p.step["mu"], p.step["mu_roll"]])
+    assert abs(d[0] * 0.5 - d[1]) < 1e-9 * abs(d).max() and abs(d).max() > 0.01  # along (1, 0.5)
+    assert p.next_point["mu"] + 0.5 * p.next_point["mu_roll"] == pytest.approx(0.45, rel=1e-9)
+    assert not any(p.identifiable.values()) and not p.converged and "not told apart" in p.reason
+
+
+class _Noisy2:
+    """V_t = A4_t + B4_t mu + C4_t mu_roll + noise (seeded), four targets."""
+    a, b, c = np.array([2.0, 3.0, 1.5, 2.5]), np.array([-2.0, -3.5, -1.0, -2.5]), np.array([-0.3, -3.0, -2.0, 0.5])
+
+    def __init__(self, sem):
+        self.sem, self.rng = sem, np.random.default_rng(7)
+
+    def evaluate(self, point):
+        v = self.a + self.b * point["mu"] + self.c * point["mu_roll"] + self.rng.normal(0.0, self.sem, 4)
+        return Evaluation(dict(point), v, np.full(4, self.sem), np.ones(4, bool), ("",) * 4, 1, 4, 1.0, 0.0)
+
+
+def test_two_coefficient_fit_recovers_both_within_their_errors():
+    truth = {"mu": 0.55, "mu_roll": 0.15}
+    m = _Noisy2(0.01)
+    evs, p = fit(m, {"mu": 0.4, "mu_roll": 0.3}, m.a + m.b * truth["mu"] + m.c * truth["mu_roll"],
+                 max_iterations=12)
+    assert p.converged, p.reason
+    for n in TWO:
+        assert abs(evs[-1].point[n] - truth[n]) < 3 * p.sigma[n] + 1e-3, (n, evs[-1].point, p.sigma)
 
 
 # ---------------------------------------------------------------- the job, end to end
@@ -193,11 +281,39 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     assert rc == 0 and "finished fit" in err and json.loads(out.strip().splitlines()[-1])["mu"] == ref["mu"]
 
 
+def test_cli_fits_rolling_friction_beside_friction(capsys, tmp_path):
+    """`--fit mu,mu_roll` end to end (one seed, two iterations: the probe of mu, then
+    the probe of mu_roll is proposed): the histories, the verdicts withheld, and the
+    members in the run file carry the rolling model and the evaluated point."""
+    from calibrate import fitfile
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    out = str(tmp_path / "roll.h5")
+    one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
+    rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,mu_roll",
+                                    "--rolling", "sds", "--k-roll", "1000", "--gamma-roll", "0",
+                                    "--init", "mu=0.5,mu_roll=0.1", "--max-iterations", "2", "--out", out, "--json"])
+    assert rc == 0, err
+    res = json.loads(stdout.strip().splitlines()[-1])
+    assert res["fit"] == ["mu", "mu_roll"] and res["mu_roll_history"] == [0.1, 0.1]
+    assert res["mu_history"][0] == 0.5 and abs(res["mu_history"][1] - 0.5) == pytest.approx(0.1)
+    assert res["uncertainty"] == {"mu": None, "mu_roll": None} and not res["converged"]
+    assert "dV/dmu_roll not measured yet" in res["reason"]
+    *_, read_model = fitfile.read(out)
+    for c in read_model().members[0]:
+        assert c.scene.rolling == "sds" and float(c.params.rolling.mu_roll) == pytest.approx(0.1)
+        assert float(c.params.tangential.mu) == pytest.approx(res["mu"])
+
+
 FLOW_CLI_BAD = [
     (["--fit", "gamma_n"], "--fit gamma_n: gamma_n needs restitution targets"),
-    (["--fit", "mu,mu"], "--fit: give mu once"),
+    (["--fit", "mu,mu"], "--fit: give each of mu, mu_roll at most once"),
+    (["--fit", "mu_roll"], "--fit mu_roll needs rolling resistance: --rolling sds"),
+    (["--frictionless"], "--frictionless: a flow-rule fit needs friction"),
+    (["--rolling", "sds", "--k-roll", "1", "--gamma-roll", "0", "--fit", "mu_roll"],
+     "--fit mu_roll needs a start value"),
+    (["--init", "mu_roll=0.1"], "--init must be name=VALUE[,name=VALUE] of the fitted mu"),
     (["--init", "mu=5"], "--init mu must be in the --bounds [0.02, 2]"),
-    (["--init", "k_n=3"], "--init must be mu=VALUE"),
+    (["--init", "k_n=3"], "--init must be name=VALUE[,name=VALUE] of the fitted mu, each once"),
     (["--bounds", "0.5,0.1"], "--bounds must satisfy 0 <= lowest < highest"),
     (["--average-steps", "1000", "--sample-every", "200"], "must be at least 10 --sample-every"),
     (["--relax-steps", "1500"], "--relax-steps (1500) must be a multiple of --sample-every (1000)"),
