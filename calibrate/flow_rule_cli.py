@@ -1,6 +1,6 @@
-"""`jaxdem calibrate flow-rule`: friction mu and/or rolling friction mu_roll fitted to steady
-chute-flow data (theta, h, mean_vx) by a derivative-free secant fit (`secant`) through ensembles of chutes
-(`chutes`), checkpointed every iteration in a run file (`fitfile`) that `--resume`
+"""`jaxdem calibrate flow-rule`: friction mu and/or rolling friction mu_roll fitted to
+steady chute-flow data (theta, h, mean_vx) by a derivative-free secant fit (`secant`)
+through ensembles of chutes (`chutes`), checkpointed every iteration in a run file (`fitfile`) that `--resume`
 continues. Every option and the target table are checked before any simulation."""
 from __future__ import annotations
 
@@ -122,7 +122,8 @@ def _start(args, fit):
         if value is None:
             raise ValueError(f"--fit {name} needs a start value: --init {name}=VALUE or --{name.replace('_', '-')}")
         if not (math.isfinite(value) and lo <= value <= hi):
-            raise ValueError(f"--init {name} must be in the --bounds [{lo:g}, {hi:g}], got {value:g}")
+            source = f"--init {name}" if name in given else f"--{name.replace('_', '-')} (the start of --fit {name})"
+            raise ValueError(f"{source} must be in the --bounds [{lo:g}, {hi:g}], got {value:g}")
         start[name] = value
     return start
 

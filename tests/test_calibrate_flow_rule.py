@@ -313,6 +313,7 @@ FLOW_CLI_BAD = [
      "--fit mu_roll needs a start value"),
     (["--init", "mu_roll=0.1"], "--init must be name=VALUE[,name=VALUE] of the fitted mu"),
     (["--init", "mu=5"], "--init mu must be in the --bounds [0.02, 2]"),
+    (["--mu", "3"], "--mu (the start of --fit mu) must be in the --bounds [0.02, 2], got 3"),
     (["--init", "k_n=3"], "--init must be name=VALUE[,name=VALUE] of the fitted mu, each once"),
     (["--bounds", "0.5,0.1"], "--bounds must satisfy 0 <= lowest < highest"),
     (["--average-steps", "1000", "--sample-every", "200"], "must be at least 10 --sample-every"),
