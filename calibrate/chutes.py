@@ -97,10 +97,7 @@ class ChuteModel:
         """Settles the piles with the material of `setup` at the point `start` (name ->
         value: mu and/or mu_roll)."""
         heights, angles = cls.groups(targets)
-        material = dict(setup.material)
-        resistance = dict(material.pop("resistance", None) or {})
-        material.update({k: v for k, v in start.items() if k not in resistance})
-        resistance.update({k: v for k, v in start.items() if k in resistance})
+        material = setup.material_at(start)
         members, settle = [], 0
         for h, angles_h in zip(heights, angles):
             piles = []
@@ -109,7 +106,7 @@ class ChuteModel:
                     progress(f"building the pile h = {h:g} d, seed {seed}")
                 config = CH.ChuteConfig(theta=angles_h[0], height=h, lx=setup.lx, ly=setup.ly, base=setup.base,
                                         polydispersity=setup.polydispersity, seed=seed)
-                pile = CH.build(config, **material, resistance=resistance, settle_steps=setup.settle_steps)
+                pile = CH.build(config, **material, settle_steps=setup.settle_steps)
                 settle += pile.settle_steps * int(np.asarray(pile.state.position).shape[0])
                 piles.append(pile)
             members.append(CH.ensemble_members(piles, angles_h))

@@ -188,10 +188,7 @@ def _x64(settings):
 
 def _check_dt(args, setup, start):
     from jaxdem.app.cli import _check_time_step
-    material = dict(setup.material)
-    resistance = dict(material["resistance"], **{k: v for k, v in start.items() if k in material["resistance"]})
-    _check_time_step(args, dict(material, **{k: v for k, v in start.items() if k not in resistance},
-                                resistance=resistance))
+    _check_time_step(args, setup.material_at(start))
 
 
 # ---------------------------------------------------------------- the job

@@ -84,6 +84,15 @@ class ChuteSetup:
     average_steps: int = 100_000
     sample_every: int = 1000
 
+    def material_at(self, point: dict) -> dict:
+        """`material` with the coefficients of `point` (name -> value: mu, or a resistance
+        parameter such as mu_roll) in place of their values."""
+        material = dict(self.material)
+        resistance = dict(material.get("resistance") or {})
+        material.update({k: v for k, v in point.items() if k not in resistance})
+        resistance.update({k: v for k, v in point.items() if k in resistance})
+        return dict(material, resistance=resistance)
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self))
 
