@@ -136,7 +136,7 @@ def acceleration_responses(scene, params, state, names: tuple, window: int):
         def accel(x):
             q = with_parameters(p, {n: x[i] for i, n in enumerate(names)})
             start = scale_flow(s, 1.0 + x[-1])
-            final, _ = jd.rollout(scene, q, start, window, scan=False)
+            final, _ = jd.rollout(scene, q, start, window)
             a = (mean_vx(final) - mean_vx(start)) / (window * dt)
             return a, (a, _overflow(final))
 
@@ -157,7 +157,7 @@ def window_mean_responses(scene, params, state, names: tuple, window: int):
 
         def vbar(x):
             q = with_parameters(p, {n: x[i] for i, n in enumerate(names)})
-            final, v = jd.rollout(scene, q, s, window, observe=mean_vx, scan=False)
+            final, v = jd.rollout(scene, q, s, window, observe=mean_vx)
             return jnp.mean(v), (jnp.mean(v), _overflow(final))
 
         x0 = jnp.stack([parameter(p, n) for n in names])
@@ -405,7 +405,7 @@ def held_accelerations(scene, params, state, target, segments: int, hold_every: 
     hold = hold_mean_vx if dz is None else functools.partial(hold_profile, dz=dz)
 
     def segment(s, _):
-        s, _ = jd.rollout(scene, params, s, hold_every, ensemble=True, scan=False)
+        s, _ = jd.rollout(scene, params, s, hold_every, ensemble=True)
         s, shift = jax.vmap(hold)(s, target)
         return s, -shift / (hold_every * params.dt)
 

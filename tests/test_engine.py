@@ -50,24 +50,21 @@ def test_history_survives_rebuilds():
 
 @pytest.mark.parametrize("observe_every", [None, pytest.param(1, marks=pytest.mark.slow),
                                            pytest.param(50, marks=pytest.mark.slow)])
-def test_while_loop_steps_equal_the_scan(observe_every):
-    """`run`'s while-loop steps (rollout scan=False) are the scan's steps bit for bit:
-    same rebuilds, history and state, with and without observations; also as `run`
-    compiles them (its chunk compiler options, `rollout._CHUNK_JIT`). Parameters are
-    jit arguments, as in `run` (closed over as constants, XLA folds them differently)."""
+def test_run_chunks_equal_the_scan(observe_every):
+    """`run`'s chunks (compiled with its chunk compiler options, `rollout._CHUNK_JIT`, and
+    split at 2,500 steps) are one scan's steps bit for bit: same rebuilds, history and
+    state, with and without observations. Parameters are jit arguments, as in `run`
+    (closed over as constants, XLA folds them differently)."""
     sc, p, s = bumpy_chute(0.1)
     kw = dict(observe=None if observe_every is None else observe, observe_every=observe_every or 1)
     fa, oa = jax.jit(lambda p, s: jd.rollout(sc, p, s, 5000, **kw))(p, s)
-    fb, ob = jax.jit(lambda p, s: jd.rollout(sc, p, s, 5000, scan=False, **kw))(p, s)
     fc, oc, _ = jd.run(sc, p, s, 5000, chunk=2500, **kw)
-    assert int(fb.step) == 5000
-    if ob is not None:  # the run rebuilt several times with loaded springs
-        assert np.sum(np.any(np.diff(np.asarray(ob["ref"]), axis=0) != 0, axis=(1, 2))) >= 5
-        assert float(np.max(ob["h"])) > 1e-4
-    for a, b, c in zip(jax.tree.leaves((fa, oa)), jax.tree.leaves((fb, ob)), jax.tree.leaves((fc, oc))):
-        assert np.array_equal(np.asarray(a), np.asarray(b)) and np.array_equal(np.asarray(a), np.asarray(c))
-    with pytest.raises(ValueError, match="checkpoint=True needs scan=True"):
-        jd.rollout(sc, p, s, 10, checkpoint=True, scan=False)
+    assert int(fc.step) == 5000
+    if oa is not None:  # the run rebuilt several times with loaded springs
+        assert np.sum(np.any(np.diff(np.asarray(oa["ref"]), axis=0) != 0, axis=(1, 2))) >= 5
+        assert float(np.max(oa["h"])) > 1e-4
+    for a, c in zip(jax.tree.leaves((fa, oa)), jax.tree.leaves((fc, oc))):
+        assert np.array_equal(np.asarray(a), np.asarray(c))
 
 
 def history_by_partner(state):

@@ -38,7 +38,7 @@ def flowing():
 @functools.partial(jax.jit, static_argnums=(0, 3))
 def _window_accel(scene, params, state, window):
     """A = (V(W) - V(0)) / (W dt) per member, without derivatives."""
-    final, _ = jd.rollout(scene, params, state, window, ensemble=True, scan=False)
+    final, _ = jd.rollout(scene, params, state, window, ensemble=True)
     return (jax.vmap(FG.mean_vx)(final) - jax.vmap(FG.mean_vx)(state)) / (window * DT)
 
 
@@ -73,7 +73,7 @@ def test_windowed_gradient_matches_finite_differences(flowing):
 
     @jax.jit
     def vbar(p):
-        _, v = jd.rollout(scene, p, state, w, observe=FG.mean_vx, ensemble=True, scan=False)
+        _, v = jd.rollout(scene, p, state, w, observe=FG.mean_vx, ensemble=True)
         return v.mean(axis=0)
 
     fd = (vbar(FG.with_parameters(params, {"mu": p0 + h})) - vbar(FG.with_parameters(params, {"mu": p0 - h}))) / (2 * h)
@@ -136,7 +136,7 @@ def test_held_accelerations_hold_V_and_measure_the_free_acceleration(flowing):
     held = state
     for seg in range(3):
         np.testing.assert_allclose(accel[seg], _window_accel(scene, params, held, k), rtol=1e-9, atol=1e-12)
-        moved, _ = jd.rollout(scene, params, held, k, ensemble=True, scan=False)
+        moved, _ = jd.rollout(scene, params, held, k, ensemble=True)
         held, shift = jax.vmap(FG.hold_mean_vx)(moved, v0)
         np.testing.assert_allclose(-shift / (k * DT), accel[seg], rtol=1e-12)
         frozen_v = np.asarray(held.velocity)[np.asarray(held.frozen)]
@@ -213,7 +213,7 @@ def test_hold_profile_sets_every_slab_mean_and_reports_the_change_of_V(flowing):
     k = 40
     target = jax.vmap(lambda t: FG.velocity_profile(t, 1.0, n))(state)
     _, accel, _ = FG.held_accelerations(scene, params, state, target, 1, k, 1.0)
-    moved, _ = jd.rollout(scene, params, state, k, ensemble=True, scan=False)
+    moved, _ = jd.rollout(scene, params, state, k, ensemble=True)
     for b in range(2):
         mobile = ~np.asarray(moved.frozen[b])
         vx = np.asarray(moved.velocity[b])[mobile, 0]

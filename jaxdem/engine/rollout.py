@@ -3,9 +3,9 @@
 - `init_state`: validates input and builds a `State` (host).
 - `rollout`: jittable, differentiable scan of `n_steps`, returning the final state and
   only what `observe(state)` asks for, optionally with `jax.checkpoint` per step.
-- `run`: host loop over chunks (each the same steps as the scan, run as while loops
-  without a per-step rebuild branch); after each chunk checks the capacity error bits
-  and non-finite values, grows the neighbour list and re-runs the chunk when it overflowed.
+- `run`: host loop over jitted chunks (each the same scan); after each chunk checks the
+  capacity error bits and non-finite values, grows the neighbour list and re-runs the
+  chunk when it overflowed.
 - `rollout(..., ensemble=True)` / `run(..., ensemble=True)`: the same for a batch
   (leading axis), members mapped one after another in one compiled call.
 """
@@ -156,30 +156,6 @@ def initial_forces(scene: Scene, params: Params, state: State) -> State:
     return state.replace(**changes)
 
 
-def _while_steps(scene: Scene, params: Params, state: State, n_steps: int):
-    """`n_steps` of `integrate.step` as nested while loops: the inner loop runs
-    drift-kick steps until some grain has moved skin/2, the outer one rebuilds.
-
-    Bit-identical to the scan of `integrate.step`, without its per-step rebuild
-    `lax.cond`, whose branches copy the state (history included) on XLA CPU
-    (docs/performance.md). Not reverse-differentiable (`lax.while_loop`).
-    """
-    def plain(c):  # kick the drifted state, drift the next step, ask for a rebuild
-        i, _, drifted, _ = c
-        s = integrate.kick(scene, params, drifted)
-        drifted = integrate.drift(scene, params, s)
-        return i + 1, s, drifted, integrate.needs_rebuild(scene, drifted)
-
-    def rebuild_then_run(c):
-        i, s, drifted, need = c
-        c = plain((i, s, integrate.maybe_rebuild(scene, drifted, need), need))
-        return lax.while_loop(lambda c: (c[0] < n_steps) & ~c[3], plain, c)
-
-    drifted = integrate.drift(scene, params, state)
-    c = (jnp.zeros((), jnp.int32), state, drifted, integrate.needs_rebuild(scene, drifted))
-    return lax.while_loop(lambda c: c[0] < n_steps, rebuild_then_run, c)[1]
-
-
 @dataclasses.dataclass(frozen=True)
 class ObserveWithParams:
     """An observation that reads the parameters as well: `fn(params, state) -> pytree`,
@@ -193,7 +169,7 @@ class ObserveWithParams:
 
 def rollout(scene: Scene, params: Params, state: State, n_steps: int,
             observe: Optional[Callable] = None, checkpoint: bool = False, ensemble: bool = False,
-            observe_every: int = 1, scan: bool = True):
+            observe_every: int = 1):
     """Scans `n_steps` steps (jittable and differentiable; capacity fixed).
 
     Args:
@@ -206,9 +182,6 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
         its list exactly when it would alone. Where several JAX devices hold the batch
         axis, each device maps over its share (`jax.shard_map`). Faster than `vmap` of
         the step on CPU, where batched gathers are slow (experiments/sweep_cost.py).
-      scan: True: `lax.scan` over the steps (reverse-mode differentiable); False: the
-        steps between observations run as while loops (`_while_steps`: the same steps
-        bit for bit, faster, forward-mode only; `run` uses it).
     Returns:
       (final state, stacked observations or None: (n_steps // observe_every, ...), with
        the batch axis second for an ensemble).
@@ -216,20 +189,9 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
     if observe_every < 1 or n_steps % observe_every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of observe_every ({observe_every}) >= 1")
     if ensemble:
-        return _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every, scan)
+        return _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every)
     if isinstance(observe, ObserveWithParams):
         observe = functools.partial(observe.fn, params)
-    if not scan:
-        if checkpoint:
-            raise ValueError("checkpoint=True needs scan=True (reverse mode)")
-        if observe is None:
-            return _while_steps(scene, params, state, n_steps), None
-
-        def segment(s, _):
-            s = _while_steps(scene, params, s, observe_every)
-            return s, observe(s)
-
-        return lax.scan(segment, state, None, length=n_steps // observe_every)
 
     def body(s, _):
         s = integrate.step(scene, params, s)
@@ -247,10 +209,10 @@ def rollout(scene: Scene, params: Params, state: State, n_steps: int,
     return lax.scan(every, state, None, length=n_steps // observe_every)
 
 
-def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every, scan):
+def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observe_every):
     def members(p, s):
         return lax.map(lambda ps: rollout(scene, ps[0], ps[1], n_steps, observe, checkpoint,
-                                          observe_every=observe_every, scan=scan), (p, s))
+                                          observe_every=observe_every), (p, s))
 
     n_dev = jax.device_count()
     if n_dev > 1 and state.position.shape[0] % n_dev == 0:
@@ -262,8 +224,7 @@ def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observ
 
 
 def _rollout_chunk(scene, params, state, n_steps, observe, ensemble, observe_every=1):
-    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every,
-                   scan=False)
+    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every)
 
 
 _STATIC = ("scene", "n_steps", "observe", "ensemble", "observe_every")
@@ -272,7 +233,7 @@ _CHUNK_JIT = {friction: jax.jit(_rollout_chunk, static_argnames=_STATIC, compile
 
 
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
-    """One jitted chunk of `run` (the while-loop steps), compiled per scene."""
+    """One jitted chunk of `run` (the scan, with the chunk compiler options), compiled per scene."""
     return _CHUNK_JIT[scene.friction](scene, params, state, n_steps, observe, ensemble, observe_every)
 
 
