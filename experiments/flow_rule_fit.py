@@ -81,7 +81,7 @@ def recover(mu_true, log):
                                               steady=truth_ev.steady.tolist(), reasons=list(truth_ev.reasons)),
                 target_particle_steps=truth_model.settle_particle_steps + truth_ev.particle_steps,
                 fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma and p.sigma["mu"],
-                converged=p.converged,
+                identifiable=p.identifiable["mu"], converged=p.converged,
                 reason=p.reason, iterations=iterations, simulations=sum(e.simulations for e in evs),
                 particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evs),
                 cold_particle_steps=model.settle_particle_steps + evs[0].particle_steps,
@@ -90,7 +90,10 @@ def recover(mu_true, log):
 
 
 def _identifiable(r):
-    """The last proposal resolved dV/dmu (secant.Proposal.identifiable, read from its reason)."""
+    """The last proposal's verdict (secant.Proposal.identifiable); results written before
+    that key was stored (2026-12-23) carry it only in the reason text."""
+    if "identifiable" in r:
+        return r["identifiable"]
     return r["sigma_mu"] is not None and not r["reason"].startswith(("dV/dmu not resolved", "one evaluation"))
 
 
