@@ -223,18 +223,15 @@ def _ensemble_rollout(scene, params, state, n_steps, observe, checkpoint, observ
     return final, (None if obs is None else jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), obs))
 
 
-def _rollout_chunk(scene, params, state, n_steps, observe, ensemble, observe_every=1):
-    return rollout(scene, params, state, n_steps, observe, ensemble=ensemble, observe_every=observe_every)
-
-
-_STATIC = ("scene", "n_steps", "observe", "ensemble", "observe_every")
-_CHUNK_JIT = {friction: jax.jit(_rollout_chunk, static_argnames=_STATIC, compiler_options=options)
+_STATIC = ("scene", "n_steps", "observe", "checkpoint", "ensemble", "observe_every")
+_CHUNK_JIT = {friction: jax.jit(rollout, static_argnames=_STATIC, compiler_options=options)
               for friction, options in CHUNK_COMPILER_OPTIONS.items()}
 
 
 def _rollout_jit(scene, params, state, n_steps, observe, ensemble, observe_every=1):
     """One jitted chunk of `run` (the scan, with the chunk compiler options), compiled per scene."""
-    return _CHUNK_JIT[scene.friction](scene, params, state, n_steps, observe, ensemble, observe_every)
+    return _CHUNK_JIT[scene.friction](scene, params, state, n_steps, observe, ensemble=ensemble,
+                                      observe_every=observe_every)
 
 
 def _error_code(state):
