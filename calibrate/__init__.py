@@ -4,7 +4,9 @@ The layer above the library (`jaxdem` never imports it): targets (`targets`), th
 forward model (`collisions`), the parameter space (`space`), the optax fit with its
 uncertainty and identifiability (`fitting`), figures (`diagnostics`, `plot`) and the
 `jaxdem calibrate` command (`cli`, which `jaxdem --help` loads: the names below are
-imported on first use, so that loading it does not import jax).
+imported on first use, so that loading it does not import jax); for flow-rule data the
+chute ensembles (`chutes`), the secant fit (`secant`), impact rows beside the flows
+(`restitution_rows`), the run file (`fitfile`) and its command (`flow_rule_cli`).
 """
 import importlib
 

@@ -25,6 +25,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,7 +45,8 @@ class Evaluation:
     """The predictions at one point (name -> value of the fitted coefficients): per target
     mean_vx (d/tau), sem, steady and the first non-steady member's regime and reason (''
     when steady); the simulated particle-steps (mobile grains x steps, all members),
-    simulated tau per member, wall time (s)."""
+    simulated tau per member, wall time (s); `exact`: None, or the exact rows at the point
+    (`restitution_rows.RestitutionRows`: residuals, jacobian, separated, predicted)."""
 
     point: dict
     mean_vx: np.ndarray
@@ -54,17 +57,19 @@ class Evaluation:
     simulations: int
     tau: float
     wall_time: float
+    exact: Optional[dict] = None
 
     def to_dict(self) -> dict:
         return dict(point=dict(self.point), mean_vx=self.mean_vx.tolist(), sem=self.sem.tolist(),
                     steady=self.steady.tolist(), reasons=list(self.reasons), particle_steps=self.particle_steps,
-                    simulations=self.simulations, tau=self.tau, wall_time=self.wall_time)
+                    simulations=self.simulations, tau=self.tau, wall_time=self.wall_time, exact=self.exact)
 
     @classmethod
     def from_dict(cls, d) -> "Evaluation":
         return cls({k: float(v) for k, v in d["point"].items()}, np.asarray(d["mean_vx"], float),
                    np.asarray(d["sem"], float), np.asarray(d["steady"], bool), tuple(d["reasons"]),
-                   int(d["particle_steps"]), int(d["simulations"]), float(d["tau"]), float(d["wall_time"]))
+                   int(d["particle_steps"]), int(d["simulations"]), float(d["tau"]), float(d["wall_time"]),
+                   d.get("exact"))
 
 
 class ChuteModel:

@@ -5,11 +5,12 @@ flight).
 
     /                attrs: job ("calibrate flow-rule"), format (int), settings (JSON: the
                      fit's options: fit (the fitted names), start (name -> value), bounds,
-                     probe, max_step, memory, max_iterations, float64), setup (JSON of
-                     `chutes.ChuteSetup`), targets (JSON: theta_deg, h, mean_vx, sigma,
-                     source), evaluations (JSON list: one `chutes.Evaluation.to_dict` per
-                     iteration), and summary (JSON of the --json object) once the fit has
-                     ended.
+                     probe, max_step (name -> value; format 2: one for all), memory,
+                     max_iterations, float64), setup (JSON of `chutes.ChuteSetup`), targets
+                     (JSON: theta_deg, h, mean_vx, sigma, source), restitution (JSON of the
+                     impact table, when gamma_n is fitted), evaluations (JSON list: one
+                     `chutes.Evaluation.to_dict` per iteration, with its exact rows), and
+                     summary (JSON of the --json object) once the fit has ended.
     /members         the members' scenes, params, configs and states per height group
                      (`chutes.ChuteModel.write`): the warm start of the next iteration.
 """
@@ -22,15 +23,19 @@ import h5py
 import numpy as np
 
 JOB = "calibrate flow-rule"
-FORMAT = 2  # 2: several fitted coefficients (1: mu alone)
+FORMAT = 3  # 3: per-coefficient probe, max_step, bounds and impact rows (2: one of each for all; 1: mu alone)
+READS = (2, 3)
 
 
-def write(path, settings: dict, setup, targets, model, evaluations, summary=None):
+def write(path, settings: dict, setup, targets, model, evaluations, summary=None, restitution=None):
+    from .restitution_rows import targets_to_dict as restitution_to_dict
     tmp = path + ".partial"
     with h5py.File(tmp, "w") as f:
         f.attrs.update(job=JOB, format=FORMAT, settings=json.dumps(settings), setup=setup.to_json(),
                        targets=json.dumps(targets_to_dict(targets)),
                        evaluations=json.dumps([e.to_dict() for e in evaluations]))
+        if restitution is not None:
+            f.attrs["restitution"] = json.dumps(restitution_to_dict(restitution))
         if summary is not None:
             f.attrs["summary"] = json.dumps(summary)
         model.write(f)
@@ -64,9 +69,9 @@ def check(path, option="--resume"):
         raise ValueError(f"{option} {path}: truncated or corrupt HDF5 file ({err})") from None
     if attrs.get("job") != JOB:
         raise ValueError(f"{option} {path}: not a run file of jaxdem {JOB} (job {attrs.get('job')!r})")
-    if int(attrs.get("format", 0)) != FORMAT:
-        raise ValueError(f"{option} {path}: run file format {attrs.get('format')}, this version reads {FORMAT} "
-                         "(start the fit again)")
+    if int(attrs.get("format", 0)) not in READS:
+        raise ValueError(f"{option} {path}: run file format {attrs.get('format')}, this version reads "
+                         f"{' and '.join(map(str, READS))} (start the fit again)")
 
 
 def member_count(h, n_seeds: int) -> int:
@@ -84,19 +89,22 @@ def stored_member_count(path) -> int:
 
 
 def read(path):
-    """(settings, setup, targets, evaluations, summary or None, and a function that
-    reads the model back, to be called once jax's precision is set)."""
+    """(settings, setup, targets, restitution targets or None, evaluations, summary or
+    None, and a function that reads the model back, to be called once jax's precision
+    is set)."""
     from .chutes import ChuteModel, Evaluation
+    from .restitution_rows import targets_from_dict as restitution_from_dict
     from .setup import ChuteSetup
     check(path)
     with h5py.File(path, "r") as f:
         settings = json.loads(f.attrs["settings"])
         setup = ChuteSetup.from_json(f.attrs["setup"])
         targets = targets_from_dict(json.loads(f.attrs["targets"]))
+        restitution = restitution_from_dict(json.loads(f.attrs["restitution"])) if "restitution" in f.attrs else None
         evaluations = [Evaluation.from_dict(d) for d in json.loads(f.attrs["evaluations"])]
         summary = json.loads(f.attrs["summary"]) if "summary" in f.attrs else None
 
     def model():
         with h5py.File(path, "r") as f:
             return ChuteModel.read(f, targets, setup)
-    return settings, setup, targets, evaluations, summary, model
+    return settings, setup, targets, restitution, evaluations, summary, model

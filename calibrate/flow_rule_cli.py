@@ -1,7 +1,9 @@
 """`jaxdem calibrate flow-rule`: friction mu and/or rolling friction mu_roll fitted to
 steady chute-flow data (theta, h, mean_vx) by a derivative-free secant fit (`secant`)
-through ensembles of chutes (`chutes`), checkpointed every iteration in a run file (`fitfile`) that `--resume`
-continues. Every option and the target table are checked before any simulation."""
+through ensembles of chutes (`chutes`), and the normal damping gamma_n beside them from
+restitution data (`restitution_rows`, exact rows of the same least squares);
+checkpointed every iteration in a run file (`fitfile`) that `--resume` continues. Every
+option and the target tables are checked before any simulation."""
 from __future__ import annotations
 
 import json
@@ -9,31 +11,42 @@ import math
 import os
 import sys
 
-from jaxdem.app.cli import _material, _material_arguments, _real, _seeds, _whole
+from jaxdem.app.cli import MATERIAL, _material, _material_arguments, _real, _seeds, _whole
 
 # the options a resumed fit takes from the command line; the rest is the run file's
 RESUME_OPTIONS = ("--resume", "--json", "--quiet", "--plot", "--devices")
-FIT_NAMES = ("mu", "mu_roll")
-NOT_YET = {"gamma_n": "gamma_n needs restitution targets beside the flows (calibrate restitution fits it alone)"}
+FIT_NAMES = ("mu", "mu_roll", "gamma_n")
+FRICTION = ("mu", "mu_roll")  # what the plain forms of --probe, --max-step and --bounds apply to
+FRICTION_DEFAULTS = dict(probe=0.1, max_step=0.2, bounds=(0.02, 2.0))
+# gamma_n's scale is its start value's: probe 10% of it (the scale at which its flow
+# slopes count as measured, `secant.VARIED_FRACTION`), largest step 100% of it; its
+# bounds 0 and the largest gamma_n the chutes' dt allows (the dashpot's stability limit)
+GAMMA_N_PROBE, GAMMA_N_MAX_STEP = 0.1, 1.0
 
 
 def add_flow_rule(kinds, formatter):
     f = kinds.add_parser("flow-rule", formatter_class=formatter,
-                         help="mu, mu_roll from steady chute flows: mean velocity against tilt and layer thickness",
+                         help="mu, mu_roll (and gamma_n from restitution data) from steady chute flows: mean "
+                              "velocity against tilt and layer thickness",
                          description="Fit the friction coefficient mu, the rolling friction mu_roll (with "
                                      "--rolling sds), or both, to steady chute-flow data (the mean x "
                                      "velocity of layers of thickness h at tilt theta) by a secant fit through "
-                                     "ensembles of simulated chutes, warm-started from iteration to iteration. "
-                                     "Derivative-free: no gradient estimator of steady V has passed its "
-                                     "validation yet (README).")
+                                     "ensembles of simulated chutes, warm-started from iteration to iteration; "
+                                     "with --restitution, the normal damping gamma_n beside them (its impacts' "
+                                     "exact slopes join the same least squares). Derivative-free in the flows: "
+                                     "no gradient estimator of steady V has passed its validation yet (README).")
     f.add_argument("--data", default=None, metavar="CSV",
                    help="columns theta_deg, h, mean_vx and optional sigma (degrees, d, d/tau); required unless "
                         "--resume")
-    f.add_argument("--fit", default="mu", help="fitted coefficients: mu, mu_roll (needs --rolling sds) or mu,mu_roll; "
-                                                "the others keep their option's value")
+    f.add_argument("--fit", default="mu", help="fitted coefficients: mu and/or mu_roll (needs --rolling sds), and "
+                                                "gamma_n beside them (needs --restitution); the others keep their "
+                                                "option's value")
+    f.add_argument("--restitution", default=None, metavar="CSV",
+                   help="normal impacts of two equal grains for --fit ...,gamma_n: columns v_normal, e_n and "
+                        "optional t_c, max_overlap, sigma_e_n, sigma_t_c, sigma_max_overlap (d/tau, tau, d)")
     f.add_argument("--init", default=None,
                    help="start values, name=value[,name=value] of fitted names, in the --bounds (default: the "
-                        "--mu, --mu-roll values; mu 0.5)")
+                        "--mu, --mu-roll, --gamma-n values; mu 0.5, gamma_n 50)")
     f.add_argument("--lx", type=_real(3.5), default=10.0, help="box length along the flow (d), >= 3.5")
     f.add_argument("--ly", type=_real(3.5), default=5.0, help="box width (d), >= 3.5")
     f.add_argument("--base", choices=["rough", "ordered", "smooth"], default="rough", help="chute base")
@@ -51,12 +64,14 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--average-steps", type=_whole(1), default=100_000,
                    help="steps averaged for each member's mean_vx, at least 10 --sample-every")
     f.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per series sample")
-    f.add_argument("--probe", type=_real(0.0, low_open=True), default=0.1,
-                   help="first step of each fitted coefficient, > 0")
-    f.add_argument("--max-step", type=_real(0.0, low_open=True), default=0.2,
-                   help="largest step of any fitted coefficient, > 0")
+    f.add_argument("--probe", default="0.1",
+                   help="first step of mu and mu_roll, > 0; or per coefficient name=VALUE[,name=VALUE] (gamma_n: "
+                        "default 10%% of its start)")
+    f.add_argument("--max-step", default="0.2",
+                   help="largest step of mu and mu_roll, > 0; or name=VALUE[,name=VALUE] (gamma_n: default its start)")
     f.add_argument("--bounds", default="0.02,2.0",
-                   help="lowest,highest value of every fitted coefficient, 0 <= lowest < highest")
+                   help="lowest,highest value of mu and mu_roll, 0 <= lowest < highest; or "
+                        "name=LOWEST:HIGHEST[,...] (gamma_n: default 0 and the largest the --dt allows)")
     f.add_argument("--max-iterations", type=_whole(1), default=8, help="evaluations of the ensemble, >= 1")
     f.add_argument("--devices", type=_whole(1), default=None,
                    help="XLA CPU devices the members run on (default: one per core, at most one per member)")
@@ -92,18 +107,25 @@ def _fitted(args):
     fit = [n.strip() for n in args.fit.split(",") if n.strip()]
     for n in fit:
         if n not in FIT_NAMES:
-            why = NOT_YET.get(n) or "not a coefficient a flow-rule fit takes"
-            raise ValueError(f"--fit {n}: {why}; fit {', '.join(FIT_NAMES)}")
+            raise ValueError(f"--fit {n}: not a coefficient a flow-rule fit takes; fit {', '.join(FIT_NAMES)}")
     if not fit or len(set(fit)) != len(fit):
         raise ValueError(f"--fit: give each of {', '.join(FIT_NAMES)} at most once, got {args.fit!r}")
     if "mu_roll" in fit and args.rolling is None:
         raise ValueError("--fit mu_roll needs rolling resistance: --rolling sds with --k-roll, --gamma-roll")
+    if "gamma_n" in fit and args.restitution is None:
+        raise ValueError("--fit gamma_n needs restitution data beside the flows: --restitution CSV (v_normal, e_n)")
+    if fit == ["gamma_n"]:
+        raise ValueError("--fit gamma_n alone: the flows do not fix it; fit it beside mu or mu_roll, or from "
+                         "impacts alone with jaxdem calibrate restitution")
+    if args.restitution is not None and "gamma_n" not in fit:
+        raise ValueError("--restitution is read only to fit gamma_n: add it to --fit (e.g. --fit mu,gamma_n)")
     return fit
 
 
-def _start(args, fit):
-    """The start point (name -> value) from --init, else the fitted names' options."""
-    lo, hi = _bounds(args)
+def _start(args, fit, bounds):
+    """The start point (name -> value) from --init, else the fitted names' options, each
+    in its `bounds` where they are known yet (gamma_n's default bounds come later:
+    `_check_dt`)."""
     given = {}
     for item in [] if args.init is None else args.init.split(","):
         name, _, value = item.partition("=")
@@ -118,24 +140,65 @@ def _start(args, fit):
     start = {}
     for name in fit:
         option = getattr(args, name)
-        value = given.get(name, 0.5 if name == "mu" and option is None else option)
+        value = given.get(name, MATERIAL.get(name) if option is None else option)
         if value is None:
             raise ValueError(f"--fit {name} needs a start value: --init {name}=VALUE or --{name.replace('_', '-')}")
-        if not (math.isfinite(value) and lo <= value <= hi):
-            source = f"--init {name}" if name in given else f"--{name.replace('_', '-')} (the start of --fit {name})"
-            raise ValueError(f"{source} must be in the --bounds [{lo:g}, {hi:g}], got {value:g}")
+        if name in bounds:
+            _check_start(name, value, bounds[name], name in given)
         start[name] = value
     return start
 
 
-def _bounds(args):
-    try:
-        lo, hi = (float(x) for x in args.bounds.split(","))
-    except ValueError:
-        raise ValueError(f"--bounds must be lowest,highest (two numbers), got {args.bounds!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
-        raise ValueError(f"--bounds must satisfy 0 <= lowest < highest, got {args.bounds!r}")
-    return lo, hi
+def _check_start(name, value, bounds, from_init):
+    lo, hi = bounds
+    if not (math.isfinite(value) and lo <= value <= hi):
+        source = f"--init {name}" if from_init else f"--{name.replace('_', '-')} (the start of --fit {name})"
+        raise ValueError(f"{source} must be in the --bounds [{lo:g}, {hi:g}], got {value:g}")
+
+
+def _per_name(args, option, fit, pair):
+    """--probe, --max-step (pair False) or --bounds (pair True): a plain value (bounds:
+    lowest,highest) for mu and mu_roll, or name=VALUE (name=LOWEST:HIGHEST) entries of
+    fitted names. Returns name -> value (bounds: [lowest, highest]) of the names it gives."""
+    text = getattr(args, option[2:].replace("-", "_"))
+    form = "name=LOWEST:HIGHEST[,name=...]" if pair else "name=VALUE[,name=VALUE]"
+    plain = "lowest,highest" if pair else "one number"
+
+    def numbers(parts, where):
+        try:
+            values = [float(x) for x in parts]
+        except ValueError:
+            raise ValueError(f"{where} must be {plain if where == option else 'numbers'} (or {form}), "
+                             f"got {text!r}") from None
+        if pair and not (len(values) == 2 and all(map(math.isfinite, values)) and 0 <= values[0] < values[1]):
+            raise ValueError(f"{where} must satisfy 0 <= lowest < highest, got {text!r}")
+        if not pair and not (len(values) == 1 and math.isfinite(values[0]) and values[0] > 0):
+            raise ValueError(f"{where} must be > 0, got {text!r}")
+        return values if pair else values[0]
+
+    if "=" not in text:
+        value = numbers(text.split(","), option)
+        return {n: value for n in fit if n in FRICTION}
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        name = name.strip()
+        if name not in fit or name in out:
+            raise ValueError(f"{option} must be {form} of the fitted {', '.join(fit)}, each once, got {text!r}")
+        out[name] = numbers(value.split(":") if pair else [value], f"{option} {name}")
+    return out
+
+
+def _step_settings(args, fit):
+    """probe, max_step, bounds (name -> value) of the names they are known for before jax
+    (gamma_n's defaults are set by `_check_dt`)."""
+    out = {}
+    for option, key, pair in (("--probe", "probe", False), ("--max-step", "max_step", False),
+                              ("--bounds", "bounds", True)):
+        given = _per_name(args, option, fit, pair)
+        default = FRICTION_DEFAULTS[key]
+        out[key] = {n: given.get(n, list(default) if pair else default) for n in fit if n in FRICTION or n in given}
+    return out
 
 
 def _checks(args):
@@ -151,8 +214,8 @@ def _checks(args):
     if args.frictionless:
         raise ValueError("--frictionless: a flow-rule fit needs friction (it fits mu or mu_roll on rotating grains)")
     fit = _fitted(args)
-    lo, hi = _bounds(args)
-    start = _start(args, fit)
+    stepping = _step_settings(args, fit)
+    start = _start(args, fit, stepping["bounds"])
     if "mu_roll" in start and args.mu_roll is None:
         args.mu_roll = start["mu_roll"]  # the fitted value rules; --rolling sds needs one
     for option, steps in (("--develop-steps", args.develop_steps), ("--relax-steps", args.relax_steps),
@@ -167,15 +230,19 @@ def _checks(args):
         raise ValueError(f"{args.data}: {len(targets.stop_h)} h_stop row(s): a flow-rule fit predicts the mean "
                          "velocity of flowing layers only, h_stop is not fitted yet (remove those rows)")
     targets.check_unique()
+    restitution = None
+    if args.restitution is not None:
+        from .targets import Restitution
+        restitution = Restitution.from_csv(args.restitution)
     _check_out(args.out, args.overwrite)
     material = dict(_material(args), normal=args.model, force_dt=args.force)
     setup = ChuteSetup(lx=args.lx, ly=args.ly, base=args.base, polydispersity=args.polydispersity,
                        seeds=tuple(args.seeds), material=material, settle_steps=args.settle_steps,
                        develop_steps=args.develop_steps, relax_steps=args.relax_steps,
                        average_steps=args.average_steps, sample_every=args.sample_every)
-    settings = dict(fit=fit, start=start, bounds=[lo, hi], probe=args.probe, max_step=args.max_step,
-                    memory=len(fit) + 2, max_iterations=args.max_iterations, float64=args.float64)
-    return targets, setup, settings
+    settings = dict(fit=fit, start=start, **stepping, memory=len(fit) + 2, max_iterations=args.max_iterations,
+                    float64=args.float64)
+    return targets, restitution, setup, settings
 
 
 def _x64(settings):
@@ -186,8 +253,23 @@ def _x64(settings):
         jax.config.update("jax_enable_x64", True)
 
 
-def _check_dt(args, setup, start):
-    from jaxdem.app.cli import _check_time_step
+def _check_dt(args, setup, settings):
+    """The time-step check at the start point, and gamma_n's settings: its bounds within
+    the largest gamma_n the dt allows (default: 0 to it), its start in them, its probe and
+    largest step (defaults from its start) in `settings`."""
+    from jaxdem.app.cli import _check_time_step, _largest_gamma_n
+    start = settings["start"]
+    if "gamma_n" in settings["fit"]:
+        top = _largest_gamma_n(args, setup.material_at(start))
+        bounds = settings["bounds"].setdefault("gamma_n", [0.0, top])
+        if bounds[1] > top:
+            raise ValueError(f"--bounds gamma_n: highest {bounds[1]:g} is above {top:.4g}, the largest gamma_n the "
+                             f"--dt {args.dt:g} allows (the dashpot's stability limit); lower it or the --dt")
+        _check_start("gamma_n", start["gamma_n"], bounds, args.init is not None and "gamma_n=" in args.init)
+        if start["gamma_n"] <= 0 and not {"gamma_n"} <= set(settings["probe"]) & set(settings["max_step"]):
+            raise ValueError("--fit gamma_n from 0: give its scale, --probe gamma_n=VALUE --max-step gamma_n=VALUE")
+        settings["probe"].setdefault("gamma_n", GAMMA_N_PROBE * start["gamma_n"])
+        settings["max_step"].setdefault("gamma_n", GAMMA_N_MAX_STEP * start["gamma_n"])
     _check_time_step(args, setup.material_at(start))
 
 
@@ -205,7 +287,7 @@ def _flow_rule(args):
                                  f"{', '.join(cannot)} cannot apply (drop {'it' if len(cannot) == 1 else 'them'}, "
                                  f"or start a new fit without --resume); only {', '.join(RESUME_OPTIONS[1:])} apply")
         _use_devices(args, fitfile.stored_member_count(args.resume))
-        settings, setup, targets, evaluations, summary, read_model = fitfile.read(args.resume)
+        settings, setup, targets, restitution, evaluations, summary, read_model = fitfile.read(args.resume)
         path = args.resume
         _x64(settings)
         if summary is not None:
@@ -213,11 +295,11 @@ def _flow_rule(args):
                   "it is (its summary follows)", file=sys.stderr)
             return _report(args, summary, path)
     else:
-        targets, setup, settings = _checks(args)
+        targets, restitution, setup, settings = _checks(args)
         evaluations, path = [], args.out
         _use_devices(args, fitfile.member_count(targets.h.tolist(), len(setup.seeds)))
         _x64(settings)
-        _check_dt(args, setup, settings["start"])
+        _check_dt(args, setup, settings)
     args.interrupt_hint = (f"; {path} keeps every finished iteration: continue with jaxdem calibrate flow-rule "
                            f"--resume {path}")
     from .chutes import ChuteModel
@@ -229,7 +311,11 @@ def _flow_rule(args):
         say(f"resuming {path}: {len(evaluations)} iteration(s) done")
     else:
         model = ChuteModel.build(targets, setup, settings["start"], progress=say)
-        fitfile.write(path, settings, setup, targets, model, evaluations)
+        fitfile.write(path, settings, setup, targets, model, evaluations, restitution=restitution)
+    rows = None
+    if restitution is not None:
+        from .restitution_rows import RestitutionRows
+        rows = RestitutionRows(restitution, setup.material, settings["fit"])
     step_options = _step_options(settings)
 
     def progress(k, ev, proposal):
@@ -238,29 +324,33 @@ def _flow_rule(args):
             f"{ev.wall_time:.0f} s  -> next {_point(proposal.next_point)} ({proposal.reason})")
 
     def checkpoint(evs, proposal):
-        fitfile.write(path, settings, setup, targets, model, evs)
+        fitfile.write(path, settings, setup, targets, model, evs, restitution=restitution)
 
     evaluations, proposal = fit(model, settings["start"], targets.mean_vx, targets.sigma,
                                    max_iterations=settings["max_iterations"], history=evaluations,
-                                   checkpoint=checkpoint, progress=progress, **step_options)
-    summary = summarize(targets, model, evaluations, proposal, settings)
-    fitfile.write(path, settings, setup, targets, model, evaluations, summary)
+                                   checkpoint=checkpoint, progress=progress, exact=rows, **step_options)
+    summary = summarize(targets, model, evaluations, proposal, settings, rows)
+    fitfile.write(path, settings, setup, targets, model, evaluations, summary, restitution=restitution)
     return _report(args, summary, path)
 
 
 def _step_options(settings) -> dict:
+    """`secant_step`'s options from the settings (a run file of format 2 holds one probe,
+    max_step and bounds for every fitted name)."""
+    bounds = settings["bounds"]
     return dict(names=tuple(settings["fit"]), probe=settings["probe"], max_step=settings["max_step"],
-                bounds=tuple(settings["bounds"]), memory=settings["memory"])
+                bounds=bounds if isinstance(bounds, dict) else tuple(bounds), memory=settings["memory"])
 
 
 def _point(point) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
 
 
-def summarize(targets, model, evaluations, proposal, settings) -> dict:
+def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dict:
     """The --json object (keys are a contract): each fitted name's last value and its
     `<name>_history`, and per name `uncertainty` (None unless identifiable),
-    `identifiable`, `slope`, `slope_error`."""
+    `identifiable`, `slope`, `slope_error` (None where the flows did not measure it);
+    with restitution rows `predicted_restitution` (one row per impact)."""
     last = evaluations[-1]
     sigma = targets.sigma
     names = settings["fit"]
@@ -286,7 +376,8 @@ def summarize(targets, model, evaluations, proposal, settings) -> dict:
                 slope_error=per_name(proposal.slope_error), converged=proposal.converged, reason=proposal.reason,
                 warm_start=dict(cold_particle_steps=cold, warm_particle_steps=warm,
                                 saved_fraction=None if warm is None else 1.0 - warm / cold),
-                wall_time=sum(e.wall_time for e in evaluations), start=settings["start"])
+                wall_time=sum(e.wall_time for e in evaluations), start=settings["start"],
+                **({} if rows is None else dict(predicted_restitution=rows.report(last.exact))))
 
 
 def _report(args, summary, path):
@@ -307,4 +398,8 @@ def _report(args, summary, path):
     for row in summary["predicted"]:
         print(f"  theta {row['theta_deg']:g} deg, h {row['h']:g} d: mean_vx {row['mean_vx']:.4g} +- {row['sem']:.2g} "
               f"(data {row['measured']:.4g}){'' if row['steady'] else '  not steady: ' + row['reason']}")
+    for row in summary.get("predicted_restitution", []):
+        measured = [(k, row[k], row[f"{k}_measured"]) for k in ("e_n", "t_c", "max_overlap") if k in row]
+        print(f"  impact at v_normal {row['v_normal']:g} d/tau: " + ", ".join(
+            f"{k} {p:.4g}" + ("" if m is None else f" (data {m:.4g})") for k, p, m in measured))
     print(f"wrote {', '.join([out['out']] + out.get('figures', []))}")

@@ -222,6 +222,111 @@ def test_two_coefficient_fit_recovers_both_within_their_errors():
         assert abs(evs[-1].point[n] - truth[n]) < 3 * p.sigma[n] + 1e-3, (n, evs[-1].point, p.sigma)
 
 
+# exact rows beside the flows: mu and gamma_n, the flows V_t = A_t + B_t mu + G_t gamma_n,
+# the impact rows e_i = a_i + b_i gamma_n (residuals in sigma units, exact slopes)
+MG = ("mu", "gamma_n")
+G_FLOW = np.array([-0.004, 0.002, -0.006])  # not parallel to B
+E_A, E_B = np.array([-3.0, -2.5]), np.array([0.05, 0.04])
+STEP = dict(names=MG, probe={"mu": 0.1, "gamma_n": 5.0}, max_step={"mu": 1.0, "gamma_n": 100.0},
+            bounds={"mu": (0.02, 2.0), "gamma_n": (0.0, 800.0)})
+
+
+def _exact_rows(gamma_n, slope=E_B):
+    return dict(residuals=(E_A + slope * gamma_n).tolist(), jacobian=np.stack([np.zeros(2), slope], 1).tolist(),
+                separated=True, predicted={})
+
+
+def _evg(mu, gamma_n, sem, flow_slope=G_FLOW, rows=_exact_rows, noise=None):
+    v = A + B * mu + flow_slope * gamma_n + (0.0 if noise is None else noise)
+    ev = _ev(mu, v, sem)
+    return dataclasses.replace(ev, point={"mu": mu, "gamma_n": gamma_n}, exact=rows(gamma_n))
+
+
+def test_exact_rows_join_the_least_squares():
+    """Flows and impact rows in one Gauss-Newton step: from points that span both
+    coefficients the step lands on the combined least-squares solution, with the
+    covariance of the combined information and the loss over all n + m residuals."""
+    sigma = np.array([0.05, 0.1, 0.08])
+    target = A + B * 0.45 + G_FLOW * 62.0 + np.array([0.02, -0.03, 0.01])
+    evs = [_evg(0.3, 50.0, 0.001), _evg(0.4, 50.0, 0.001), _evg(0.4, 60.0, 0.001)]
+    p = secant_step(evs, target, sigma, **STEP)
+    w = 1.0 / (sigma ** 2 + 0.001 ** 2)
+    J = np.stack([B, G_FLOW], axis=1)
+    E = np.stack([np.zeros(2), E_B], axis=1)
+    info = J.T @ (w[:, None] * J) + E.T @ E
+    best = np.linalg.solve(info, J.T @ (w * (target - A)) - E.T @ E_A)  # argmin sum w r^2 + sum e^2
+    assert [p.next_point[n] for n in MG] == pytest.approx(best.tolist(), rel=1e-9)
+    assert [p.sigma[n] for n in MG] == pytest.approx(np.sqrt(np.diag(np.linalg.inv(info))).tolist(), rel=1e-9)
+    r, e = A + B * 0.4 + G_FLOW * 60.0 - target, E_A + E_B * 60.0
+    assert p.loss == pytest.approx((np.sum(w * r * r) + np.sum(e * e)) / 5, rel=1e-12)
+    assert p.slope["mu"] == pytest.approx(np.mean(B), rel=1e-9)  # equal errors: the plain mean
+    assert all(p.identifiable.values())
+    at = secant_step(evs + [_evg(*best, 0.001)], target, sigma, **STEP)
+    assert at.converged and max(abs(x) for x in at.step.values()) < 1e-6, at.reason
+
+
+def test_impact_rows_alone_set_gamma_n_where_the_flows_do_not_resolve_it():
+    """Flows that do not see gamma_n (noise only): its flow slopes are not resolved and
+    not used, its step is the impact rows' own and mu's the flows' own (the rows' exact
+    zero slope in mu is not pooled with the flows' dV/dmu); gamma_n held fixed over the
+    points is not probed (the rows fix it) and has no flow slope at all."""
+    rng = np.random.default_rng(3)
+    target = A + B * 0.45
+    evs = [_evg(mu, g, 0.01, flow_slope=np.zeros(3), noise=rng.normal(0, 0.01, 3))
+           for mu, g in ((0.3, 50.0), (0.4, 50.0), (0.4, 58.0))]
+    p = secant_step(evs, target, **STEP)
+    assert p.identifiable == {"mu": True, "gamma_n": True}
+    assert p.next_point["gamma_n"] == pytest.approx(-np.sum(E_A * E_B) / np.sum(E_B ** 2), rel=1e-9)
+    assert abs(p.slope["gamma_n"]) < 2 * p.slope_error["gamma_n"]  # measured, not resolved
+    assert p.sigma["gamma_n"] == pytest.approx(1.0 / np.sqrt(np.sum(E_B ** 2)), rel=1e-9)
+    held = [_evg(mu, 60.0, 0.01) for mu in (0.3, 0.4, 0.45)]
+    p = secant_step(held, target, **STEP)
+    assert p.step is not None and p.slope["gamma_n"] is None and p.slope["mu"] == pytest.approx(np.mean(B))
+    assert p.next_point["gamma_n"] == pytest.approx(-np.sum(E_A * E_B) / np.sum(E_B ** 2), rel=1e-9)
+
+
+def test_probe_of_mu_while_the_impact_rows_step_gamma_n():
+    p = secant_step([_evg(0.3, 50.0, 0.01)], A + B * 0.4, **STEP)  # too fast: more friction
+    g_star = -np.sum(E_A * E_B) / np.sum(E_B ** 2)
+    assert p.next_point == pytest.approx({"mu": 0.4, "gamma_n": g_star}) and p.step is None
+    assert "gamma_n stepped by the impact rows alone" in p.reason and not p.converged
+
+
+def test_gamma_n_not_fixed_by_weak_impact_rows_is_not_identifiable():
+    """Impact rows with a slope so weak that ln gamma_n is known to worse than a factor e
+    (and flows that do not see it): gamma_n is not identifiable, nothing is converged;
+    collisions that did not end withhold converged too."""
+    weak = lambda g: _exact_rows(g, slope=np.array([1e-3, 1e-3]))
+    evs = [_evg(mu, g, 0.01, flow_slope=np.zeros(3), rows=weak) for mu, g in ((0.3, 50.0), (0.4, 50.0), (0.4, 58.0))]
+    p = secant_step(evs, A + B * 0.45, **STEP)
+    assert p.identifiable == {"mu": True, "gamma_n": False} and not p.converged
+    assert "gamma_n not fixed by the impact rows" in p.reason
+    ended = lambda g: dict(_exact_rows(g), separated=False)
+    g_star = -np.sum(E_A * E_B) / np.sum(E_B ** 2)
+    evs = [_evg(mu, g, 0.01, rows=ended) for mu, g in ((0.3, 50.0), (0.4, 50.0), (0.45, g_star), (0.45, g_star))]
+    p = secant_step(evs, A + B * 0.45 + G_FLOW * g_star, **STEP)
+    assert all(p.identifiable.values()) and not p.converged and "did not all end" in p.reason
+
+
+class _NoisyG(_Noisy):
+    """`_Noisy`'s flows plus G_FLOW gamma_n."""
+
+    def evaluate(self, point):
+        ev = super().evaluate(point)
+        return dataclasses.replace(ev, point=dict(point), mean_vx=ev.mean_vx + G_FLOW * point["gamma_n"])
+
+
+def test_fit_with_impact_rows_recovers_mu_and_gamma_n():
+    truth = {"mu": 0.55, "gamma_n": -np.sum(E_A * E_B) / np.sum(E_B ** 2)}
+    evs, p = fit(_NoisyG(0.01), {"mu": 0.4, "gamma_n": 40.0}, A + B * truth["mu"] + G_FLOW * truth["gamma_n"],
+                 max_iterations=12, exact=lambda point: _exact_rows(point["gamma_n"]),
+                 **{k: v for k, v in STEP.items() if k != "names"})
+    assert p.converged, p.reason
+    for n in MG:
+        assert abs(evs[-1].point[n] - truth[n]) < 3 * p.sigma[n] + 1e-3, (n, evs[-1].point, p.sigma)
+    assert all(e.exact is not None for e in evs)
+
+
 # ---------------------------------------------------------------- the job, end to end
 TINY = ["--lx", "4", "--ly", "4", "--base", "rough", "--seeds", "0,1", "--settle-steps", "2000",
         "--develop-steps", "2000", "--relax-steps", "1000", "--average-steps", "2000", "--sample-every", "200"]
@@ -305,8 +410,18 @@ def test_cli_fits_rolling_friction_beside_friction(capsys, tmp_path):
 
 
 FLOW_CLI_BAD = [
-    (["--fit", "gamma_n"], "--fit gamma_n: gamma_n needs restitution targets"),
-    (["--fit", "mu,mu"], "--fit: give each of mu, mu_roll at most once"),
+    (["--fit", "mu,gamma_n"], "--fit gamma_n needs restitution data beside the flows: --restitution CSV"),
+    (["--fit", "gamma_n", "--restitution", "r.csv"], "--fit gamma_n alone: the flows do not fix it"),
+    (["--restitution", "r.csv"], "--restitution is read only to fit gamma_n"),
+    (["--fit", "mu,gamma_n", "--restitution", "r.csv", "--bounds", "gamma_n=0:5000"],
+     "--bounds gamma_n: highest 5000 is above 833.3, the largest gamma_n the --dt 0.0002 allows"),
+    (["--fit", "mu,gamma_n", "--restitution", "r.csv", "--init", "mu=0.5,gamma_n=0"],
+     "--fit gamma_n from 0: give its scale, --probe gamma_n=VALUE --max-step gamma_n=VALUE"),
+    (["--bounds", "mu=0.1"], "--bounds mu must satisfy 0 <= lowest < highest"),
+    (["--probe", "mu_roll=0.1"], "--probe must be name=VALUE[,name=VALUE] of the fitted mu, each once"),
+    (["--max-step", "-1"], "--max-step must be > 0"),
+    (["--probe", "x"], "--probe must be one number (or name=VALUE[,name=VALUE])"),
+    (["--fit", "mu,mu"], "--fit: give each of mu, mu_roll, gamma_n at most once"),
     (["--fit", "mu_roll"], "--fit mu_roll needs rolling resistance: --rolling sds"),
     (["--frictionless"], "--frictionless: a flow-rule fit needs friction"),
     (["--rolling", "sds", "--k-roll", "1", "--gamma-roll", "0", "--fit", "mu_roll"],
@@ -325,6 +440,8 @@ FLOW_CLI_BAD = [
 @pytest.mark.parametrize("extra, message", FLOW_CLI_BAD)
 def test_cli_flow_rule_refuses_bad_input_in_one_line(capsys, tmp_path, extra, message):
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,10,1.0\n")
+    _write(tmp_path, "v_normal,e_n\n1.0,0.8\n", "r.csv")
+    extra = [str(tmp_path / x) if x == "r.csv" else x for x in extra]
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, "--out", str(tmp_path / "f.h5"), *extra])
     assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "f.h5").exists()
@@ -343,3 +460,70 @@ def test_cli_flow_rule_refuses_files_it_cannot_use(capsys, tmp_path):
     assert rc == 2 and "not an HDF5 file" in err
     rc, _, err = _fit(capsys, ["calibrate", "flow-rule"])
     assert rc == 2 and "--data CSV is required" in err
+
+
+# ---------------------------------------------------------------- gamma_n from impacts beside the flows
+def _hooke_e_n(gamma_n, k_n=2e5):
+    """Closed form of a Hooke pair of unit spheres (m_eff = 1/2): zeta = gamma_n / (2 sqrt(2 k_n)),
+    e_n = exp(-pi zeta / sqrt(1 - zeta^2)) and d ln e_n / d gamma_n = -pi (1 - zeta^2)^(-3/2) / (2 sqrt(2 k_n))."""
+    zeta = gamma_n / (2.0 * math.sqrt(2.0 * k_n))
+    return (math.exp(-math.pi * zeta / math.sqrt(1.0 - zeta ** 2)),
+            -math.pi * (1.0 - zeta ** 2) ** -1.5 / (2.0 * math.sqrt(2.0 * k_n)))
+
+
+def test_restitution_rows_match_the_closed_form_and_finite_differences():
+    """The exact rows of a joint fit: e_n and the residual's slope in gamma_n against the
+    Hooke closed form (to the collision's resolution, 1e-4) and central differences (the
+    slope is the automatic derivative of the simulated residual: 1e-6); mu's column is
+    exactly zero (a normal impact has no friction); finite at gamma_n = 0."""
+    from calibrate.restitution_rows import RestitutionRows
+    from calibrate.targets import Restitution
+    data, sigma = np.array([0.8, 0.75]), np.array([0.01, 0.02])
+    rows = RestitutionRows(Restitution(v_normal=[0.5, 2.0], e_n=data, sigma_e_n=sigma),
+                           dict(k_n=2e5, gamma_n=50.0, normal="hooke", limit_damping=False), MG)
+    out = rows({"mu": 0.5, "gamma_n": 60.0})
+    e, dlog = _hooke_e_n(60.0)
+    assert out["separated"] and np.allclose(out["predicted"]["e_n"], e, rtol=1e-4)
+    assert np.allclose(out["residuals"], np.log(e / data) * data / sigma, rtol=1e-3)
+    jac = np.asarray(out["jacobian"])
+    assert np.all(jac[:, 0] == 0.0) and np.allclose(jac[:, 1], dlog * data / sigma, rtol=1e-3)
+    h = 1e-3
+    fd = (np.asarray(rows({"mu": 0.5, "gamma_n": 60.0 + h})["residuals"])
+          - np.asarray(rows({"mu": 0.5, "gamma_n": 60.0 - h})["residuals"])) / (2 * h)
+    assert np.allclose(jac[:, 1], fd, rtol=1e-6)
+    at_zero = rows({"mu": 0.5, "gamma_n": 0.0})
+    assert np.all(np.isfinite(at_zero["jacobian"])) and np.allclose(at_zero["predicted"]["e_n"], 1.0, atol=1e-4)
+
+
+def test_cli_fits_gamma_n_from_impacts_beside_mu(capsys, tmp_path):
+    """`--fit mu,gamma_n --restitution` end to end (one seed, two iterations): the first
+    step probes mu while the impact rows move gamma_n to the closed-form value of their
+    e_n (one Gauss-Newton step on the log residual), the impacts are reported, and the run
+    file keeps the impact table and each iteration's exact rows for --resume."""
+    from calibrate import fitfile
+    from calibrate.restitution_rows import RestitutionRows
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.84\n1.0,0.84\n", "impacts.csv")
+    out = str(tmp_path / "joint.h5")
+    one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
+    rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,gamma_n",
+                                    "--restitution", impacts, "--max-iterations", "2", "--out", out, "--json"])
+    assert rc == 0, err
+    res = json.loads(stdout.strip().splitlines()[-1])
+    # gamma_n whose e_n is 0.84, by bisection of the closed form
+    lo, hi = 1.0, 200.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _hooke_e_n(mid)[0] > 0.84 else (lo, mid)
+    assert res["fit"] == ["mu", "gamma_n"] and res["gamma_n_history"][0] == 50.0
+    assert res["gamma_n_history"][1] == pytest.approx(lo, rel=2e-3)
+    assert res["mu_history"] == pytest.approx([0.5, 0.4]) or res["mu_history"] == pytest.approx([0.5, 0.6])
+    assert [r["e_n_measured"] for r in res["predicted_restitution"]] == [0.84, 0.84]
+    assert res["predicted_restitution"][0]["e_n"] == pytest.approx(0.84, abs=2e-3)
+    assert not res["converged"] and res["uncertainty"]["gamma_n"] is None
+    settings, setup, _, restitution, evaluations, summary, _ = fitfile.read(out)
+    assert settings["bounds"]["gamma_n"] == [0.0, pytest.approx(1.0 / 6.0 / 2e-4)]
+    assert settings["probe"]["gamma_n"] == pytest.approx(5.0) and summary["gamma_n"] == res["gamma_n"]
+    rows = RestitutionRows(restitution, setup.material, settings["fit"])
+    for ev in evaluations:  # what --resume recomputes from the stored table equals what was stored
+        assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)

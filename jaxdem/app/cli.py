@@ -528,14 +528,11 @@ def _chute_checks(args, job):
     return material
 
 
-def _check_time_step(args, material):
-    """The time-step refusal (dt > t_c/5, or the dashpot's limit; unless --force) for the
-    pile's grains (diameters in [1 - p, 1 + p]) by the check the chute runs
-    (`validate.check_time_step`, which reads the scene's law and integrator). Imports jax
-    (validate, params), not the engine."""
+def _pile_law(args, material):
+    """(scene, params, masses, radii) of the time-step check: the law of `material` for the
+    pile's smallest and largest grains (diameters 1 -+ p). Imports jax (params), not the engine."""
     import numpy as np
 
-    from .. import validate as V
     from ..params import make_params
     from ..scene import Scene
     scene = Scene(normal=args.model, integrator=material["integrator"], friction=material["friction"],
@@ -543,9 +540,30 @@ def _check_time_step(args, material):
     params = make_params(scene, **{k: material[k] for k in ("k_n", "gamma_n", "k_t", "gamma_t", "mu", "dt")},
                          **material["resistance"])
     d = np.array([1.0 - args.polydispersity, 1.0 + args.polydispersity])
+    return scene, params, d ** 3, 0.5 * d
+
+
+def _check_time_step(args, material):
+    """The time-step refusal (dt > t_c/5, or the dashpot's limit; unless --force) for the
+    pile's grains (diameters in [1 - p, 1 + p]) by the check the chute runs
+    (`validate.check_time_step`, which reads the scene's law and integrator)."""
+    import numpy as np
+
+    from .. import validate as V
+    scene, params, mass, radius = _pile_law(args, material)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the run warns once, when it builds the pile
-        V.check_time_step(scene, params, d ** 3, 0.5 * d, np.zeros(2, bool), force=args.force)
+        V.check_time_step(scene, params, mass, radius, np.zeros(2, bool), force=args.force)
+
+
+def _largest_gamma_n(args, material):
+    """The largest gamma_n (1/tau) the time-step check accepts at `material`'s dt: the
+    dashpot rate of the heaviest grain's contact (linear in gamma_n) times dt at
+    `validate.MAX_DASHPOT_FRACTION` of the integrator's stable limit."""
+    from .. import validate as V
+    scene, params, mass, radius = _pile_law(args, material)
+    rate = V.damping_rate(scene, params.normal.k_n, 1.0, float(mass.max()), r_eff=float(radius.max()))
+    return float(V.MAX_DASHPOT_FRACTION * V.dashpot_limit(scene) / (float(rate) * float(params.dt)))
 
 
 def _cores():
