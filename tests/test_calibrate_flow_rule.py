@@ -386,29 +386,6 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     assert rc == 0 and "finished fit" in err and json.loads(out.strip().splitlines()[-1])["mu"] == ref["mu"]
 
 
-def test_cli_fits_rolling_friction_beside_friction(capsys, tmp_path):
-    """`--fit mu,mu_roll` end to end (one seed, two iterations: the probe of mu, then
-    the probe of mu_roll is proposed): the histories, the verdicts withheld, and the
-    members in the run file carry the rolling model and the evaluated point."""
-    from calibrate import fitfile
-    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
-    out = str(tmp_path / "roll.h5")
-    one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
-    rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,mu_roll",
-                                    "--rolling", "sds", "--k-roll", "1000", "--gamma-roll", "0",
-                                    "--init", "mu=0.5,mu_roll=0.1", "--max-iterations", "2", "--out", out, "--json"])
-    assert rc == 0, err
-    res = json.loads(stdout.strip().splitlines()[-1])
-    assert res["fit"] == ["mu", "mu_roll"] and res["mu_roll_history"] == [0.1, 0.1]
-    assert res["mu_history"][0] == 0.5 and abs(res["mu_history"][1] - 0.5) == pytest.approx(0.1)
-    assert res["uncertainty"] == {"mu": None, "mu_roll": None} and not res["converged"]
-    assert "dV/dmu_roll not measured yet" in res["reason"]
-    *_, read_model = fitfile.read(out)
-    for c in read_model().members[0]:
-        assert c.scene.rolling == "sds" and float(c.params.rolling.mu_roll) == pytest.approx(0.1)
-        assert float(c.params.tangential.mu) == pytest.approx(res["mu"])
-
-
 FLOW_CLI_BAD = [
     (["--fit", "mu,gamma_n"], "--fit gamma_n needs restitution data beside the flows: --restitution CSV"),
     (["--fit", "gamma_n", "--restitution", "r.csv"], "--fit gamma_n alone: the flows do not fix it"),
@@ -495,35 +472,44 @@ def test_restitution_rows_match_the_closed_form_and_finite_differences():
     assert np.all(np.isfinite(at_zero["jacobian"])) and np.allclose(at_zero["predicted"]["e_n"], 1.0, atol=1e-4)
 
 
-def test_cli_fits_gamma_n_from_impacts_beside_mu(capsys, tmp_path):
-    """`--fit mu,gamma_n --restitution` end to end (one seed, two iterations): the first
-    step probes mu while the impact rows move gamma_n to the closed-form value of their
-    e_n (one Gauss-Newton step on the log residual), the impacts are reported, and the run
-    file keeps the impact table and each iteration's exact rows for --resume."""
+def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path):
+    """`--fit mu,mu_roll,gamma_n` with `--rolling sds` and `--restitution`, end to end (one
+    seed, two iterations): the first step probes mu while the impact rows move gamma_n
+    to the closed-form value of their e_n (one Gauss-Newton step on the log residual),
+    the second proposes the probe of mu_roll; the histories, the verdicts withheld, the
+    impacts reported; the members in the run file carry the rolling model and the
+    evaluated point, and the run file keeps the impact table and each iteration's exact
+    rows, which the rows rebuilt from it (as --resume does) reproduce."""
     from calibrate import fitfile
     from calibrate.restitution_rows import RestitutionRows
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
     impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.84\n1.0,0.84\n", "impacts.csv")
     out = str(tmp_path / "joint.h5")
     one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
-    rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,gamma_n",
-                                    "--restitution", impacts, "--max-iterations", "2", "--out", out, "--json"])
+    rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,mu_roll,gamma_n",
+                                    "--rolling", "sds", "--k-roll", "1000", "--gamma-roll", "0", "--restitution",
+                                    impacts, "--init", "mu=0.5,mu_roll=0.1", "--max-iterations", "2", "--out", out,
+                                    "--json"])
     assert rc == 0, err
     res = json.loads(stdout.strip().splitlines()[-1])
-    # gamma_n whose e_n is 0.84, by bisection of the closed form
-    lo, hi = 1.0, 200.0
+    assert res["fit"] == ["mu", "mu_roll", "gamma_n"] and res["mu_roll_history"] == [0.1, 0.1]
+    assert res["mu_history"][0] == 0.5 and abs(res["mu_history"][1] - 0.5) == pytest.approx(0.1)
+    assert res["uncertainty"] == {"mu": None, "mu_roll": None, "gamma_n": None} and not res["converged"]
+    assert "dV/dmu_roll not measured yet" in res["reason"]
+    lo, hi = 1.0, 200.0  # gamma_n whose e_n is 0.84, by bisection of the closed form
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if _hooke_e_n(mid)[0] > 0.84 else (lo, mid)
-    assert res["fit"] == ["mu", "gamma_n"] and res["gamma_n_history"][0] == 50.0
-    assert res["gamma_n_history"][1] == pytest.approx(lo, rel=2e-3)
-    assert res["mu_history"] == pytest.approx([0.5, 0.4]) or res["mu_history"] == pytest.approx([0.5, 0.6])
+    assert res["gamma_n_history"][0] == 50.0 and res["gamma_n_history"][1] == pytest.approx(lo, rel=2e-3)
     assert [r["e_n_measured"] for r in res["predicted_restitution"]] == [0.84, 0.84]
     assert res["predicted_restitution"][0]["e_n"] == pytest.approx(0.84, abs=2e-3)
-    assert not res["converged"] and res["uncertainty"]["gamma_n"] is None
-    settings, setup, _, restitution, evaluations, summary, _ = fitfile.read(out)
+    settings, setup, _, restitution, evaluations, summary, read_model = fitfile.read(out)
+    for c in read_model().members[0]:
+        assert c.scene.rolling == "sds" and float(c.params.rolling.mu_roll) == pytest.approx(0.1)
+        assert float(c.params.tangential.mu) == pytest.approx(res["mu"])
+        assert float(c.params.normal.gamma_n) == pytest.approx(res["gamma_n"])
     assert settings["bounds"]["gamma_n"] == [0.0, pytest.approx(1.0 / 6.0 / 2e-4)]
     assert settings["probe"]["gamma_n"] == pytest.approx(5.0) and summary["gamma_n"] == res["gamma_n"]
     rows = RestitutionRows(restitution, setup.material, settings["fit"])
-    for ev in evaluations:  # what --resume recomputes from the stored table equals what was stored
+    for ev in evaluations:
         assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)
