@@ -19,6 +19,10 @@ run's noise (a 10 x 5 d box: +-25% seed to seed, README). It is steady only when
 member is. The flow time before an evaluation counts towards the steady verdict's
 duration test; its drift test over the window is what sees a flow still relaxing to the
 new mu.
+
+With h_stop rows (`stops.StopModel`, `ChuteModel.stops`) an evaluation also measures each
+row's stop angle; the evaluation's arrays then hold the flow rows first and the h_stop
+rows after them.
 """
 from __future__ import annotations
 
@@ -43,8 +47,9 @@ from .setup import ChuteSetup
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
     """The predictions at one point (name -> value of the fitted coefficients): per target
-    mean_vx (d/tau), sem, steady and the first non-steady member's regime and reason (''
-    when steady); the simulated particle-steps (mobile grains x steps, all members),
+    mean_vx (d/tau; for an h_stop row after the flow rows: its stop angle, degrees), sem,
+    steady (an h_stop row: every layer stopped within its ramp) and the first failing
+    member's reason ('' when none); the simulated particle-steps (mobile grains x steps, all members),
     simulated tau per member, wall time (s); `exact`: None, or the exact rows at the point
     (`restitution_rows.RestitutionRows`: residuals, jacobian, separated, predicted)."""
 
@@ -85,22 +90,30 @@ class ChuteModel:
         self.heights, self.angles, self.members = list(heights), [list(a) for a in angles], list(members)
         self.settle_particle_steps = int(settle_particle_steps)
         self.evaluations = 0
+        self.stops = None
         self.row_of = []
+        thetas, hs = self.rows(targets)
         for h, angles_h in zip(self.heights, self.angles):
-            rows = {(t, hh): r for r, (t, hh) in enumerate(zip(targets.theta_deg.tolist(), targets.h.tolist()))}
+            rows = {(t, hh): r for r, (t, hh) in enumerate(zip(thetas, hs))}
             self.row_of.append([rows[(t, h)] for _ in setup.seeds for t in angles_h])
 
     @staticmethod
-    def groups(targets):
-        """(heights, angles per height) of the targets, in the order of first appearance."""
-        heights = list(dict.fromkeys(targets.h.tolist()))
-        return heights, [[t for t, hh in zip(targets.theta_deg.tolist(), targets.h.tolist()) if hh == h]
-                         for h in heights]
+    def rows(targets):
+        """(theta_deg, h) of the rows this model answers: the flow rows."""
+        return targets.theta_deg.tolist(), targets.h.tolist()
+
+    @classmethod
+    def groups(cls, targets):
+        """(heights, angles per height) of the rows, in the order of first appearance."""
+        thetas, hs = cls.rows(targets)
+        heights = list(dict.fromkeys(hs))
+        return heights, [[t for t, hh in zip(thetas, hs) if hh == h] for h in heights]
 
     @classmethod
     def build(cls, targets, setup: ChuteSetup, start: dict, progress=None) -> "ChuteModel":
         """Settles the piles with the material of `setup` at the point `start` (name ->
-        value: mu and/or mu_roll)."""
+        value: the fitted coefficients), each tilted to its row's angle (`start_angle`),
+        and those of the h_stop rows (`stops.StopModel`) when the targets have any."""
         heights, angles = cls.groups(targets)
         material = setup.material_at(start)
         members, settle = [], 0
@@ -108,18 +121,33 @@ class ChuteModel:
             piles = []
             for seed in setup.seeds:
                 if progress is not None:
-                    progress(f"building the pile h = {h:g} d, seed {seed}")
-                config = CH.ChuteConfig(theta=angles_h[0], height=h, lx=setup.lx, ly=setup.ly, base=setup.base,
-                                        polydispersity=setup.polydispersity, seed=seed)
+                    progress(f"building the pile h = {h:g} d, seed {seed}{cls.LABEL}")
+                config = CH.ChuteConfig(theta=cls.start_angle(setup, angles_h[0]), height=h, lx=setup.lx,
+                                        ly=setup.ly, base=setup.base, polydispersity=setup.polydispersity, seed=seed)
                 pile = CH.build(config, **material, settle_steps=setup.settle_steps)
                 settle += pile.settle_steps * int(np.asarray(pile.state.position).shape[0])
                 piles.append(pile)
-            members.append(CH.ensemble_members(piles, angles_h))
-        return cls(targets, setup, heights, angles, members, settle)
+            members.append([CH.tilt(p, cls.start_angle(setup, t)) for p in piles for t in angles_h])
+        model = cls(targets, setup, heights, angles, members, settle)
+        if cls is ChuteModel and targets.stop_h is not None:
+            from .stops import StopModel
+            model.stops = StopModel.build(targets, setup, start, progress)
+        return model
+
+    LABEL = ""  # (progress messages)
+
+    @staticmethod
+    def start_angle(setup, theta):
+        """The angle a member of a row at `theta` is built and warm-started at: the row's."""
+        return theta
 
     @property
     def n_simulations(self) -> int:
-        return sum(len(m) for m in self.members)
+        return sum(len(m) for m in self.members) + (0 if self.stops is None else self.stops.n_simulations)
+
+    @property
+    def total_settle_particle_steps(self) -> int:
+        return self.settle_particle_steps + (0 if self.stops is None else self.stops.settle_particle_steps)
 
     def evaluate(self, point: dict, progress=None) -> Evaluation:
         """Runs every member at the point (name -> value) from its current state (the warm start) and
@@ -167,15 +195,20 @@ class ChuteModel:
         within = np.asarray([np.mean(np.square(e)) for e in errors])
         spread = np.asarray([np.var(x, ddof=1) if k > 1 else 0.0 for x in values])
         sem = np.sqrt(np.maximum(spread, within) / k)
-        return Evaluation({k: float(x) for k, x in point.items()}, v, sem, steady, tuple(reasons), int(particle_steps),
-                          self.n_simulations,
-                          n_steps * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
+        ev = Evaluation({k: float(x) for k, x in point.items()}, v, sem, steady, tuple(reasons), int(particle_steps),
+                        self.n_simulations,
+                        n_steps * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
+        return ev if self.stops is None else self.stops.extend(ev, point, progress)
 
     # ------------------------------------------------------------ the run file's part
+    GROUP = "members"  # the run file's group
+
     def write(self, f):
         """Writes the members (scene, params, configs, z_base, flow times and states of
-        each height group) under /members of an open HDF5 file."""
-        root = f.create_group("members")
+        each height group) under /members (h_stop rows' under /stops) of an open HDF5 file."""
+        if self.stops is not None:
+            self.stops.write(f)
+        root = f.create_group(self.GROUP)
         root.attrs.update(heights=json.dumps(self.heights), angles=json.dumps(self.angles),
                           settle_particle_steps=self.settle_particle_steps, evaluations=self.evaluations)
         for g, chutes in enumerate(self.members):
@@ -192,8 +225,8 @@ class ChuteModel:
 
     @classmethod
     def read(cls, f, targets, setup: ChuteSetup) -> "ChuteModel":
-        """The model `write` stored under /members of an open HDF5 file, bit for bit."""
-        root = f["members"]
+        """The model `write` stored under /members (/stops) of an open HDF5 file, bit for bit."""
+        root = f[cls.GROUP]
         members = []
         for g in range(len(json.loads(root.attrs["heights"]))):
             grp = root[f"group{g}"]
@@ -207,4 +240,7 @@ class ChuteModel:
         model = cls(targets, setup, json.loads(root.attrs["heights"]), json.loads(root.attrs["angles"]), members,
                     int(root.attrs["settle_particle_steps"]))
         model.evaluations = int(root.attrs["evaluations"])
+        if cls is ChuteModel and "stops" in f:
+            from .stops import StopModel
+            model.stops = StopModel.read(f, targets, setup)
         return model

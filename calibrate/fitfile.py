@@ -44,15 +44,17 @@ def write(path, settings: dict, setup, targets, model, evaluations, summary=None
 
 def targets_to_dict(t) -> dict:
     sigma = None if t.sigma is None else [None if np.isnan(x) else float(x) for x in t.sigma]
+    stops = lambda a: None if a is None else a.tolist()
     return dict(theta_deg=t.theta_deg.tolist(), h=t.h.tolist(), mean_vx=t.mean_vx.tolist(), sigma=sigma,
-                source=t.source, lines=list(t.lines) if t.lines else None)
+                stop_theta_deg=stops(t.stop_theta_deg), stop_h=stops(t.stop_h), source=t.source,
+                lines=list(t.lines) if t.lines else None)
 
 
 def targets_from_dict(d):
     from .targets import FlowRuleTargets
     sigma = None if d["sigma"] is None else [np.nan if x is None else x for x in d["sigma"]]
-    return FlowRuleTargets(d["theta_deg"], d["h"], d["mean_vx"], sigma, source=d["source"],
-                           lines=tuple(d["lines"]) if d["lines"] else None)
+    return FlowRuleTargets(d["theta_deg"], d["h"], d["mean_vx"], sigma, d.get("stop_theta_deg"), d.get("stop_h"),
+                           source=d["source"], lines=tuple(d["lines"]) if d["lines"] else None)
 
 
 def check(path, option="--resume"):
@@ -74,18 +76,20 @@ def check(path, option="--resume"):
                          f"{' and '.join(map(str, READS))} (start the fit again)")
 
 
-def member_count(h, n_seeds: int) -> int:
-    """The largest height group's member count (seeds x its rows), from the rows' h alone
-    (no jax: the device split comes before jax's first computation)."""
-    h = list(h)
-    return max(h.count(x) for x in h) * n_seeds
+def member_count(h, n_seeds: int, stop_h=None) -> int:
+    """The largest height group's member count (seeds x its rows; the flow rows' and the
+    h_stop rows' groups), from the rows' h alone (no jax: the device split comes before
+    jax's first computation)."""
+    groups = [list(h)] + ([list(stop_h)] if stop_h is not None else [])
+    return max(g.count(x) for g in groups for x in g) * n_seeds
 
 
 def stored_member_count(path) -> int:
     """`member_count` of a fit's run file (checked by `check` first)."""
     check(path)
     with h5py.File(path, "r") as f:
-        return member_count(json.loads(f.attrs["targets"])["h"], len(json.loads(f.attrs["setup"])["seeds"]))
+        targets = json.loads(f.attrs["targets"])
+        return member_count(targets["h"], len(json.loads(f.attrs["setup"])["seeds"]), targets.get("stop_h"))
 
 
 def read(path):

@@ -11,6 +11,8 @@ import math
 import os
 import sys
 
+import numpy as np
+
 from jaxdem.app.cli import MATERIAL, _material, _material_arguments, _real, _seeds, _whole
 
 # the options a resumed fit takes from the command line; the rest is the run file's
@@ -36,8 +38,8 @@ def add_flow_rule(kinds, formatter):
                                      "exact slopes join the same least squares). Derivative-free in the flows: "
                                      "no gradient estimator of steady V has passed its validation yet (README).")
     f.add_argument("--data", default=None, metavar="CSV",
-                   help="columns theta_deg, h, mean_vx and optional sigma (degrees, d, d/tau); required unless "
-                        "--resume")
+                   help="columns theta_deg, h, mean_vx and optional sigma (degrees, d, d/tau), and optional h_stop "
+                        "rows (theta_deg, h_stop alone); required unless --resume")
     f.add_argument("--fit", default="mu", help="fitted coefficients: mu and/or mu_roll (needs --rolling sds), and "
                                                 "gamma_n beside them (needs --restitution); the others keep their "
                                                 "option's value")
@@ -64,6 +66,12 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--average-steps", type=_whole(1), default=100_000,
                    help="steps averaged for each member's mean_vx, at least 10 --sample-every")
     f.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per series sample")
+    f.add_argument("--stop-margin", type=_real(0.0, low_open=True), default=3.0,
+                   help="h_stop rows: each layer's ramp starts this many degrees above the row's angle and ends as "
+                        "many below it, > 0")
+    f.add_argument("--stop-rate", type=_real(0.0, low_open=True), default=0.1,
+                   help="h_stop rows: the ramp lowers the tilt by this many degrees per tau, > 0 (part of the "
+                        "prediction: a faster ramp stops lower)")
     f.add_argument("--probe", default="0.1",
                    help="first step of mu and mu_roll, > 0; or per coefficient name=VALUE[,name=VALUE] (gamma_n: "
                         "default 10%% of its start)")
@@ -226,10 +234,11 @@ def _checks(args):
         raise ValueError(f"--average-steps ({args.average_steps}) must be at least 10 --sample-every "
                          f"({10 * args.sample_every}): a mean's error needs 10 samples")
     targets = FlowRuleTargets.from_csv(args.data)
-    if targets.stop_h is not None:
-        raise ValueError(f"{args.data}: {len(targets.stop_h)} h_stop row(s): a flow-rule fit predicts the mean "
-                         "velocity of flowing layers only, h_stop is not fitted yet (remove those rows)")
     targets.check_unique()
+    for r, t in enumerate([] if targets.stop_h is None else targets.stop_theta_deg.tolist()):
+        if not (0.0 < t - args.stop_margin and t + args.stop_margin < 90.0):
+            raise ValueError(f"--stop-margin {args.stop_margin:g}: the ramp of h_stop row {r + 1} (theta_deg = "
+                             f"{t:g}) would leave (0, 90) degrees; lower it below {min(t, 90.0 - t):g}")
     restitution = None
     if args.restitution is not None:
         from .targets import Restitution
@@ -239,7 +248,8 @@ def _checks(args):
     setup = ChuteSetup(lx=args.lx, ly=args.ly, base=args.base, polydispersity=args.polydispersity,
                        seeds=tuple(args.seeds), material=material, settle_steps=args.settle_steps,
                        develop_steps=args.develop_steps, relax_steps=args.relax_steps,
-                       average_steps=args.average_steps, sample_every=args.sample_every)
+                       average_steps=args.average_steps, sample_every=args.sample_every,
+                       stop_margin=args.stop_margin, stop_rate=args.stop_rate)
     settings = dict(fit=fit, start=start, **stepping, memory=len(fit) + 2, max_iterations=args.max_iterations,
                     float64=args.float64)
     return targets, restitution, setup, settings
@@ -297,7 +307,8 @@ def _flow_rule(args):
     else:
         targets, restitution, setup, settings = _checks(args)
         evaluations, path = [], args.out
-        _use_devices(args, fitfile.member_count(targets.h.tolist(), len(setup.seeds)))
+        _use_devices(args, fitfile.member_count(targets.h.tolist(), len(setup.seeds),
+                                                None if targets.stop_h is None else targets.stop_h.tolist()))
         _x64(settings)
         _check_dt(args, setup, settings)
     args.interrupt_hint = (f"; {path} keeps every finished iteration: continue with jaxdem calibrate flow-rule "
@@ -326,9 +337,10 @@ def _flow_rule(args):
     def checkpoint(evs, proposal):
         fitfile.write(path, settings, setup, targets, model, evs, restitution=restitution)
 
-    evaluations, proposal = fit(model, settings["start"], targets.mean_vx, targets.sigma,
-                                   max_iterations=settings["max_iterations"], history=evaluations,
-                                   checkpoint=checkpoint, progress=progress, exact=rows, **step_options)
+    values, sigma, signs = target_vector(targets)
+    evaluations, proposal = fit(model, settings["start"], values, sigma, max_iterations=settings["max_iterations"],
+                                history=evaluations, checkpoint=checkpoint, progress=progress, exact=rows,
+                                signs=signs, **step_options)
     summary = summarize(targets, model, evaluations, proposal, settings, rows)
     fitfile.write(path, settings, setup, targets, model, evaluations, summary, restitution=restitution)
     return _report(args, summary, path)
@@ -346,29 +358,51 @@ def _point(point) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
 
 
+def target_vector(targets):
+    """What the secant fit matches: the flow rows' mean_vx, then the h_stop rows' angles
+    (the stop angle their layers must reach); the errors (None, or NaN where not given:
+    an h_stop row has none); the signs of the probe direction (+1 flows, -1 stop angles,
+    which rise with resistance)."""
+    n_stop = 0 if targets.stop_h is None else len(targets.stop_h)
+    if not n_stop:
+        return targets.mean_vx, targets.sigma, None
+    sigma = np.full(targets.n_rows, np.nan) if targets.sigma is None else targets.sigma
+    return (np.concatenate([targets.mean_vx, targets.stop_theta_deg]), np.concatenate([sigma, np.full(n_stop, np.nan)]),
+            np.concatenate([np.ones(targets.n_rows), -np.ones(n_stop)]))
+
+
 def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dict:
     """The --json object (keys are a contract): each fitted name's last value and its
     `<name>_history`, and per name `uncertainty` (None unless identifiable),
     `identifiable`, `slope`, `slope_error` (None where the flows did not measure it);
-    with restitution rows `predicted_restitution` (one row per impact)."""
+    with restitution rows `predicted_restitution` (one row per impact); with h_stop rows
+    `predicted_h_stop` (one per row: theta_deg, h_stop, theta_stop, sem, stopped, reason)."""
     last = evaluations[-1]
     sigma = targets.sigma
+    n = targets.n_rows
     names = settings["fit"]
     predicted = [dict(theta_deg=float(t), h=float(h), mean_vx=float(v), sem=float(e), steady=bool(st),
                       measured=float(m), sigma=None if sigma is None or math.isnan(sigma[r]) else float(sigma[r]),
                       reason=why or None)
-                 for r, (t, h, v, e, st, m, why) in enumerate(zip(targets.theta_deg, targets.h, last.mean_vx,
-                                                                  last.sem, last.steady, targets.mean_vx,
-                                                                  last.reasons))]
-    cold = model.settle_particle_steps + evaluations[0].particle_steps
+                 for r, (t, h, v, e, st, m, why) in enumerate(zip(targets.theta_deg, targets.h, last.mean_vx[:n],
+                                                                  last.sem[:n], last.steady[:n], targets.mean_vx,
+                                                                  last.reasons[:n]))]
+    stops = None
+    if targets.stop_h is not None:
+        stops = [dict(theta_deg=float(t), h_stop=float(h), theta_stop=float(v), sem=float(e), stopped=bool(st),
+                      reason=why or None)
+                 for t, h, v, e, st, why in zip(targets.stop_theta_deg, targets.stop_h, last.mean_vx[n:],
+                                                last.sem[n:], last.steady[n:], last.reasons[n:])]
+    cold = model.total_settle_particle_steps + evaluations[0].particle_steps
     warm = evaluations[1].particle_steps if len(evaluations) > 1 else None
     from .secant import secant_step
-    losses = [secant_step(evaluations[:k + 1], targets.mean_vx, sigma, **_step_options(settings)).loss
+    values, errors, signs = target_vector(targets)
+    losses = [secant_step(evaluations[:k + 1], values, errors, signs=signs, **_step_options(settings)).loss
               for k in range(len(evaluations))]
     per_name = lambda d: {n: None if d is None else d[n] for n in names}
     return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", iterations=len(evaluations),
                 simulations=sum(e.simulations for e in evaluations),
-                particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evaluations),
+                particle_steps=model.total_settle_particle_steps + sum(e.particle_steps for e in evaluations),
                 loss_history=losses, **{f"{n}_history": [e.point[n] for e in evaluations] for n in names},
                 predicted=predicted,
                 uncertainty={n: proposal.sigma[n] if proposal.identifiable[n] else None for n in names},
@@ -377,7 +411,8 @@ def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dic
                 warm_start=dict(cold_particle_steps=cold, warm_particle_steps=warm,
                                 saved_fraction=None if warm is None else 1.0 - warm / cold),
                 wall_time=sum(e.wall_time for e in evaluations), start=settings["start"],
-                **({} if rows is None else dict(predicted_restitution=rows.report(last.exact))))
+                **({} if rows is None else dict(predicted_restitution=rows.report(last.exact))),
+                **({} if stops is None else dict(predicted_h_stop=stops)))
 
 
 def _report(args, summary, path):
@@ -398,6 +433,9 @@ def _report(args, summary, path):
     for row in summary["predicted"]:
         print(f"  theta {row['theta_deg']:g} deg, h {row['h']:g} d: mean_vx {row['mean_vx']:.4g} +- {row['sem']:.2g} "
               f"(data {row['measured']:.4g}){'' if row['steady'] else '  not steady: ' + row['reason']}")
+    for row in summary.get("predicted_h_stop", []):
+        print(f"  h_stop {row['h_stop']:g} d: stops at theta {row['theta_stop']:.4g} +- {row['sem']:.2g} deg (data "
+              f"{row['theta_deg']:g}){'' if row['stopped'] else '  no stop angle: ' + row['reason']}")
     for row in summary.get("predicted_restitution", []):
         measured = [(k, row[k], row[f"{k}_measured"]) for k in ("e_n", "t_c", "max_overlap") if k in row]
         print(f"  impact at v_normal {row['v_normal']:g} d/tau: " + ", ".join(

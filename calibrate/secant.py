@@ -31,7 +31,9 @@ flows' dV/dmu).
 Until the evaluations span every flow-measured direction the next step is a probe of
 +-`probe` along the least-varied parameter (spreads compared in units of each
 parameter's probe) that has no exact rows, towards more resistance where the layers flow
-too fast (rougher contacts slow a chute: dV/dmu < 0 at every point measured); the exact
+too fast (rougher contacts slow a chute: dV/dmu < 0 at every point measured) by the
+weighted sum of the residuals times `signs` (+1 per flow row; -1 for a row whose value
+rises with resistance, as an h_stop row's stop angle); the exact
 parameters take the exact rows' own Gauss-Newton step meanwhile. A step is scaled down as
 a whole until no component exceeds its parameter's `max_step`; each parameter is kept in
 its `bounds`. `probe`, `max_step` and `bounds` are one value (or (low, high)) for every
@@ -49,7 +51,8 @@ Stated criteria, on the evidence at the last evaluation:
   restitution`); and its variance is inflated at most MAX_VARIANCE_INFLATION-fold by its
   correlation with the other fitted parameters (F_kk (F^-1)_kk: 1 for one parameter; the
   usual collinearity bound of regression): the data tell it apart from the others.
-- converged: every target's members flowed steadily (`jaxdem.analysis.steady_flow`), every
+- converged: every target's members flowed steadily (`jaxdem.analysis.steady_flow`; an
+  h_stop row: every layer stopped within its ramp, `stops`), every
   exact row's collision ended, every fitted parameter is identifiable, and every
   component of the next Gauss-Newton step is within that parameter's standard error: the
   last point agrees with the best estimate the data and predictions allow.
@@ -146,7 +149,7 @@ def _cap(step, max_step):
 
 
 def secant_step(evaluations, target_vx, sigma=None, *, names=("mu",), probe=0.1, max_step=0.2, bounds=(0.02, 2.0),
-                memory=None) -> Proposal:
+                memory=None, signs=None) -> Proposal:
     """The next point after `evaluations` (a list of `chutes.Evaluation`, oldest first, each
     with a `point` dict holding `names`) for target velocities `target_vx` (n,) with errors
     `sigma` (n,) or None (module text)."""
@@ -178,7 +181,7 @@ def secant_step(evaluations, target_vx, sigma=None, *, names=("mu",), probe=0.1,
     if len(recent) < measured.sum() + 1 or np.linalg.matrix_rank(scaled) < measured.sum():
         free = np.flatnonzero(~exact) if not exact.all() else np.arange(len(names))
         k = int(free[np.argmin(spread[free])])
-        direction = 1.0 if np.sum(w * r) >= 0 else -1.0
+        direction = 1.0 if np.sum(w * r * (1.0 if signs is None else np.asarray(signs, float))) >= 0 else -1.0
         nxt = here.copy()
         nxt[k] = clip(here + direction * probe)[k]
         if nxt[k] == here[k]:

@@ -70,7 +70,9 @@ def material_names(setup: ImpactSetup) -> tuple:
 class ChuteSetup:
     """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
     seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
-    a fit's start point overrides the fitted ones), and the run lengths in steps (multiples of sample_every)."""
+    a fit's start point overrides the fitted ones), the run lengths in steps (multiples of
+    sample_every), and the h_stop rows' ramp (`stops`): it starts `stop_margin` degrees
+    above the row's angle and lowers the tilt by `stop_rate` degrees per tau."""
 
     lx: float = 10.0
     ly: float = 5.0
@@ -83,6 +85,8 @@ class ChuteSetup:
     relax_steps: int = 50_000
     average_steps: int = 100_000
     sample_every: int = 1000
+    stop_margin: float = 3.0
+    stop_rate: float = 0.1
 
     def material_at(self, point: dict) -> dict:
         """`material` with the coefficients of `point` (name -> value: mu, or a resistance

@@ -356,12 +356,20 @@ class FlowRuleTargets:
         return f"{self.source}: " + (f"line {self.lines[r]}, " if self.lines else "") + f"flow row {r + 1}"
 
     def check_unique(self):
-        """Refuses a (theta_deg, h) pair given twice (one simulated member answers both)."""
+        """Refuses a (theta_deg, h) pair given twice (one simulated member answers both),
+        and a (theta_deg, h_stop) pair given twice."""
         seen = {}
         for r, key in enumerate(zip(self.theta_deg.tolist(), self.h.tolist())):
             if key in seen:
                 raise TargetError(f"{self.where(r)}: theta_deg = {key[0]:g}, h = {key[1]:g} repeats "
                                   f"{self.where(seen[key]).split(': ', 1)[1]}; give each (theta_deg, h) once")
+            seen[key] = r
+        seen = {}
+        for r, key in enumerate(zip([] if self.stop_h is None else self.stop_theta_deg.tolist(),
+                                    [] if self.stop_h is None else self.stop_h.tolist())):
+            if key in seen:
+                raise TargetError(f"{self.source}: h_stop row {r + 1}: theta_deg = {key[0]:g}, h_stop = {key[1]:g} "
+                                  f"repeats h_stop row {seen[key] + 1}; give each (theta_deg, h_stop) once")
             seen[key] = r
 
 

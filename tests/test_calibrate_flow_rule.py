@@ -222,6 +222,31 @@ def test_two_coefficient_fit_recovers_both_within_their_errors():
         assert abs(evs[-1].point[n] - truth[n]) < 3 * p.sigma[n] + 1e-3, (n, evs[-1].point, p.sigma)
 
 
+def test_stop_angle_interpolates_the_crossing_and_names_a_ramp_without_one():
+    from calibrate.stops import STOP_VELOCITY, stop_angle
+    thetas = np.array([24.0, 23.5, 23.0, 22.5])
+    angle, why = stop_angle(thetas, [0.8, 0.4, 0.2 * STOP_VELOCITY + 0.0, 0.0])
+    f = (0.4 - STOP_VELOCITY) / (0.4 - 0.2 * STOP_VELOCITY)  # linear in angle between 23.5 and 23
+    assert why == "" and angle == pytest.approx(23.5 - 0.5 * f, rel=1e-12)
+    angle, why = stop_angle(thetas, [0.8, 0.6, 0.4, 0.3])
+    assert angle == 22.5 and "still moving at theta = 22.5 deg" in why  # censored at the ramp's end
+    angle, why = stop_angle(thetas, [0.01, 0.0, 0.0, 0.0])
+    assert angle == 24.0 and "stopped before the ramp" in why and "--stop-margin" in why
+
+
+def test_probe_direction_reads_a_stop_angle_the_other_way():
+    """An h_stop row whose layers stop too steeply asks for less friction (its value rises
+    with resistance), where a flow row that is too fast asks for more."""
+    flows = _ev(0.5, A + B * 0.5, 0.01)
+    both = dataclasses.replace(flows, mean_vx=np.append(flows.mean_vx, 24.0), sem=np.append(flows.sem, 0.1),
+                               steady=np.append(flows.steady, True), reasons=flows.reasons + ("",))
+    target = np.append(A + B * 0.5, 22.0)  # flows on target, the layers stop 2 degrees too steep
+    p = secant_step([both], target, signs=np.array([1.0, 1.0, 1.0, -1.0]))
+    assert p.next_point["mu"] == pytest.approx(0.4)
+    p = secant_step([both], target)  # read as a flow row: the other way
+    assert p.next_point["mu"] == pytest.approx(0.6)
+
+
 # exact rows beside the flows: mu and gamma_n, the flows V_t = A_t + B_t mu + G_t gamma_n,
 # the impact rows e_i = a_i + b_i gamma_n (residuals in sigma units, exact slopes)
 MG = ("mu", "gamma_n")
@@ -339,14 +364,21 @@ def _fit(capsys, argv):
     return rc, out, err
 
 
+STOP_RAMP = ["--stop-margin", "1", "--stop-rate", "5"]  # 0.4 tau of ramp: plumbing, not physics
+
+
 def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
-    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    """With an h_stop row beside the flows: its piles are in the run file and resume too."""
+    data = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,7,0.5,\n26,7,1.0,\n22,,,5\n")
     whole = str(tmp_path / "whole.h5")
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, *STOP_RAMP, "--max-iterations", "2",
                                  "--out", whole, "--json"])
     assert rc == 0, err
     ref = json.loads(out.strip().splitlines()[-1])
-    assert ref["iterations"] == 2 and ref["simulations"] == 8 and len(ref["loss_history"]) == 2
+    assert ref["iterations"] == 2 and ref["simulations"] == 12 and len(ref["loss_history"]) == 2
+    stop = ref["predicted_h_stop"][0]
+    assert stop["theta_deg"] == 22 and stop["h_stop"] == 5 and 21 - 1e-6 <= stop["theta_stop"] <= 23 + 1e-6
+    assert stop["stopped"] == (stop["reason"] is None)
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
                         "uncertainty", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
@@ -363,8 +395,8 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
         return real(self, mu, progress)
 
     monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
-                                 "--out", part])
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, *STOP_RAMP, "--max-iterations",
+                                 "2", "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
     monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
     rc, out, err = _fit(capsys, ["plot", part])
@@ -374,7 +406,8 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
     assert rc == 0, err
     res = json.loads(out.strip().splitlines()[-1])
-    for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps", "warm_start"):
+    for key in ("mu", "mu_history", "loss_history", "predicted", "predicted_h_stop", "uncertainty", "particle_steps",
+                "warm_start"):
         assert res[key] == ref[key], key
     cut = tmp_path / "cut.h5"
     cut.write_bytes((tmp_path / "part.h5").read_bytes()[:5000])
@@ -425,9 +458,12 @@ def test_cli_flow_rule_refuses_bad_input_in_one_line(capsys, tmp_path, extra, me
 
 
 def test_cli_flow_rule_refuses_files_it_cannot_use(capsys, tmp_path):
-    stops = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,10,1.0,\n22,,,5\n")
+    stops = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,10,1.0,\n2,,,5\n")
     rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--data", stops, "--out", str(tmp_path / "f.h5")])
-    assert rc == 2 and "1 h_stop row(s)" in err
+    assert rc == 2 and "--stop-margin 3: the ramp of h_stop row 1 (theta_deg = 2) would leave (0, 90)" in err
+    twice = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,10,1.0,\n22,,,5\n22,,,5\n", "twice.csv")
+    rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--data", twice, "--out", str(tmp_path / "f.h5")])
+    assert rc == 2 and "h_stop row 2: theta_deg = 22, h_stop = 5 repeats h_stop row 1" in err
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,10,1.0\n", "ok.csv")
     taken = tmp_path / "taken.h5"
     taken.write_text("x")
