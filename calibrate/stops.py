@@ -83,7 +83,7 @@ class StopModel(ChuteModel):
     def extend(self, ev: Evaluation, point: dict, progress=None) -> Evaluation:
         """`ev` (the flow rows at `point`) with the h_stop rows' stop angles appended."""
         t0 = time.perf_counter()
-        theta, sem, stopped, reasons, steps = self.measure(point, progress)
+        theta, sem, stopped, reasons, steps, _ = self.measure(point, progress)
         return dataclasses.replace(ev, mean_vx=np.concatenate([ev.mean_vx, theta]),
                                    sem=np.concatenate([ev.sem, sem]), steady=np.concatenate([ev.steady, stopped]),
                                    reasons=ev.reasons + reasons, particle_steps=ev.particle_steps + steps,
@@ -91,13 +91,14 @@ class StopModel(ChuteModel):
 
     def measure(self, point: dict, progress=None):
         """Per h_stop row: stop angle (degrees; mean over seeds), its error, stopped (every
-        seed's layer), the first failing member's reason; and the particle-steps run."""
+        seed's layer), the first failing member's reason; the particle-steps run; and per
+        row the seeds' stop angles (a list per row, in seed order)."""
         s = self.setup
         n = len(self.targets.stop_h)
         lead = s.develop_steps if self.evaluations == 0 else s.relax_steps
         dt = float(np.asarray(self.members[0][0].params.dt))
         step_deg = s.stop_rate * s.sample_every * dt  # the angle lowered per sample
-        n_ramp = int(np.ceil(2.0 * s.stop_margin / step_deg))
+        n_ramp = int(np.ceil(2.0 * s.stop_margin / step_deg - 1e-9))  # (not one more for a rounding error)
         angles = [[] for _ in range(n)]
         reasons = [""] * n
         stopped = np.ones(n, bool)
@@ -141,4 +142,4 @@ class StopModel(ChuteModel):
         theta = np.asarray([np.mean(a) for a in angles])
         spread = np.asarray([np.std(a, ddof=1) if k > 1 else 0.0 for a in angles])
         sem = np.maximum(spread / np.sqrt(k), step_deg)
-        return theta, sem, stopped, tuple(reasons), int(particle_steps)
+        return theta, sem, stopped, tuple(reasons), int(particle_steps), [list(map(float, a)) for a in angles]
