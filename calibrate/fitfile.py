@@ -13,6 +13,8 @@ flight).
                      summary (JSON of the --json object) once the fit has ended.
     /members         the members' scenes, params, configs and states per height group
                      (`chutes.ChuteModel.write`): the warm start of the next iteration.
+    /stops           the same for the h_stop rows' piles (`stops.StopModel`), when the
+                     targets have h_stop rows: their states at the top of the ramp.
 """
 from __future__ import annotations
 

@@ -113,7 +113,7 @@ class StopModel(ChuteModel):
             size = len(chutes)
             params, _ = shard_batch(params, size)
             state, _ = shard_batch(state, size)
-            state, _, _ = run(scene, params, state, lead, ensemble=True)
+            state, _, _ = run(scene, params, state, lead, chunk=s.sample_every, ensemble=True)  # the ramp's program
             start = np.asarray([c.config.theta for c in chutes])
             self.members[g] = [dataclasses.replace(c, state=jax.tree.map(lambda a, j=j: a[j], state),
                                                    flow_time=c.flow_time + lead * dt) for j, c in enumerate(chutes)]

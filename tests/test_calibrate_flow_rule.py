@@ -364,21 +364,14 @@ def _fit(capsys, argv):
     return rc, out, err
 
 
-STOP_RAMP = ["--stop-margin", "1", "--stop-rate", "5"]  # 0.4 tau of ramp: plumbing, not physics
-
-
 def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
-    """With an h_stop row beside the flows: its piles are in the run file and resume too."""
-    data = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,7,0.5,\n26,7,1.0,\n22,,,5\n")
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
     whole = str(tmp_path / "whole.h5")
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, *STOP_RAMP, "--max-iterations", "2",
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
                                  "--out", whole, "--json"])
     assert rc == 0, err
     ref = json.loads(out.strip().splitlines()[-1])
-    assert ref["iterations"] == 2 and ref["simulations"] == 12 and len(ref["loss_history"]) == 2
-    stop = ref["predicted_h_stop"][0]
-    assert stop["theta_deg"] == 22 and stop["h_stop"] == 5 and 21 - 1e-6 <= stop["theta_stop"] <= 23 + 1e-6
-    assert stop["stopped"] == (stop["reason"] is None)
+    assert ref["iterations"] == 2 and ref["simulations"] == 8 and len(ref["loss_history"]) == 2
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
                         "uncertainty", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
@@ -395,8 +388,8 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
         return real(self, mu, progress)
 
     monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, *STOP_RAMP, "--max-iterations",
-                                 "2", "--out", part])
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
+                                 "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
     monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
     rc, out, err = _fit(capsys, ["plot", part])
@@ -406,8 +399,7 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--json"])
     assert rc == 0, err
     res = json.loads(out.strip().splitlines()[-1])
-    for key in ("mu", "mu_history", "loss_history", "predicted", "predicted_h_stop", "uncertainty", "particle_steps",
-                "warm_start"):
+    for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps", "warm_start"):
         assert res[key] == ref[key], key
     cut = tmp_path / "cut.h5"
     cut.write_bytes((tmp_path / "part.h5").read_bytes()[:5000])
@@ -508,24 +500,28 @@ def test_restitution_rows_match_the_closed_form_and_finite_differences():
     assert np.all(np.isfinite(at_zero["jacobian"])) and np.allclose(at_zero["predicted"]["e_n"], 1.0, atol=1e-4)
 
 
+STOP_RAMP = ["--stop-margin", "1", "--stop-rate", "5"]  # 0.4 tau of ramp: plumbing, not physics
+
+
 def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path):
-    """`--fit mu,mu_roll,gamma_n` with `--rolling sds` and `--restitution`, end to end (one
-    seed, two iterations): the first step probes mu while the impact rows move gamma_n
-    to the closed-form value of their e_n (one Gauss-Newton step on the log residual),
-    the second proposes the probe of mu_roll; the histories, the verdicts withheld, the
-    impacts reported; the members in the run file carry the rolling model and the
-    evaluated point, and the run file keeps the impact table and each iteration's exact
-    rows, which the rows rebuilt from it (as --resume does) reproduce."""
+    """`--fit mu,mu_roll,gamma_n` with `--rolling sds`, `--restitution` and an h_stop row,
+    end to end (one seed, two iterations): the first step probes mu while the impact rows
+    move gamma_n to the closed-form value of their e_n (one Gauss-Newton step on the log
+    residual), the second proposes the probe of mu_roll; the histories, the verdicts
+    withheld, the impacts and the stop angle reported; the members in the run file (the
+    h_stop row's too, at the top of its ramp) carry the rolling model and the evaluated
+    point, and the run file keeps the impact table and each iteration's exact rows, which
+    the rows rebuilt from it (as --resume does) reproduce."""
     from calibrate import fitfile
     from calibrate.restitution_rows import RestitutionRows
-    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    data = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,7,0.5,\n26,7,1.0,\n22,,,7\n")  # one pile size
     impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.84\n1.0,0.84\n", "impacts.csv")
     out = str(tmp_path / "joint.h5")
     one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
     rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,mu_roll,gamma_n",
                                     "--rolling", "sds", "--k-roll", "1000", "--gamma-roll", "0", "--restitution",
-                                    impacts, "--init", "mu=0.5,mu_roll=0.1", "--max-iterations", "2", "--out", out,
-                                    "--json"])
+                                    impacts, "--init", "mu=0.5,mu_roll=0.1", *STOP_RAMP, "--max-iterations", "2",
+                                    "--out", out, "--json"])
     assert rc == 0, err
     res = json.loads(stdout.strip().splitlines()[-1])
     assert res["fit"] == ["mu", "mu_roll", "gamma_n"] and res["mu_roll_history"] == [0.1, 0.1]
@@ -539,8 +535,13 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
     assert res["gamma_n_history"][0] == 50.0 and res["gamma_n_history"][1] == pytest.approx(lo, rel=2e-3)
     assert [r["e_n_measured"] for r in res["predicted_restitution"]] == [0.84, 0.84]
     assert res["predicted_restitution"][0]["e_n"] == pytest.approx(0.84, abs=2e-3)
+    stop = res["predicted_h_stop"][0]
+    assert stop["theta_deg"] == 22 and stop["h_stop"] == 7 and 21 - 1e-9 <= stop["theta_stop"] <= 23 + 1e-9
+    assert stop["stopped"] == (stop["reason"] is None) and res["simulations"] == 6
     settings, setup, _, restitution, evaluations, summary, read_model = fitfile.read(out)
-    for c in read_model().members[0]:
+    model = read_model()
+    assert model.stops.evaluations == 2 and [c.config.theta for c in model.stops.members[0]] == [23.0]
+    for c in model.members[0] + model.stops.members[0]:
         assert c.scene.rolling == "sds" and float(c.params.rolling.mu_roll) == pytest.approx(0.1)
         assert float(c.params.tangential.mu) == pytest.approx(res["mu"])
         assert float(c.params.normal.gamma_n) == pytest.approx(res["gamma_n"])
