@@ -6,6 +6,7 @@ checkpointed every iteration in a run file (`fitfile`) that `--resume` continues
 option and the target tables are checked before any simulation."""
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -57,6 +58,9 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--seeds", type=_seeds, default=[0, 1],
                    help="pile seeds: every target runs on each; their spread is the prediction's error")
     _material_arguments(f, 2e-4)  # the contact law, --float64, --json
+    for action in f._actions:  # parsed (to be refused by name) but not offered: a flow-rule fit needs friction
+        if action.dest == "frictionless":
+            action.help = argparse.SUPPRESS
     f.add_argument("--force", action="store_true", help="accept dt > t_c/5")
     f.add_argument("--settle-steps", type=_whole(0), default=100_000, help="bound on each pile's settling run")
     f.add_argument("--develop-steps", type=_whole(1), default=200_000,
@@ -96,8 +100,6 @@ def add_flow_rule(kinds, formatter):
 # ---------------------------------------------------------------- checks (before any work)
 def _options_given(argv):
     """The flow-rule options argv gives explicitly (whatever their values)."""
-    import argparse
-
     from jaxdem.app.cli import build_parser
     parser = build_parser()
     calibrate = parser.commands["calibrate"]

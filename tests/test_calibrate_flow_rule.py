@@ -449,6 +449,12 @@ def test_cli_flow_rule_refuses_bad_input_in_one_line(capsys, tmp_path, extra, me
     assert not (tmp_path / "f.h5").exists()
 
 
+def test_cli_flow_rule_help_does_not_offer_what_it_refuses(capsys):
+    assert main(["calibrate", "flow-rule", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--frictionless" not in text and "--restitution CSV" in text and "--stop-rate" in text
+
+
 def test_cli_flow_rule_refuses_files_it_cannot_use(capsys, tmp_path):
     stops = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,10,1.0,\n2,,,5\n")
     rc, _, err = _fit(capsys, ["calibrate", "flow-rule", "--data", stops, "--out", str(tmp_path / "f.h5")])
