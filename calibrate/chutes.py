@@ -44,6 +44,11 @@ from .flow_gradients import with_parameters
 from .setup import ChuteSetup
 
 
+def show_point(point: dict) -> str:
+    """A point (name -> value) as progress lines and messages print it."""
+    return ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
+
+
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
     """The predictions at one point (name -> value of the fitted coefficients): per target
@@ -163,8 +168,7 @@ class ChuteModel:
         particle_steps, t0 = 0, time.perf_counter()
         for g, chutes in enumerate(self.members):
             if progress is not None:
-                at = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
-                progress(f"{at}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
+                progress(f"{show_point(point)}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
             chutes = [dataclasses.replace(c, params=with_parameters(c.params, point)) for c in chutes]
             res = run_chute(chutes[0], n_steps, sample_every=s.sample_every, seeds=chutes[1:] or None,
                             average_last=s.average_steps / n_steps)

@@ -315,7 +315,7 @@ def _flow_rule(args):
         _check_dt(args, setup, settings)
     args.interrupt_hint = (f"; {path} keeps every finished iteration: continue with jaxdem calibrate flow-rule "
                            f"--resume {path}")
-    from .chutes import ChuteModel
+    from .chutes import ChuteModel, show_point
     from .secant import fit
     say = (lambda text: None) if args.quiet else (lambda text: print(f"calibrate flow-rule: {text}",
                                                                        file=sys.stderr))
@@ -333,8 +333,8 @@ def _flow_rule(args):
 
     def progress(k, ev, proposal):
         n_steady = int(ev.steady.sum())
-        say(f"iteration {k}: {_point(ev.point)}  loss {proposal.loss:.4g}  steady {n_steady}/{len(ev.steady)}  "
-            f"{ev.wall_time:.0f} s  -> next {_point(proposal.next_point)} ({proposal.reason})")
+        say(f"iteration {k}: {show_point(ev.point)}  loss {proposal.loss:.4g}  steady {n_steady}/{len(ev.steady)}  "
+            f"{ev.wall_time:.0f} s  -> next {show_point(proposal.next_point)} ({proposal.reason})")
 
     def checkpoint(evs, proposal):
         fitfile.write(path, settings, setup, targets, model, evs, restitution=restitution)
@@ -354,10 +354,6 @@ def _step_options(settings) -> dict:
     bounds = settings["bounds"]
     return dict(names=tuple(settings["fit"]), probe=settings["probe"], max_step=settings["max_step"],
                 bounds=bounds if isinstance(bounds, dict) else tuple(bounds), memory=settings["memory"])
-
-
-def _point(point) -> str:
-    return ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
 
 
 def target_vector(targets):

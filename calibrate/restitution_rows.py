@@ -20,7 +20,7 @@ import numpy as np
 
 from . import collisions as C
 from .setup import ImpactSetup
-from .targets import Restitution
+from .targets import RESTITUTION_COLUMNS, Restitution
 
 SEEN = ("k_n", "gamma_n")  # the coefficients a normal impact of the law depends on
 
@@ -80,8 +80,7 @@ class RestitutionRows:
 
 def targets_to_dict(t: Restitution) -> dict:
     col = lambda a: None if a is None else [None if np.isnan(x) else float(x) for x in a]
-    return dict({k: col(getattr(t, k)) for k in ("v_normal", "e_n", "t_c", "max_overlap", "sigma_e_n",
-                                                   "sigma_t_c", "sigma_max_overlap")}, source=t.source)
+    return dict({c.name: col(getattr(t, c.name)) for c in RESTITUTION_COLUMNS}, source=t.source)
 
 
 def targets_from_dict(d) -> Restitution:

@@ -39,7 +39,7 @@ from jaxdem.backend import shard_batch
 from jaxdem.engine.rollout import run
 from jaxdem.scenes import chute as CH
 
-from .chutes import ChuteModel, Evaluation
+from .chutes import ChuteModel, Evaluation, show_point
 from .flow_gradients import THETA, mean_vx, with_parameters
 
 STOP_VELOCITY = 0.05  # d/tau: a layer moving slower than this has stopped (flowing layers move at ~0.3-2)
@@ -106,9 +106,8 @@ class StopModel(ChuteModel):
         for g, chutes in enumerate(self.members):
             chutes = [dataclasses.replace(c, params=with_parameters(c.params, point)) for c in chutes]
             if progress is not None:
-                at = ", ".join(f"{k} = {v:.6g}" for k, v in point.items())
-                progress(f"{at}: h_stop rows, h = {self.heights[g]:g} d, {len(chutes)} members, {lead} steps and "
-                         f"a ramp of at most {n_ramp * s.sample_every} steps")
+                progress(f"{show_point(point)}: h_stop rows, h = {self.heights[g]:g} d, {len(chutes)} members, "
+                         f"{lead} steps and a ramp of at most {n_ramp * s.sample_every} steps")
             scene, params, state, _ = CH.ensemble(chutes)
             size = len(chutes)
             params, _ = shard_batch(params, size)
