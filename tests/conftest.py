@@ -18,14 +18,16 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 # The longest modules first (pytest-xdist's `--dist loadfile` hands modules to the workers
-# in collection order), so that the two workers finish together: the modules of over a
-# minute here, longest first (measured on the suite, 2026-12-18), then the rest in file
-# order, none over a minute, which keeps the end of the run short (longest processing
-# time first). pytest 1186 s with the modules in file order (this checkout, an empty
-# cache), 1158 s with the first five listed first (a fresh clone), 2026-12-18.
-LONGEST_FIRST = ("test_steady_chute.py", "test_engine.py", "test_chute.py", "test_hard_cases.py",
-                 "test_calibrate.py", "test_discharge.py", "test_container.py", "test_gradients.py",
-                 "test_collision.py", "test_io.py", "test_readme.py", "test_flow_rule.py")
+# in collection order), so that the two workers finish together: the modules of about a
+# minute or more here, longest first, then the rest in file order, each well under a minute, which keeps
+# the end of the run short (longest processing time first). Ranked by the module totals
+# of the 80 longest tests of a CI run on a fresh clone (`--durations=80`, 2026-12-24,
+# pytest 931 s); the order before it, measured 2026-12-18, lacked
+# test_calibrate_flow_rule.py (110 s by then). test_collision.py (many short tests, none
+# among the 80) keeps its place after test_gradients.py.
+LONGEST_FIRST = ("test_chute.py", "test_hard_cases.py", "test_steady_chute.py", "test_engine.py",
+                 "test_calibrate.py", "test_calibrate_flow_rule.py", "test_container.py", "test_discharge.py",
+                 "test_gradients.py", "test_collision.py", "test_io.py", "test_readme.py", "test_flow_rule.py")
 
 
 def pytest_collection_modifyitems(items):
