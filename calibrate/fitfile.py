@@ -6,7 +6,8 @@ flight).
     /                attrs: job ("calibrate flow-rule"), format (int), settings (JSON: the
                      fit's options: fit (the fitted names), start (name -> value), bounds,
                      probe, max_step (name -> value; format 2: one for all), memory,
-                     max_iterations, float64), setup (JSON of `chutes.ChuteSetup`), targets
+                     max_iterations, float64, restitution_wall (format 4; earlier
+                     formats: impacts of two spheres)), setup (JSON of `chutes.ChuteSetup`), targets
                      (JSON: theta_deg, h, mean_vx, sigma, source), restitution (JSON of the
                      impact table, when gamma_n is fitted), evaluations (JSON list: one
                      `chutes.Evaluation.to_dict` per iteration, with its exact rows), and
@@ -25,8 +26,10 @@ import h5py
 import numpy as np
 
 JOB = "calibrate flow-rule"
-FORMAT = 3  # 3: per-coefficient probe, max_step, bounds and impact rows (2: one of each for all; 1: mu alone)
-READS = (2, 3)
+# 4: impacts on a wall (settings' restitution_wall); 3: per-coefficient probe, max_step, bounds and
+# impact rows; 2: one of each for all; 1: mu alone
+FORMAT = 4
+READS = (2, 3, 4)
 
 
 def write(path, settings: dict, setup, targets, model, evaluations, summary=None, restitution=None):

@@ -45,8 +45,12 @@ def add_flow_rule(kinds, formatter):
                                                 "gamma_n beside them (needs --restitution); the others keep their "
                                                 "option's value")
     f.add_argument("--restitution", default=None, metavar="CSV",
-                   help="normal impacts of two equal grains for --fit ...,gamma_n: columns v_normal, e_n and "
-                        "optional t_c, max_overlap, sigma_e_n, sigma_t_c, sigma_max_overlap (d/tau, tau, d)")
+                   help="normal impacts of two equal grains (of a grain on a flat wall with --restitution-wall) "
+                        "for --fit ...,gamma_n: columns v_normal, e_n and optional t_c, max_overlap, sigma_e_n, "
+                        "sigma_t_c, sigma_max_overlap (d/tau, tau, d)")
+    f.add_argument("--restitution-wall", action="store_true",
+                   help="the --restitution impacts are a grain on a flat wall of the same material (m_eff = m, "
+                        "a drop test on a plate; as calibrate restitution --wall)")
     f.add_argument("--init", default=None,
                    help="start values, name=value[,name=value] of fitted names, in the --bounds (default: the "
                         "--mu, --mu-roll, --gamma-n values; mu 0.5, gamma_n 50)")
@@ -129,6 +133,8 @@ def _fitted(args):
                          "impacts alone with jaxdem calibrate restitution")
     if args.restitution is not None and "gamma_n" not in fit:
         raise ValueError("--restitution is read only to fit gamma_n: add it to --fit (e.g. --fit mu,gamma_n)")
+    if args.restitution_wall and args.restitution is None:
+        raise ValueError("--restitution-wall says how the --restitution impacts were made: give --restitution CSV")
     return fit
 
 
@@ -253,7 +259,7 @@ def _checks(args):
                        average_steps=args.average_steps, sample_every=args.sample_every,
                        stop_margin=args.stop_margin, stop_rate=args.stop_rate)
     settings = dict(fit=fit, start=start, **stepping, memory=len(fit) + 2, max_iterations=args.max_iterations,
-                    float64=args.float64)
+                    float64=args.float64, restitution_wall=bool(args.restitution_wall))
     return targets, restitution, setup, settings
 
 
@@ -328,7 +334,8 @@ def _flow_rule(args):
     rows = None
     if restitution is not None:
         from .restitution_rows import RestitutionRows
-        rows = RestitutionRows(restitution, setup.material, settings["fit"])
+        rows = RestitutionRows(restitution, setup.material, settings["fit"],
+                               wall=settings.get("restitution_wall", False))  # format 3: two spheres
     step_options = _step_options(settings)
 
     def progress(k, ev, proposal):

@@ -3,13 +3,15 @@ flows, a table of restitution data (`targets.Restitution`) fixes the normal damp
 gamma_n, which the flows barely see.
 
 Each row is the engine's binary collision of two equal unit spheres (d = 1, m = 1,
-m_eff = 1/2) under the chutes' normal law and stiffness (`collisions.CollisionModel`, at
-its default resolution of 200 steps per contact: the contact law itself, not the chutes'
-time step). Its residual is that of `calibrate restitution` (`collisions.residuals_of`:
-(simulated - measured) / sigma, in log form for e_n, t_c and max_overlap; sigma from the
-table, else `collisions.DEFAULT_SIGMA`), and its Jacobian in the fitted coefficients is
-exact (forward-mode automatic differentiation through the collision). A normal impact
-does not involve mu or mu_roll: their columns are zero, so the secant fit never pools
+m_eff = 1/2), or with `wall` of one unit sphere on a flat wall (m_eff = 1, as
+`calibrate restitution --wall`: a drop test on a plate), under the chutes' normal law
+and stiffness (`collisions.CollisionModel`, at its default resolution of 200 steps per
+contact: the contact law itself, not the chutes' time step). Its residual is that of
+`calibrate restitution` (`collisions.residuals_of`: (simulated - measured) / sigma, in
+log form for e_n, t_c and max_overlap; sigma from the table, else
+`collisions.DEFAULT_SIGMA`), and its Jacobian in the fitted coefficients is exact
+(forward-mode automatic differentiation through the collision). A normal impact does
+not involve mu or mu_roll: their columns are zero, so the secant fit never pools
 those zeros with the flows' slopes.
 """
 from __future__ import annotations
@@ -29,11 +31,13 @@ class RestitutionRows:
     """The exact rows at a point: `rows(point)` -> dict(residuals (m,), jacobian (m, P) in
     the order of `names`, separated (every collision ended), predicted (observable ->
     per-row values)). `material`: the chutes' contact law (keys k_n, gamma_n, normal,
-    limit_damping); the point's values replace its gamma_n (k_n is not fitted here)."""
+    limit_damping); the point's values replace its gamma_n (k_n is not fitted here).
+    `wall`: the impacts are a sphere on a flat wall instead of two equal spheres."""
 
-    def __init__(self, targets: Restitution, material: dict, names):
+    def __init__(self, targets: Restitution, material: dict, names, wall: bool = False):
         self.targets, self.names = targets, tuple(names)
-        setup = ImpactSetup(model=material.get("normal", "hooke"), limit_damping=bool(material.get("limit_damping")))
+        setup = ImpactSetup(model=material.get("normal", "hooke"), wall=bool(wall),
+                            limit_damping=bool(material.get("limit_damping")))
         self.base = {k: float(material[k]) for k in SEEN}
         self.model = C.CollisionModel(targets, setup, self.base)
         self.entering = [n for n in self.names if n in SEEN]

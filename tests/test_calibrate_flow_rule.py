@@ -415,6 +415,7 @@ FLOW_CLI_BAD = [
     (["--fit", "mu,gamma_n"], "--fit gamma_n needs restitution data beside the flows: --restitution CSV"),
     (["--fit", "gamma_n", "--restitution", "r.csv"], "--fit gamma_n alone: the flows do not fix it"),
     (["--restitution", "r.csv"], "--restitution is read only to fit gamma_n"),
+    (["--fit", "mu", "--restitution-wall"], "--restitution-wall says how the --restitution impacts were made"),
     (["--fit", "mu,gamma_n", "--restitution", "r.csv", "--bounds", "gamma_n=0:5000"],
      "--bounds gamma_n: highest 5000 is above 833.3, the largest gamma_n the --dt 0.0002 allows"),
     (["--fit", "mu,gamma_n", "--restitution", "r.csv", "--init", "mu=0.5,gamma_n=0"],
@@ -474,26 +475,30 @@ def test_cli_flow_rule_refuses_files_it_cannot_use(capsys, tmp_path):
 
 
 # ---------------------------------------------------------------- gamma_n from impacts beside the flows
-def _hooke_e_n(gamma_n, k_n=2e5):
-    """Closed form of a Hooke pair of unit spheres (m_eff = 1/2): zeta = gamma_n / (2 sqrt(2 k_n)),
-    e_n = exp(-pi zeta / sqrt(1 - zeta^2)) and d ln e_n / d gamma_n = -pi (1 - zeta^2)^(-3/2) / (2 sqrt(2 k_n))."""
-    zeta = gamma_n / (2.0 * math.sqrt(2.0 * k_n))
+def _hooke_e_n(gamma_n, k_n=2e5, m_eff=0.5):
+    """Closed form of a Hooke impact of unit spheres (m_eff = 1/2 for a pair, 1 on a wall):
+    omega_0 = sqrt(k_n / m_eff), zeta = gamma_n / (2 omega_0), e_n = exp(-pi zeta / sqrt(1 - zeta^2))
+    and d ln e_n / d gamma_n = -pi (1 - zeta^2)^(-3/2) / (2 omega_0)."""
+    omega_0 = math.sqrt(k_n / m_eff)
+    zeta = gamma_n / (2.0 * omega_0)
     return (math.exp(-math.pi * zeta / math.sqrt(1.0 - zeta ** 2)),
-            -math.pi * (1.0 - zeta ** 2) ** -1.5 / (2.0 * math.sqrt(2.0 * k_n)))
+            -math.pi * (1.0 - zeta ** 2) ** -1.5 / (2.0 * omega_0))
 
 
-def test_restitution_rows_match_the_closed_form_and_finite_differences():
-    """The exact rows of a joint fit: e_n and the residual's slope in gamma_n against the
-    Hooke closed form (to the collision's resolution, 1e-4) and central differences (the
-    slope is the automatic derivative of the simulated residual: 1e-6); mu's column is
-    exactly zero (a normal impact has no friction); finite at gamma_n = 0."""
+@pytest.mark.parametrize("wall", [False, True])
+def test_restitution_rows_match_the_closed_form_and_finite_differences(wall):
+    """The exact rows of a joint fit, impacts of two spheres or on a wall: e_n and the
+    residual's slope in gamma_n against the Hooke closed form at the impact's m_eff (to
+    the collision's resolution, 1e-4) and central differences (the slope is the automatic
+    derivative of the simulated residual: 1e-6); mu's column is exactly zero (a normal
+    impact has no friction); finite at gamma_n = 0."""
     from calibrate.restitution_rows import RestitutionRows
     from calibrate.targets import Restitution
     data, sigma = np.array([0.8, 0.75]), np.array([0.01, 0.02])
     rows = RestitutionRows(Restitution(v_normal=[0.5, 2.0], e_n=data, sigma_e_n=sigma),
-                           dict(k_n=2e5, gamma_n=50.0, normal="hooke", limit_damping=False), MG)
+                           dict(k_n=2e5, gamma_n=50.0, normal="hooke", limit_damping=False), MG, wall=wall)
     out = rows({"mu": 0.5, "gamma_n": 60.0})
-    e, dlog = _hooke_e_n(60.0)
+    e, dlog = _hooke_e_n(60.0, m_eff=1.0 if wall else 0.5)
     assert out["separated"] and np.allclose(out["predicted"]["e_n"], e, rtol=1e-4)
     assert np.allclose(out["residuals"], np.log(e / data) * data / sigma, rtol=1e-3)
     jac = np.asarray(out["jacobian"])
@@ -510,10 +515,11 @@ STOP_RAMP = ["--stop-margin", "1", "--stop-rate", "5"]  # 0.4 tau of ramp: plumb
 
 
 def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path):
-    """`--fit mu,mu_roll,gamma_n` with `--rolling sds`, `--restitution` and an h_stop row,
-    end to end (one seed, two iterations): the first step probes mu while the impact rows
-    move gamma_n to the closed-form value of their e_n (one Gauss-Newton step on the log
-    residual), the second proposes the probe of mu_roll; the histories, the verdicts
+    """`--fit mu,mu_roll,gamma_n` with `--rolling sds`, `--restitution --restitution-wall`
+    and an h_stop row, end to end (one seed, two iterations): the first step probes mu
+    while the impact rows move gamma_n to the closed-form value of their e_n on a wall
+    (m_eff = m; one Gauss-Newton step on the log residual), the second proposes the probe
+    of mu_roll; the histories, the verdicts
     withheld, the impacts and the stop angle reported; the members in the run file (the
     h_stop row's too, at the top of its ramp) carry the rolling model and the evaluated
     point, and the run file keeps the impact table and each iteration's exact rows, which
@@ -521,26 +527,26 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
     from calibrate import fitfile
     from calibrate.restitution_rows import RestitutionRows
     data = _write(tmp_path, "theta_deg,h,mean_vx,h_stop\n24,7,0.5,\n26,7,1.0,\n22,,,7\n")  # one pile size
-    impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.84\n1.0,0.84\n", "impacts.csv")
+    impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.8\n1.0,0.8\n", "impacts.csv")
     out = str(tmp_path / "joint.h5")
     one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
     rc, stdout, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,mu_roll,gamma_n",
                                     "--rolling", "sds", "--k-roll", "1000", "--gamma-roll", "0", "--restitution",
-                                    impacts, "--init", "mu=0.5,mu_roll=0.1", *STOP_RAMP, "--max-iterations", "2",
-                                    "--out", out, "--json"])
+                                    impacts, "--restitution-wall", "--init", "mu=0.5,mu_roll=0.1", *STOP_RAMP,
+                                    "--max-iterations", "2", "--out", out, "--json"])
     assert rc == 0, err
     res = json.loads(stdout.strip().splitlines()[-1])
     assert res["fit"] == ["mu", "mu_roll", "gamma_n"] and res["mu_roll_history"] == [0.1, 0.1]
     assert res["mu_history"][0] == 0.5 and abs(res["mu_history"][1] - 0.5) == pytest.approx(0.1)
     assert res["uncertainty"] == {"mu": None, "mu_roll": None, "gamma_n": None} and not res["converged"]
     assert "dV/dmu_roll not measured yet" in res["reason"]
-    lo, hi = 1.0, 200.0  # gamma_n whose e_n is 0.84, by bisection of the closed form
+    lo, hi = 1.0, 200.0  # gamma_n whose e_n is 0.8 on a wall (63.4; a pair's would be 89.7), by bisection
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _hooke_e_n(mid)[0] > 0.84 else (lo, mid)
+        lo, hi = (mid, hi) if _hooke_e_n(mid, m_eff=1.0)[0] > 0.8 else (lo, mid)
     assert res["gamma_n_history"][0] == 50.0 and res["gamma_n_history"][1] == pytest.approx(lo, rel=2e-3)
-    assert [r["e_n_measured"] for r in res["predicted_restitution"]] == [0.84, 0.84]
-    assert res["predicted_restitution"][0]["e_n"] == pytest.approx(0.84, abs=2e-3)
+    assert [r["e_n_measured"] for r in res["predicted_restitution"]] == [0.8, 0.8]
+    assert res["predicted_restitution"][0]["e_n"] == pytest.approx(0.8, abs=2e-3)
     stop = res["predicted_h_stop"][0]
     assert stop["theta_deg"] == 22 and stop["h_stop"] == 7 and 21 - 1e-9 <= stop["theta_stop"] <= 23 + 1e-9
     assert stop["stopped"] == (stop["reason"] is None) and res["simulations"] == 6
@@ -553,6 +559,7 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
         assert float(c.params.normal.gamma_n) == pytest.approx(res["gamma_n"])
     assert settings["bounds"]["gamma_n"] == [0.0, pytest.approx(1.0 / 6.0 / 2e-4)]
     assert settings["probe"]["gamma_n"] == pytest.approx(5.0) and summary["gamma_n"] == res["gamma_n"]
-    rows = RestitutionRows(restitution, setup.material, settings["fit"])
+    assert settings["restitution_wall"] is True
+    rows = RestitutionRows(restitution, setup.material, settings["fit"], wall=settings["restitution_wall"])
     for ev in evaluations:
         assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)
