@@ -811,8 +811,12 @@ def recommendations(R):
             f"float32 stays the default for flow runs: float64 costs {sp_full:.2f}x (with history) / {sp_free:.2f}x "
             f"(frictionless) the float32 time on the N = {R['cfg']['pack_n']} pack (fastest chunks, both at "
             f"{min(pack_load):.1f}-{max(pack_load):.1f} cores of other load{bench}), and the chute's <v_x> differs "
-            f"by {d32:.1e}, inside the chaos floor {floor:.1e}. "
-            "Use float64 for calibration and gradients, for dt below ~t_c/50, for large boxes and for slow or arrested "
+            f"by {d32:.1e}: " + (f"inside the chaos floor {floor:.1e}. " if d32 <= floor else
+                                 f"{d32 / floor:.1f}x the chaos floor {floor:.1e}, a 1e-9 d perturbation's; float32 "
+                                 "rounds every step by far more than that, so one run does not separate a bias from "
+                                 "chaos. ")
+            + "Use float64 (or compensated float32: experiments/results/precision_gradients.md) for calibration and "
+            "gradients, for dt below ~t_c/50, for large boxes and for slow or arrested "
             "grains: float32 resolves positions only to ulp(|x|) (|x| < L along periodic axes), and it shows in two "
             "ways. (1) The position increment dt v is rounded every step: a grain at "
             f"{v_mid:g} d/tau realises its velocity with error " + ", ".join(
