@@ -107,6 +107,7 @@ def read(path):
     check(path)
     with h5py.File(path, "r") as f:
         settings = json.loads(f.attrs["settings"])
+        settings.setdefault("restitution_wall", False)  # formats 2, 3: impacts of two spheres
         setup = ChuteSetup.from_json(f.attrs["setup"])
         targets = targets_from_dict(json.loads(f.attrs["targets"]))
         restitution = restitution_from_dict(json.loads(f.attrs["restitution"])) if "restitution" in f.attrs else None

@@ -334,8 +334,7 @@ def _flow_rule(args):
     rows = None
     if restitution is not None:
         from .restitution_rows import RestitutionRows
-        rows = RestitutionRows(restitution, setup.material, settings["fit"],
-                               wall=settings.get("restitution_wall", False))  # format 3: two spheres
+        rows = RestitutionRows(restitution, setup.material, settings["fit"], wall=settings["restitution_wall"])
     step_options = _step_options(settings)
 
     def progress(k, ev, proposal):

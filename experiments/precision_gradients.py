@@ -67,12 +67,12 @@ def restitution(X, dtype, compensated):
     def outputs(x):
         p = FG.with_parameters(params, {n: x[i] for i, n in enumerate(NAMES)})
         m = COL.measure(col, p, state)
-        return jnp.stack([m["e_n"], m["e_t"]])
+        out = jnp.stack([m["e_n"], m["e_t"]])
+        return out, out
 
     x0 = jnp.stack([FG.parameter(params, n) for n in NAMES])
-    value = np.asarray(jax.jit(outputs)(x0), np.float64)
-    jac = np.asarray(jax.jit(jax.jacfwd(outputs))(x0), np.float64)
-    return dict(value=value.tolist(), jacobian=jac.tolist())
+    jac, value = jax.jit(jax.jacfwd(outputs, has_aux=True))(x0)  # one collision run for both
+    return dict(value=np.asarray(value, np.float64).tolist(), jacobian=np.asarray(jac, np.float64).tolist())
 
 
 def chute_states(members, flow_tau):
@@ -86,9 +86,8 @@ def chute_states(members, flow_tau):
     for _ in range(members):
         state, _, _ = jd.run(c.scene, c.params, state, per_tau, chunk=per_tau)
         states.append(state)
-    batch = jd.stack_states(c.scene, states)
-    params = jax.tree.map(lambda a: jnp.stack([a] * members), c.params)
-    return c.scene, params, batch
+    scene, params, batch, _ = CH.ensemble([dataclasses.replace(c, state=s) for s in states])
+    return scene, params, batch
 
 
 def chute_gradients(scene, params, state, dtype, compensated, window):

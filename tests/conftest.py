@@ -19,8 +19,8 @@ jax.config.update("jax_enable_x64", True)
 
 # The longest modules first (pytest-xdist's `--dist loadfile` hands modules to the workers
 # in collection order), so that the two workers finish together: the modules of about a
-# minute or more here, longest first, then the rest in file order, each well under a minute, which keeps
-# the end of the run short (longest processing time first). Ranked by the module totals
+# minute or more here, longest first, then the rest in file order, which keeps the end of
+# the run short (longest processing time first). Ranked by the module totals
 # of the 80 longest tests of a CI run on a fresh clone (`--durations=80`, 2026-12-24,
 # pytest 931 s); the order before it, measured 2026-12-18, lacked
 # test_calibrate_flow_rule.py (110 s by then). test_collision.py (many short tests, none
