@@ -474,11 +474,13 @@ def test_dt_warning_and_force():
     assert s.position.shape == (2, 3)
 
 
-def test_stack_states_gives_every_member_the_room_its_rebuilt_list_needs():
+def test_stack_states_gives_every_member_the_room_its_rebuilt_list_needs(monkeypatch):
     """Member A's list is full (no spare slot), B's has one more slot than A needs but B
     needs fewer: rebuilt with the allocation's spare slots, A needs more than either had.
     The batch gets A's need for both (it used to give them different capacities, and the
-    stack failed), and each member keeps its own pairs."""
+    stack failed), and each member keeps its own pairs. Slot counts at unit granularity
+    (`SLOT_MULTIPLE` 1), so that one slot more or less is a different capacity."""
+    monkeypatch.setattr(nb, "SLOT_MULTIPLE", 1)
     sc, p, a = bumpy_chute(0.1)
     lifted = np.asarray(a.position).copy()
     lifted[36:, 2] += 3.0  # B: the same grains, the mobile ones clear of the base

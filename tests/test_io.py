@@ -136,6 +136,32 @@ def test_checkpoint_restart_is_bit_exact(tmp_path, method, dtype, compensated):
     other, _, _ = jd.run(scene, params, naive, n, chunk=n)
     assert not np.array_equal(np.asarray(other.position), np.asarray(full.position))
 
+def test_slot_count_is_rounded_and_a_checkpoint_keeps_its_own(tmp_path):
+    """`allocate` rounds the slot count K up to a multiple of `SLOT_MULTIPLE` (the SIMD
+    width the per-slot kernels are vectorized at); a checkpoint of a list with another K
+    (one written before the rounding) is restored with its own K and resumes bit for
+    bit against the run that never stopped."""
+    from jaxdem.engine import neighbors as nb
+    scene, params, state = gas("cell")
+    n_part, k = state.neighbor.idx.shape
+    assert k % nb.SLOT_MULTIPLE == 0 and k < n_part, k
+    exact = nb.allocate(scene, state.position, extra_capacity=5, slot_multiple=1)  # room for the run
+    assert exact.idx.shape[1] % nb.SLOT_MULTIPLE != 0, exact.idx.shape  # a K the rounding would not give
+    old = state.replace(neighbor=exact, history=nb.remap_history(state.neighbor.idx, exact.idx, state.history))
+    n = 300
+    full, _, _ = jd.run(scene, params, old, 2 * n, chunk=n)
+    half, _, _ = jd.run(scene, params, old, n, chunk=n)
+    assert half.neighbor.idx.shape[1] == exact.idx.shape[1]  # no growth: the test keeps the old K throughout
+    path = tmp_path / "ck.h5"
+    with io.RunFile(path, scene, params) as rf:
+        rf.write_checkpoint(half)
+    _, _, restored = io.load_checkpoint(path)
+    assert restored.neighbor.idx.shape == half.neighbor.idx.shape
+    end, _, _ = jd.run(scene, params, restored, n, chunk=n)
+    for name in ("position", "velocity", "angular_velocity", "history"):
+        assert np.array_equal(np.asarray(getattr(end, name)), np.asarray(getattr(full, name))), name
+
+
 def test_keyboard_interrupt_keeps_completed_chunks(tmp_path, monkeypatch):
     scene, params, state = gas("all_pairs")
     path = tmp_path / "run.h5"

@@ -62,8 +62,14 @@ def _canonical(scene: Scene, nbrs):
     return dataclasses.replace(nbrs, cell_list_fn=fn)
 
 
+# The slot count K of a list is rounded up to a multiple of this: XLA CPU vectorizes the
+# per-slot kernels along K, and a K that is not a multiple of the SIMD width leaves a
+# scalar tail in every row (8 float32 lanes with AVX2; measured: docs/performance.md)
+SLOT_MULTIPLE = 8
+
+
 def allocate(scene: Scene, position, extra_capacity: int = 2, min_capacity: int = 0,
-             min_cell_capacity: int = 0, reference=None):
+             min_cell_capacity: int = 0, reference=None, slot_multiple=None):
     """Allocates a Dense list (host, not jittable).
 
     Args:
@@ -72,12 +78,18 @@ def allocate(scene: Scene, position, extra_capacity: int = 2, min_capacity: int 
       min_capacity / min_cell_capacity: lower bounds on the capacities after growth.
       reference: positions to build the list at (default `position`); rebuilding at a
         previous list's reference keeps the rebuild schedule of a run unchanged.
+      slot_multiple: the slot count is rounded up to a multiple of it where that stays
+        below N (default `SLOT_MULTIPLE`; 1: the capacity as measured and bounded, e.g.
+        a checkpoint's).
     """
     build_at = position if reference is None else reference
     fns = neighbor_fn(scene)
     nbrs = fns.allocate(build_at, extra_capacity=extra_capacity)
     n = position.shape[0]
     cap = max(nbrs.max_occupancy, min(min_capacity, n - 1))
+    multiple = SLOT_MULTIPLE if slot_multiple is None else slot_multiple
+    rounded = -(-cap // multiple) * multiple
+    cap = rounded if rounded < n else cap
     cell_cap = nbrs.cell_list_capacity
     if cell_cap is not None:
         cell_cap = max(cell_cap, min_cell_capacity)

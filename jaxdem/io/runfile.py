@@ -355,7 +355,7 @@ def _checkpoint_state(path, scene: Scene, a: dict, nbr: Optional[dict]) -> State
     if nbr is not None:
         cap, cell_cap = nbr["cap"], nbr["cell_cap"]
         neighbor = nb.allocate(scene, jnp.asarray(a["position"]), extra_capacity=0, min_capacity=cap,
-                               min_cell_capacity=cell_cap or 0, reference=jnp.asarray(nbr["ref"]))
+                               min_cell_capacity=cell_cap or 0, reference=jnp.asarray(nbr["ref"]), slot_multiple=1)
         if (neighbor.max_occupancy, neighbor.cell_list_capacity) != (cap, cell_cap):
             raise ValueError(f"{path}: the checkpoint's neighbour capacities do not fit its scene")
         neighbor = dataclasses.replace(neighbor, idx=jnp.asarray(nbr["idx"]),
