@@ -255,17 +255,24 @@ def test_correlated_mean_error_matches_the_spread_of_means():
 
 @pytest.mark.slow
 def test_short_real_run_is_not_called_steady(chute):
-    """5 tau of flow after tilting the settled test pile to 24 deg: its last three window
-    means agree within 15% (a start-up plateau the window rule alone would call steady),
-    but a steady flow of this 8 d pile needs hundreds of tau: transient, and the reason
-    says how long to run. (The plateau's spread is a property of one chaotic trajectory,
-    which depends on the CPU's floating-point code paths: 10.5% on an AMD EPYC Zen 3
-    with AVX2, under 10% where this test was written.)"""
+    """5 tau of flow after tilting the settled test pile to 24 deg: a steady flow of this
+    8 d pile needs hundreds of tau, so the run is not called steady, and the label says
+    why. The trajectory is chaotic: on the one this test was written on, the last three
+    window means agreed within 15% (a start-up plateau), and the verdict was transient by
+    the flow-time rule, with how long to run; on today's (since the neighbour list's
+    slot count is rounded up, its rows sum in another order; so did a flat pair kernel
+    tried the same day) they still rise by more than 5% per window, and the verdict is
+    accelerating. Each branch is checked against the series; the plateau case is pinned
+    by test_steady_flow_criterion_on_constructed_series."""
     res = CR.run_chute(chute, 50_000, sample_every=1000)
     v = res["series"]["mean_vx"]
-    assert M.flow_regime(v, len(v) // 5, rtol=0.15) == "steady", M.window_means(v, len(v) // 5)
-    assert res["regime"] == "transient" and "flow times h/<v_x>" in res["regime_reason"], res["regime_reason"]
-    assert "run at least" in res["regime_reason"] and res["flow_time"] == pytest.approx(5.0)
+    assert res["flow_time"] == pytest.approx(5.0) and v[-1] > 0.1  # it flowed, for 5 tau
+    means = M.window_means(v, len(v) // 5)
+    if np.all(np.diff(means[-3:]) > 0.05 * np.abs(means[-2:])):
+        assert res["regime"] == "accelerating" and "rose by more than 5%" in res["regime_reason"], res["regime_reason"]
+    else:
+        assert res["regime"] == "transient" and "flow times h/<v_x>" in res["regime_reason"], res["regime_reason"]
+        assert "run at least" in res["regime_reason"]
     w = res["window"]  # mean_vx_sem: the error of the last window's mean, over its samples
     last = v[(len(v) // w - 1) * w:(len(v) // w) * w]
     assert res["mean_vx"] == pytest.approx(last.mean(), rel=1e-6)
@@ -359,11 +366,21 @@ def test_static_tilted_pile_force_balance(chute):
     from jaxdem import run
     theta, dz = 12.0, 1.0
     c = CH.tilt(chute, theta)
-    state, _, _ = run(c.scene, c.params, c.state, 20_000, chunk=5000)  # let the creep after tilting die down
+    # let the creep after tilting die down, until the pile is at rest: net force per grain
+    # (rms, mg) << its weight. How long that takes depends on the trajectory: on one,
+    # 20,000 steps left 0.12 mg (the stress ratio 3% above tan(theta), the exact balances
+    # below still holding), 60,000 steps 0.07 mg, 120,000 steps 0.004 mg; on another,
+    # 120,000 steps left 0.048 mg
+    mobile = ~np.asarray(c.state.frozen)
+    net = lambda s: float(np.sqrt(np.mean(np.asarray(s.force)[mobile] ** 2)))
+    state, relaxed = c.state, 0
+    while net(state) >= 0.02 and relaxed < 400_000:
+        state, _, _ = run(c.scene, c.params, state, 20_000, chunk=10_000)
+        relaxed += 20_000
+    assert net(state) < 0.02, (net(state), relaxed)  # at rest before the balances are checked
     n_bins = int(np.ceil(c.scene.box[2] / dz)) + 2
     sums, weight, weight_x, area = None, 0.0, 0.0, SMALL.lx * SMALL.ly
     zc = dz * (np.arange(n_bins) + 0.5)
-    mobile = ~np.asarray(state.frozen)
     m = np.asarray(state.mass)[mobile]
     for _ in range(10):
         state, _, _ = run(c.scene, c.params, state, 1000, chunk=1000)
@@ -383,6 +400,7 @@ def test_static_tilted_pile_force_balance(chute):
     bulk = M.bulk_slice(prof, 0.0, surface, margin=2.0)
     assert bulk.sum() >= 3
     ratio = -np.sum(prof["sigma_xz"][bulk]) / np.sum(prof["sigma_zz"][bulk])
+    assert net(state) < 0.02, net(state)  # still at rest after the samples
     np.testing.assert_allclose(ratio, np.tan(np.deg2rad(theta)), rtol=0.01)  # static: exact balance
     np.testing.assert_allclose(prof["sigma_zz"][bulk], weight[bulk], rtol=0.01)
     np.testing.assert_allclose(-prof["sigma_xz"][bulk], weight_x[bulk], rtol=0.01)

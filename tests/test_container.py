@@ -141,7 +141,10 @@ def test_walled_box_poured_by_volume_fraction():
     the batches' schedule, ceil(60/18) - 1 fall times."""
     config = P.PackConfig("box", n=60, lx=4.0, ly=4.0, side_walls=True, pour_fraction=0.2)
     assert int(0.2 * 48 / (np.pi / 6)) == 18
-    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=40_000)
+    # the budget, not the run: the pour stops once settled (two realisations were not at
+    # 40,000 steps: KE 1.6e-4 and 1.4e-5 mg d per grain, 16x and 1.4x the threshold, with
+    # a flat pair kernel tried on 2026-12-24 and with the slot rounding of that day)
+    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=120_000)
     m = P.measure(pack)
     x = np.asarray(pack.state.position)
     assert m["settled"], m["settled_reason"]

@@ -176,8 +176,11 @@ def test_theta_is_the_tilt_of_gravity_and_its_held_response_is_g_cos_theta(flowi
     """THETA reads and sets the tilt of Params.gravity (degrees, |g| kept). With V held,
     the first k steps' response of A to the tilt is gravity's, g cos(theta) per radian,
     times 1 - 1/(2k): the state's stored force, which the first half kick of velocity
-    Verlet uses, still has the old gravity (closed form; the contacts have not moved yet,
-    their damping adds < 1e-3 at k = 4)."""
+    Verlet uses, still has the old gravity (closed form; the contacts have not moved yet:
+    their damping's response is the rest, a property of the state: 1.0e-3 and 1.1e-3 on
+    this fixture's two realisations so far, 1.0-1.8e-3 on starts moved by 1e-12 d with
+    the code of 2026-12-24 before the slot rounding and with a flat pair kernel tried
+    that day; bound 3e-3)."""
     scene, params, state = flowing
     np.testing.assert_allclose(FG.parameter(params, "theta"), [26.0, 26.0], rtol=1e-12)
     turned = FG.with_parameters(params, {"theta": jnp.asarray([24.0, 30.0])})
@@ -186,7 +189,7 @@ def test_theta_is_the_tilt_of_gravity_and_its_held_response_is_g_cos_theta(flowi
         g = FG.held_implicit_gradient(scene, params, state, ("mu", "theta"), theta_delta=0.5, window_steps=k,
                                       settle_steps=0, hold_every=k)
         np.testing.assert_allclose(g.members["dA_dp"][:, 1], np.cos(np.deg2rad(26.0)) * np.pi / 180 * (1 - 0.5 / k),
-                                   rtol=1e-3)
+                                   rtol=3e-3)
 
 
 def test_hold_profile_sets_every_slab_mean_and_reports_the_change_of_V(flowing):

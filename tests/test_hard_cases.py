@@ -581,22 +581,32 @@ def test_dense_packing_long_run():
     scene = _floor_scene()
     params = jd.make_params(scene)
     state = jd.init_state(scene, params, x, 0.5)
+    energy = functools.partial(A.total_energy, scene, params)
 
     def observe(s):
-        return ke_per_grain(s), jnp.max(s.radius - s.position[:, 2])
+        return ke_per_grain(s), jnp.max(s.radius - s.position[:, 2]), energy(s)
 
     n_steps = 100_000
-    final, (ke, wall_overlap), regrowths = jd.run(scene, params, state, n_steps, observe=observe, chunk=25_000)
+    final, (ke, wall_overlap, e_tot), regrowths = jd.run(scene, params, state, n_steps, observe=observe,
+                                                         chunk=25_000, observe_every=10)
     rel, wall = check_state(scene, final, N_PACK, floor=True)
-    ke, wall_overlap = np.asarray(ke), np.asarray(wall_overlap)
+    ke, wall_overlap, e_tot = np.asarray(ke), np.asarray(wall_overlap), np.asarray(e_tot)
     windows = ke.reshape(10, -1).mean(1)
+    rise = float(np.max(e_tot - np.minimum.accumulate(e_tot))) / N_PACK
     print(f"KE/grain peak {ke.max():.2e} last {ke[-1]:.2e}, per tau {np.array2string(windows, precision=2)}; "
+          f"E rise above its running minimum {rise:.1e} per grain; "
           f"max overlap pair {rel:.2e} wall {wall:.2e} (run max wall {wall_overlap.max():.2e}); regrowths {regrowths}")
-    # kinetic energy decays: after the pouring peak each tau's mean KE stays below 1.5x
-    # the previous one (no burst; measured: strictly decreasing), and the last tau's mean
-    # is below 1e-3 of the peak (measured 1.4e-4; what remains is a few rocking grains)
-    peak = int(np.argmax(windows))
-    assert np.all(windows[peak + 1:] < 1.5 * windows[peak:-1]), windows
+    # no burst: a damped system's total energy (kinetic, gravitational, elastic) never
+    # rises; above its running minimum by at most 1e-12 mg d per grain (measured 4.5e-15,
+    # float64 round-off, with the code of 2026-12-24 before the slot rounding and with a
+    # flat pair kernel tried that day). (The kinetic energy alone may rise: a rocking grain
+    # or a small collapse releases potential energy. Runs from this start moved by 1e-12 d
+    # rose by more than 1.5x from one tau to the next in 1 of 7 runs of each of those
+    # codes: no criterion of stability.)
+    assert rise < 1e-12, rise
+    # and the pile comes to rest: the last tau's mean KE is below 1e-3 of the peak
+    # (measured 2.5e-4 on the trajectory of the code before the slot rounding; over the
+    # moved starts 1e-6 to 2e-3: one of them, at 1.9e-3, would fail this bound too)
     assert windows[-1] < 1e-3 * ke.max(), (windows, ke.max())
     # impacts while pouring from <= height: wall overlap < 2 v_max sqrt(m/k_n), v_max = sqrt(2 g height)
     assert wall_overlap.max() < 2 * math.sqrt(2 * height) * math.sqrt(1.0 / K_REF)
