@@ -9,9 +9,9 @@ Workloads (float32, friction, nothing observed):
     dt 1e-4; skipped where bench_ensemble.py has not written them).
 Each run is this script's worker in a fresh process with PYTHONPATH at its tree (A: a
 temporary `git worktree` of --ref; B: this checkout); the worker uses public API only,
-so one script measures both. It runs --warm steps (compile, neighbour and pair-room
-growth), then times --steps steps of `jaxdem.run` (chunks of 1000) and reports ms per
-step and M mobile particle-steps/s, with the cores other processes kept busy meanwhile.
+so one script measures both. It runs --warm steps (compile, neighbour-list growth),
+then times --steps steps of `jaxdem.run` (chunks of 1000) and reports ms per step and
+M mobile particle-steps/s, with the cores other processes kept busy meanwhile.
 
 Run: python experiments/ab_chute.py --ref main --rounds 2
 Writes experiments/results/ab_chute.md (+ .json).
@@ -23,16 +23,17 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import CACHE, ROOT, LoadMeter, machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
+from bench_ensemble import data_path  # noqa: E402
+from harness import (LoadMeter, ab_order, git, machine_info, machine_lines, results_path, table,  # noqa: E402
+                     worktree_of, write_json, write_text)
 
 WORKLOADS = ("quickstart", "poly", "h10", "h16")
-MEMBER_DATA = os.path.join(CACHE, "bench_ensemble")  # bench_ensemble.py's DATA
+MEMBERS = {"h10": 10, "h16": 16}  # bench_ensemble.py's heights
 
 
 def _chute(workload):
@@ -45,7 +46,7 @@ def _chute(workload):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return CH.build(config, dt=2e-4)
-    return CH.from_lammps_data(os.path.join(MEMBER_DATA, f"{workload}.data"), frozen_type=2, theta=25.0)
+    return CH.from_lammps_data(data_path(MEMBERS[workload]), frozen_type=2, theta=25.0)
 
 
 def worker(workload, warm, steps):
@@ -65,10 +66,6 @@ def worker(workload, warm, steps):
                 n=int(state.position.shape[0]), mobile=mobile, other_load=meter.foreign_cores(),
                 grown_warm=grown_warm, grown_timed=grown, slots=int(state.neighbor.idx.shape[1]),
                 listed=int(np.sum(np.asarray(state.neighbor.idx) < state.position.shape[0])))
-
-
-def git(*args, cwd=ROOT):
-    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
 
 
 def one_run(tree, workload, args):
@@ -94,30 +91,24 @@ def main(argv=None):
     if args.worker:
         print(json.dumps(worker(args.worker, args.warm, args.steps)))
         return
-    workloads = [w for w in args.workloads
-                 if w in ("quickstart", "poly") or os.path.exists(os.path.join(MEMBER_DATA, f"{w}.data"))]
+    workloads = [w for w in args.workloads if w not in MEMBERS or os.path.exists(data_path(MEMBERS[w]))]
     skipped = sorted(set(args.workloads) - set(workloads))
     if skipped:
-        print(f"skipped {', '.join(skipped)}: no data file under {MEMBER_DATA} (run experiments/bench_ensemble.py)")
+        print(f"skipped {', '.join(skipped)}: no data file {data_path(MEMBERS[skipped[0]])} "
+              "(run experiments/bench_ensemble.py)")
     a_rev, b_rev = git("rev-parse", "--short", args.ref), git("rev-parse", "--short", "HEAD")
     dirty = bool(git("status", "--porcelain", "--", "jaxdem"))
     machine = machine_info()
     runs = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tree_a = os.path.join(tmp, "a")
-        git("worktree", "add", "--detach", tree_a, args.ref)
-        try:
-            for r in range(args.rounds):
-                for w in workloads:  # A, B then B, A: neither side always runs first
-                    order = (("A", tree_a), ("B", ROOT)) if r % 2 == 0 else (("B", ROOT), ("A", tree_a))
-                    for label, tree in order:
-                        res = dict(one_run(tree, w, args), side=label, round=r)
-                        runs.append(res)
-                        print(f"{w} {label} round {r}: {res['ms_per_step']:.4f} ms/step, "
-                              f"{res['psteps_per_s'] / 1e6:.3f} M p-steps/s (other load {res['other_load']:.2f} "
-                              f"cores; grown {res['grown_warm']} + {res['grown_timed']})", flush=True)
-        finally:
-            git("worktree", "remove", "--force", tree_a)
+    with worktree_of(args.ref) as tree_a:
+        for r in range(args.rounds):
+            for w in workloads:
+                for label, tree in ab_order(r, tree_a):
+                    res = dict(one_run(tree, w, args), side=label, round=r)
+                    runs.append(res)
+                    print(f"{w} {label} round {r}: {res['ms_per_step']:.4f} ms/step, "
+                          f"{res['psteps_per_s'] / 1e6:.3f} M p-steps/s (other load {res['other_load']:.2f} "
+                          f"cores; grown {res['grown_warm']} + {res['grown_timed']})", flush=True)
     lines = ["# A/B of the chute step (`experiments/ab_chute.py`)", "", *machine_lines(machine), "",
              f"A: git {a_rev} ({args.ref}); B: git {b_rev}{' + uncommitted changes in jaxdem/' if dirty else ''}; "
              f"{args.rounds} rounds (A, B then B, A); per run {args.warm} steps untimed, then {args.steps} timed. "

@@ -22,11 +22,7 @@ import tempfile
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import CACHE, ROOT, results_path, table, write_json, write_text  # noqa: E402
-
-
-def git(*args, cwd=ROOT):
-    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
+from harness import CACHE, ab_order, git, results_path, table, worktree_of, write_json, write_text  # noqa: E402
 
 
 def one_run(tree, args, out_dir, label):
@@ -54,19 +50,13 @@ def main(argv=None):
     a_rev, b_rev = git("rev-parse", "--short", args.ref), git("rev-parse", "--short", "HEAD")
     dirty = bool(git("status", "--porcelain", "--", "jaxdem"))
     runs = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tree_a = os.path.join(tmp, "a")
-        git("worktree", "add", "--detach", tree_a, args.ref)
-        try:
-            for r in range(args.rounds):  # A, B then B, A: neither side always runs first
-                order = (("A", tree_a), ("B", ROOT)) if r % 2 == 0 else (("B", ROOT), ("A", tree_a))
-                for label, tree in order:
-                    res = one_run(tree, args, tmp, f"{label}{r}")
-                    runs.append(res)
-                    print(f"{label} round {r}: {res['psteps_per_s'] / 1e6:.3f} M p-steps/s "
-                          f"(other load {res['other_load']:.2f} cores)", flush=True)
-        finally:
-            git("worktree", "remove", "--force", tree_a)
+    with tempfile.TemporaryDirectory() as tmp, worktree_of(args.ref) as tree_a:
+        for r in range(args.rounds):
+            for label, tree in ab_order(r, tree_a):
+                res = one_run(tree, args, tmp, f"{label}{r}")
+                runs.append(res)
+                print(f"{label} round {r}: {res['psteps_per_s'] / 1e6:.3f} M p-steps/s "
+                      f"(other load {res['other_load']:.2f} cores)", flush=True)
     med = {s: float(np.median([x["psteps_per_s"] for x in runs if x["label"].startswith(s)])) for s in "AB"}
     lines = [f"# A/B of the bench row N = {args.n} {args.dtype} {args.model} (`experiments/ab_step.py`)", "",
              f"A: git {a_rev} ({args.ref}); B: git {b_rev}{' + uncommitted changes in jaxdem/' if dirty else ''}; "

@@ -10,6 +10,7 @@ Nothing here imports jax at module level: scripts that switch x64 on do so first
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import importlib.metadata
 import json
@@ -18,6 +19,7 @@ import platform
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -42,6 +44,30 @@ def git_revision():
     except (OSError, subprocess.SubprocessError):
         return None
     return f"{rev}{' + uncommitted changes in jaxdem/' if dirty else ''}" if rev else None
+
+
+def git(*args, cwd=ROOT):
+    """A git command's output in the repo (raises on failure)."""
+    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
+
+
+@contextlib.contextmanager
+def worktree_of(ref):
+    """A temporary detached `git worktree` of revision ref: yields its path, removes it after."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = os.path.join(tmp, "tree")
+        git("worktree", "add", "--detach", tree, ref)
+        try:
+            yield tree
+        finally:
+            git("worktree", "remove", "--force", tree)
+
+
+def ab_order(round_, tree_a):
+    """The (label, tree) runs of an A/B round: A, B in even rounds, B, A in odd ones, so
+    neither side always runs first (B: this checkout)."""
+    order = (("A", tree_a), ("B", ROOT))
+    return order if round_ % 2 == 0 else order[::-1]
 
 
 def lammps_version(lmp):
