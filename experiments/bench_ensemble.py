@@ -23,12 +23,17 @@ Ways:
   one member of each height sequentially (process-level parallelism, a lead of the issue);
 - LAMMPS: two single-core processes (1 MPI rank, OMP_NUM_THREADS=1), each running two members.
 
-Timing: every jaxdem call runs its steps in chunks of 1000; the first chunk (trace, compile and
-1000 steps) is timed apart, the steady rate is over the later chunks (mobile particle-steps per
-second, summed over what ran at once). LAMMPS: atom-steps/s from its "Loop time" (counting the mobile
+Timing: every jaxdem call runs its steps in chunks of 1000. Each call (a member, or a height's
+ensemble) runs in both modes in the same worker process, alternating: a first call of each mode
+(its first chunk, trace, compile and 1000 steps, is the first-chunk time), then --blocks blocks
+of --steps / --blocks steps per mode in the order unobserved, observed, then observed,
+unobserved, ..., each from the same start; the steady rate is over each block's later chunks
+(mobile particle-steps per second, summed over what ran at once). Pairing the modes so makes
+their ratio immune to this host's speed moving between cases (the modes ran minutes apart
+before, in separate processes). LAMMPS: atom-steps/s from its "Loop time" (counting the mobile
 atoms, as jaxdem's rates do). Other load: cores other processes kept busy.
 
-    python experiments/bench_ensemble.py [--steps 20000] [--dtypes float32 float64] [--rounds 2] [--quick]
+    python experiments/bench_ensemble.py [--steps 20000] [--blocks 4] [--dtypes float32 float64] [--rounds 2] [--quick]
 
 Every case runs --rounds times (the second round in the reverse order): this host's speed
 moves by more than some of the differences measured here between runs minutes apart.
@@ -104,8 +109,8 @@ def _member(h, theta, dtype):
                                dtype=jnp.float64 if dtype == "float64" else jnp.float32)
 
 
-def _timed_run(scene, params, state, steps, ensemble):
-    """`jaxdem.run` in chunks, nothing observed: (first-chunk s, steady s over the later chunks)."""
+def _run_rate(scene, params, state, steps, ensemble):
+    """`jaxdem.run` in chunks, nothing observed: (first-chunk s, s over the later chunks)."""
     import jaxdem
     marks = []
     t0 = time.perf_counter()
@@ -114,8 +119,8 @@ def _timed_run(scene, params, state, steps, ensemble):
     return marks[0] - t0, marks[-1] - marks[0]
 
 
-def _timed_chute(chute, steps, thetas=None):
-    """`run_chute` (profiles every PROFILE_EVERY steps): (first-chunk s, steady s)."""
+def _chute_rate(chute, steps, thetas=None):
+    """`run_chute` (profiles every PROFILE_EVERY steps): (first-chunk s, s over the later chunks)."""
     from jaxdem.app import chute_run as CR
     t0 = time.perf_counter()
     res = CR.run_chute(chute, steps, sample_every=CHUNK, profile_every=PROFILE_EVERY, thetas=thetas)
@@ -125,47 +130,58 @@ def _timed_chute(chute, steps, thetas=None):
     return wall - steady, steady
 
 
+def _paired(unobserved, observed, steps, blocks):
+    """Both modes of one call in the same process, alternating: a first call of each (its
+    first chunk: trace, compile and 1000 steps), then `blocks` blocks of steps // blocks
+    steps per mode in the order A B, B A, ... from the same start, each block's first chunk
+    left out of the steady time. Returns {mode: (first-chunk s, steady s, steady steps)}."""
+    modes = dict(unobserved=unobserved, observed=observed)
+    first = {m: f(2 * CHUNK)[0] for m, f in modes.items()}
+    steady = dict.fromkeys(modes, 0.0)
+    for b in range(blocks):
+        for m in (list(modes) if b % 2 == 0 else list(modes)[::-1]):
+            steady[m] += modes[m](steps // blocks)[1]
+    return {m: (first[m], steady[m], blocks * (steps // blocks - CHUNK)) for m in modes}
+
+
 def worker(args):
     jax = _setup(args.dtype)
     from jaxdem.scenes import chute as CH
     members = [tuple(float(x) for x in m.split(":")) for m in args.members.split(",")]
     meter = LoadMeter()
     t_start = time.perf_counter()
-    calls = []
+    calls = dict(unobserved=[], observed=[])
     if args.way in ("sequential", "processes"):
-        for h, theta in members:
-            c = _member(h, theta, args.dtype)
-            n = int((~np.asarray(c.state.frozen)).sum())
-            if args.observed:
-                first, steady = _timed_chute(c, args.steps)
-            else:
-                first, steady = _timed_run(c.scene, c.params, c.state, args.steps, False)
-            calls.append(dict(members=[[h, theta]], mobile=n, first_s=first, steady_s=steady))
+        groups = [([(h, theta)], None) for h, theta in members]
     else:  # ensemble, sharded: one call per height over its angles
-        for h in sorted({m[0] for m in members}):
-            thetas = [t for hh, t in members if hh == h]
-            c = _member(h, thetas[0], args.dtype)
-            n = int((~np.asarray(c.state.frozen)).sum())
-            if args.observed:
-                first, steady = _timed_chute(c, args.steps, thetas=thetas)
-            else:
-                scene, params, state, _ = CH.ensemble([c], thetas=thetas)
-                first, steady = _timed_run(scene, params, state, args.steps, True)
-            calls.append(dict(members=[[h, t] for t in thetas], mobile=n * len(thetas), first_s=first,
-                              steady_s=steady))
+        groups = [([(h, t) for hh, t in members if hh == h], [t for hh, t in members if hh == h])
+                  for h in sorted({m[0] for m in members})]
+    for group, thetas in groups:
+        c = _member(group[0][0], group[0][1], args.dtype)
+        n = int((~np.asarray(c.state.frozen)).sum()) * len(group)
+        if thetas is None:
+            unobserved = lambda k, c=c: _run_rate(c.scene, c.params, c.state, k, False)
+        else:
+            scene, params, state, _ = CH.ensemble([c], thetas=thetas)
+            unobserved = lambda k, a=(scene, params, state): _run_rate(*a, k, True)
+        observed = lambda k, c=c, thetas=thetas: _chute_rate(c, k, thetas)
+        for mode, (first, steady, steps) in _paired(unobserved, observed, args.steps, args.blocks).items():
+            calls[mode].append(dict(members=[list(m) for m in group], mobile=n, first_s=first, steady_s=steady,
+                                    steady_steps=steps))
     wall = time.perf_counter() - t_start
-    steady_steps = sum(c["mobile"] * (args.steps - CHUNK) for c in calls)
-    print(json.dumps(dict(way=args.way, dtype=args.dtype, observed=args.observed, devices=jax.device_count(),
-                          calls=calls, wall_s=wall, steady_s=sum(c["steady_s"] for c in calls),
-                          steady_particle_steps=steady_steps, other_load=meter.foreign_cores())))
+    print(json.dumps(dict(way=args.way, dtype=args.dtype, devices=jax.device_count(), wall_s=wall,
+                          other_load=meter.foreign_cores(),
+                          modes={mode: dict(calls=cs, steady_s=sum(c["steady_s"] for c in cs),
+                                            steady_particle_steps=sum(c["mobile"] * c["steady_steps"] for c in cs))
+                                 for mode, cs in calls.items()})))
 
 
 # ----------------------------------------------------------------------------- driver
 
 
-def _worker_cmd(way, dtype, observed, steps, members, core=None):
+def _worker_cmd(way, dtype, steps, blocks, members, core=None):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", way, "--dtype", dtype, "--steps", str(steps),
-           "--members", ",".join(f"{h:g}:{t:g}" for h, t in members)] + (["--observed"] if observed else [])
+           "--blocks", str(blocks), "--members", ",".join(f"{h:g}:{t:g}" for h, t in members)]
     return (["taskset", "-c", str(core)] + cmd) if core is not None else cmd
 
 
@@ -180,13 +196,14 @@ def _last_json(text):
     return json.loads(text.strip().splitlines()[-1])
 
 
-def run_jaxdem(way, dtype, observed, steps):
-    """One way on all members: the workers' reports and the aggregate."""
+def run_jaxdem(way, dtype, steps, blocks):
+    """One way on all members, both modes (unobserved, observed) in the same workers: one
+    result per mode, each with the workers' calls and the aggregate steady rate."""
     members = [(h, t) for h in HEIGHTS for t in THETAS]
     meter = LoadMeter()
     t0 = time.perf_counter()
     if way == "processes":
-        procs = [subprocess.Popen(_worker_cmd(way, dtype, observed, steps, half, core=k), stdout=subprocess.PIPE,
+        procs = [subprocess.Popen(_worker_cmd(way, dtype, steps, blocks, half, core=k), stdout=subprocess.PIPE,
                                   text=True, env=_env(way)) for k, half in enumerate(HALVES)]
         reports = []
         for p in procs:
@@ -194,21 +211,24 @@ def run_jaxdem(way, dtype, observed, steps):
             if p.returncode:
                 raise RuntimeError(f"worker {way} {dtype} failed (exit {p.returncode})")
             reports.append(_last_json(out))
-        # the two ran at once: the aggregate steady rate is the sum of their rates
-        rate = sum(r["steady_particle_steps"] / r["steady_s"] for r in reports)
     else:
-        p = subprocess.run(_worker_cmd(way, dtype, observed, steps, members), capture_output=True, text=True,
+        p = subprocess.run(_worker_cmd(way, dtype, steps, blocks, members), capture_output=True, text=True,
                            env=_env(way))
         if p.returncode:
             raise RuntimeError(f"worker {way} {dtype} failed:\n{p.stderr[-3000:]}")
         reports = [_last_json(p.stdout)]
-        rate = reports[0]["steady_particle_steps"] / reports[0]["steady_s"]
     wall = time.perf_counter() - t0
-    calls = [c for r in reports for c in r["calls"]]
-    return dict(way=way, dtype=dtype, observed=observed, wall_s=wall, steady_rate=rate, calls=calls,
-                devices=reports[0]["devices"], first_s=[c["first_s"] for c in calls],
-                per_member_s=[c["steady_s"] * steps / (steps - CHUNK) / len(c["members"]) for c in calls],
-                other_load=meter.foreign_cores())
+    load = meter.foreign_cores()
+    results = []
+    for mode in ("unobserved", "observed"):
+        # processes: the two ran at once, so the aggregate steady rate is the sum of their rates
+        rate = sum(r["modes"][mode]["steady_particle_steps"] / r["modes"][mode]["steady_s"] for r in reports)
+        calls = [c for r in reports for c in r["modes"][mode]["calls"]]
+        results.append(dict(way=way, dtype=dtype, observed=mode == "observed", wall_s=wall, steady_rate=rate,
+                            calls=calls, devices=reports[0]["devices"], first_s=[c["first_s"] for c in calls],
+                            per_member_s=[c["steady_s"] * steps / c["steady_steps"] / len(c["members"])
+                                          for c in calls], other_load=load))
+    return results
 
 
 def lammps_input(theta, steps):
@@ -271,7 +291,9 @@ def report(machine, results, lammps, args):
              f"{', '.join(f'{t:g}' for t in THETAS)} deg, {BOX['lx']:g} x {BOX['ly']:g} d box, rough frozen base, "
              f"Hooke k_n = 2e5, gamma_n = 50, mu = 0.5, dt = 1e-4 tau, {args.steps} steps each, from flowing "
              f"states (a settled pile run {PREP_STEPS} steps at {PREP_THETA:g} deg). Observed: `run_chute` "
-             f"(slab sums every {PROFILE_EVERY} steps, bulk series every {CHUNK}); unobserved: `jaxdem.run`.", ""]
+             f"(slab sums every {PROFILE_EVERY} steps, bulk series every {CHUNK}); unobserved: `jaxdem.run`; "
+             f"both modes in the same worker, alternating in {args.blocks} blocks of {args.steps // args.blocks} "
+             "steps per mode and call.", ""]
     lines += machine_lines(machine) + [""]
     if lammps is not None:
         n_atoms = {(r["h"], r["theta"]): r["atoms"] for r in lammps["runs"]}
@@ -283,7 +305,7 @@ def report(machine, results, lammps, args):
                   "other load in the first round "
                   f"{lammps['other_load']:.2f} cores; neighbour builds per member "
                   + ", ".join(f"h {r['h']:g} theta {r['theta']:g}: {r['builds']}" for r in lammps["runs"]) + ".", ""]
-    head = ["dtype", "way", "observed", "round", "devices", "wall s (all calls)",
+    head = ["dtype", "way", "observed", "round", "devices", "wall s (both modes, all calls)",
             "first chunk s (compile + 1000 steps), per call",
             "steady M p-steps/s (aggregate)", "steady s per member", "ratio to LAMMPS (mean)", "other load (cores)"]
     rows = []
@@ -322,23 +344,28 @@ def main():
     ap.add_argument("--ways", nargs="+", default=["sequential", "ensemble", "sharded", "processes"],
                     choices=["sequential", "ensemble", "sharded", "processes"])
     ap.add_argument("--rounds", type=int, default=2, help="times each case runs (alternating order), >= 1")
-    ap.add_argument("--quick", action="store_true", help="4000 steps, float32 only, one round (a smoke test)")
+    ap.add_argument("--quick", action="store_true",
+                    help="4000 steps in 2 blocks, float32 only, one round (a smoke test)")
     ap.add_argument("--out", default=None, help="results folder (default experiments/results)")
     ap.add_argument("--worker", default=None, dest="way", help=argparse.SUPPRESS)
     ap.add_argument("--dtype", default="float32", help=argparse.SUPPRESS)
     ap.add_argument("--members", default="", help=argparse.SUPPRESS)
-    ap.add_argument("--observed", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--blocks", type=int, default=4,
+                    help="alternating blocks per mode and call (observed and unobserved in the same process)")
     args = ap.parse_args()
     if args.way == "prepare":
         return prepare()
     if args.way:
         return worker(args)
     if args.quick:
-        args.steps, args.dtypes, args.rounds = 4000, ["float32"], 1
+        args.steps, args.blocks, args.dtypes, args.rounds = 4000, 2, ["float32"], 1
     if args.rounds < 1:
         ap.error(f"--rounds must be >= 1, got {args.rounds}")
-    if args.steps < 2 * CHUNK or args.steps % CHUNK:
-        ap.error(f"--steps must be a multiple of {CHUNK} and >= {2 * CHUNK}, got {args.steps}")
+    if args.blocks < 1:
+        ap.error(f"--blocks must be >= 1, got {args.blocks}")
+    if args.steps % (args.blocks * CHUNK) or args.steps // args.blocks < 2 * CHUNK:
+        ap.error(f"--steps must be a multiple of --blocks x {CHUNK} with >= {2 * CHUNK} steps per block, got "
+                 f"--steps {args.steps} --blocks {args.blocks}")
     machine = machine_info()
     subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", "prepare"], check=True)
     import tempfile
@@ -350,14 +377,14 @@ def main():
             lammps_rounds.append(lm)
             print(f"round {round_ + 1}: LAMMPS: {lm['rate'] / 1e6:.3f} M mobile atom-steps/s (2 processes), "
                   f"wall {lm['wall_s']:.1f} s", flush=True)
-        cases = [(dtype, way, observed) for dtype in args.dtypes for way in args.ways for observed in (False, True)]
-        for dtype, way, observed in (cases if round_ % 2 == 0 else cases[::-1]):
-            r = run_jaxdem(way, dtype, observed, args.steps)
-            r["round"] = round_ + 1
-            results.append(r)
-            print(f"round {round_ + 1}: {dtype} {way} observed={observed}: {r['steady_rate'] / 1e6:.3f} M p-steps/s, "
-                  f"wall {r['wall_s']:.1f} s, first chunks {[round(x, 1) for x in r['first_s']]}, "
-                  f"other load {r['other_load']:.2f}", flush=True)
+        cases = [(dtype, way) for dtype in args.dtypes for way in args.ways]
+        for dtype, way in (cases if round_ % 2 == 0 else cases[::-1]):
+            for r in run_jaxdem(way, dtype, args.steps, args.blocks):
+                r["round"] = round_ + 1
+                results.append(r)
+                print(f"round {round_ + 1}: {dtype} {way} observed={r['observed']}: "
+                      f"{r['steady_rate'] / 1e6:.3f} M p-steps/s, wall (both modes) {r['wall_s']:.1f} s, first chunks "
+                      f"{[round(x, 1) for x in r['first_s']]}, other load {r['other_load']:.2f}", flush=True)
     lammps = None
     if lammps_rounds:
         rates = [r["rate"] for r in lammps_rounds]
