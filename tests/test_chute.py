@@ -367,17 +367,23 @@ def test_static_tilted_pile_force_balance(chute):
     theta, dz = 12.0, 1.0
     c = CH.tilt(chute, theta)
     # let the creep after tilting die down, until the pile is at rest: net force per grain
-    # (rms, mg) << its weight. How long that takes depends on the trajectory: on one,
-    # 20,000 steps left 0.12 mg (the stress ratio 3% above tan(theta), the exact balances
-    # below still holding), 60,000 steps 0.07 mg, 120,000 steps 0.004 mg; on another,
-    # 120,000 steps left 0.048 mg
+    # (rms, mg) << its weight and the fastest grain below 1e-3 d/tau, at four checks in a
+    # row 5,000 steps apart. The creep is intermittent, so one quiet check is no evidence:
+    # on one trajectory (an AVX-512 host, 2026-12-24) bursts (fastest grain 0.05-0.15 d/tau)
+    # came every 15,000-30,000 steps until 165,000 steps, with lulls between them where the
+    # net force fell to 0.008-0.014 mg (a single check, the criterion before, stopped at such
+    # a lull at 40,000 steps and the next burst came during the samples below); from 170,000
+    # steps on the fastest grain stayed below 3e-4 d/tau. On others, 120,000 steps left
+    # 0.004 and 0.048 mg.
     mobile = ~np.asarray(c.state.frozen)
     net = lambda s: float(np.sqrt(np.mean(np.asarray(s.force)[mobile] ** 2)))
-    state, relaxed = c.state, 0
-    while net(state) >= 0.02 and relaxed < 400_000:
-        state, _, _ = run(c.scene, c.params, state, 20_000, chunk=10_000)
-        relaxed += 20_000
-    assert net(state) < 0.02, (net(state), relaxed)  # at rest before the balances are checked
+    fastest = lambda s: float(np.abs(np.asarray(s.velocity)[mobile]).max())
+    state, relaxed, quiet = c.state, 0, 0
+    while quiet < 4 and relaxed < 400_000:
+        state, _, _ = run(c.scene, c.params, state, 5_000, chunk=5_000)
+        relaxed += 5_000
+        quiet = quiet + 1 if net(state) < 0.02 and fastest(state) < 1e-3 else 0
+    assert quiet == 4, (net(state), fastest(state), relaxed)  # at rest before the balances are checked
     n_bins = int(np.ceil(c.scene.box[2] / dz)) + 2
     sums, weight, weight_x, area = None, 0.0, 0.0, SMALL.lx * SMALL.ly
     zc = dz * (np.arange(n_bins) + 0.5)

@@ -118,7 +118,10 @@ def test_poured_silo_settles_inside_at_the_rate():
     overlaps; the pour took at least n / rate. Stopped during the pour it is not settled
     and says why; the grains still waiting are parked, not lost."""
     config = P.PackConfig("cylinder", n=80, diameter=4.0, pour_rate=40.0, pour_velocity=(-0.2, 0.2, -0.2, 0.2, -1.0))
-    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=40_000)
+    # the budget, not the run: the pour stops once settled. On an AVX-512 host (2026-12-24) the
+    # realisation settled at 40,800 steps, its last mover one grain rolling on the top layer
+    # (0.09 d/tau at 40,000 steps: KE 6.5x the threshold); on the AVX2 hosts before, within 40,000
+    pack = P.build(config, k_n=2e4, gamma_n=200.0, dt=5e-4, max_steps=120_000)
     m = P.measure(pack)
     x, r = np.asarray(pack.state.position), np.asarray(pack.state.radius)
     assert m["settled"], m["settled_reason"]
