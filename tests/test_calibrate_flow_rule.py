@@ -392,6 +392,23 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
                                  "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
     monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
+    # the same file as the oldest format this version reads (2: one probe, max_step and bounds
+    # for every fitted name, no restitution_wall setting; with mu alone fitted there are no
+    # impacts, so what this checks is the plain settings): it resumes to the same fit
+    import h5py
+    old = tmp_path / "format2.h5"
+    old.write_bytes((tmp_path / "part.h5").read_bytes())
+    with h5py.File(old, "a") as f:
+        settings = json.loads(f.attrs["settings"])
+        assert settings.pop("restitution_wall") is False
+        settings.update(probe=settings["probe"]["mu"], max_step=settings["max_step"]["mu"],
+                        bounds=list(settings["bounds"]["mu"]))
+        f.attrs.update(format=2, settings=json.dumps(settings))
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", str(old), "--json"])
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps"):
+        assert res[key] == ref[key], key
     rc, out, err = _fit(capsys, ["plot", part])
     assert rc == 2 and "the fit has not ended" in err
     rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", part, "--lx", "5"])
