@@ -580,3 +580,13 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
     rows = RestitutionRows(restitution, setup.material, settings["fit"], wall=settings["restitution_wall"])
     for ev in evaluations:
         assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)
+    # the same file as format 3 (before impacts on a wall: no restitution_wall setting) reads as
+    # impacts of two spheres
+    import h5py
+    older = tmp_path / "format3.h5"
+    older.write_bytes((tmp_path / "joint.h5").read_bytes())
+    with h5py.File(older, "a") as f:
+        old_settings = json.loads(f.attrs["settings"])
+        del old_settings["restitution_wall"]
+        f.attrs.update(format=3, settings=json.dumps(old_settings))
+    assert fitfile.read(str(older))[0]["restitution_wall"] is False
