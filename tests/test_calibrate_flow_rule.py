@@ -364,6 +364,20 @@ def _fit(capsys, argv):
     return rc, out, err
 
 
+def _as_older_format(path, copy, fmt, edit):
+    """A copy of the fit's run file `path` as format `fmt`: its settings (a dict) changed in
+    place by `edit`. Returns the copy's path."""
+    import shutil
+
+    import h5py
+    shutil.copyfile(path, copy)
+    with h5py.File(copy, "a") as f:
+        settings = json.loads(f.attrs["settings"])
+        edit(settings)
+        f.attrs.update(format=fmt, settings=json.dumps(settings))
+    return str(copy)
+
+
 def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
     whole = str(tmp_path / "whole.h5")
@@ -395,16 +409,13 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     # the same file as the oldest format this version reads (2: one probe, max_step and bounds
     # for every fitted name, no restitution_wall setting; with mu alone fitted there are no
     # impacts, so what this checks is the plain settings): it resumes to the same fit
-    import h5py
-    old = tmp_path / "format2.h5"
-    old.write_bytes((tmp_path / "part.h5").read_bytes())
-    with h5py.File(old, "a") as f:
-        settings = json.loads(f.attrs["settings"])
+    def one_for_all(settings):
         assert settings.pop("restitution_wall") is False
         settings.update(probe=settings["probe"]["mu"], max_step=settings["max_step"]["mu"],
                         bounds=list(settings["bounds"]["mu"]))
-        f.attrs.update(format=2, settings=json.dumps(settings))
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", str(old), "--json"])
+
+    old = _as_older_format(part, tmp_path / "format2.h5", 2, one_for_all)
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", old, "--json"])
     assert rc == 0, err
     res = json.loads(out.strip().splitlines()[-1])
     for key in ("mu", "mu_history", "loss_history", "predicted", "uncertainty", "particle_steps"):
@@ -582,11 +593,5 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
         assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)
     # the same file as format 3 (before impacts on a wall: no restitution_wall setting) reads as
     # impacts of two spheres
-    import h5py
-    older = tmp_path / "format3.h5"
-    older.write_bytes((tmp_path / "joint.h5").read_bytes())
-    with h5py.File(older, "a") as f:
-        old_settings = json.loads(f.attrs["settings"])
-        del old_settings["restitution_wall"]
-        f.attrs.update(format=3, settings=json.dumps(old_settings))
-    assert fitfile.read(str(older))[0]["restitution_wall"] is False
+    older = _as_older_format(out, tmp_path / "format3.h5", 3, lambda settings: settings.pop("restitution_wall"))
+    assert fitfile.read(older)[0]["restitution_wall"] is False
