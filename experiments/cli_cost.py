@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, results_path, table, write_json, write_text  # noqa: E402
+from harness import RESULTS, machine_info, machine_lines, results_path, table, write_json, write_text  # noqa: E402
 
 JAXDEM = os.path.join(os.path.dirname(sys.executable), "jaxdem")
 QUICKSTART = ["chute", "--preset", "small", "--plot", "--json"]
@@ -49,7 +48,7 @@ def main():
     ap.add_argument("--quickstart", action="store_true", help="also run the README's quickstart command")
     ap.add_argument("--results", default=RESULTS, help="folder for cli_cost.{md,json}")
     args = ap.parse_args()
-    load = os.getloadavg()
+    machine = machine_info()
     rows = []
     for label, cmd, code in CASES:
         times = []
@@ -59,8 +58,7 @@ def main():
             times.append(t)
         rows.append(dict(case=label, best_s=min(times), worst_s=max(times)))
         print(f"{label}: {min(times):.3f} s (worst {max(times):.3f})", flush=True)
-    out = dict(rows=rows, reps=args.reps, load_average_start=load, machine=platform.processor() or platform.machine(),
-               cores=os.cpu_count(), python=platform.python_version())
+    out = dict(rows=rows, reps=args.reps, machine=machine)
     if args.quickstart:
         with tempfile.TemporaryDirectory() as tmp:
             t, p = run_timed([JAXDEM, *QUICKSTART], cwd=tmp)
@@ -74,9 +72,8 @@ def main():
         print(json.dumps(out["quickstart"], indent=1))
     write_json(results_path("cli_cost.json", args.results), out)
     lines = ["# Cost of the `jaxdem` command before it works, and the quickstart", "",
-             f"`python experiments/cli_cost.py{' --quickstart' if args.quickstart else ''}`; {out['cores']} cores, "
-             f"Python {out['python']}, load average at start {load[0]:.2f}; wall time of fresh processes, "
-             f"best (worst) of {args.reps}.", ""]
+             f"`python experiments/cli_cost.py{' --quickstart' if args.quickstart else ''}`; wall time of fresh "
+             f"processes, best (worst) of {args.reps}.", "", *machine_lines(machine), ""]
     lines += table(["case", "best s", "worst s"], [[r["case"], f"{r['best_s']:.3f}", f"{r['worst_s']:.3f}"]
                                                    for r in rows])
     if args.quickstart:
