@@ -1,11 +1,18 @@
-"""A sphere bouncing inside a cylinder (a silo wall) side by side with LAMMPS.
+"""A sphere inside a cylinder (a silo wall) side by side with LAMMPS, three cases.
 
 One unit sphere (d = 1, m = 1) inside the vertical cylinder of radius 3 about the z axis,
-no gravity, starting at (0.5, -0.5, 2) with v = (3, 1, 0) and spin w_z = 4: oblique
-impacts with sliding and sticking, several per tau. Hooke history law k_n = 2e5,
-gamma_n = 50, k_t = (2/7) k_n, gamma_t = 0, mu = 0.5, dt = 1e-4, 5 tau.
-LAMMPS: `fix wall/gran hooke/history ... zcylinder 3.0`, `fix nve/sphere`;
-jaxdem: `CylinderWall((0, 0))` with radius 3, `integrator="lammps"`, float64.
+k_n = 2e5, gamma_n = 50, k_t = (2/7) k_n, gamma_t = 0, mu = 0.5, dt = 1e-4, 5 tau:
+- bounce (Hooke history law): no gravity, from (0.5, -0.5, 2) with v = (3, 1, 0) and spin
+  w_z = 4: oblique impacts with sliding and sticking, several per tau;
+- half-pipe, Hertz (LAMMPS's gran/hertz/history law): gravity g = 1 along +x, so the wall
+  near x = 3 is a floor curved about the z axis; from rest on it at the Hooke weight
+  overlap, v_y = 1, no spin: the grain slides, spins up, and rocks in the trough, in
+  lasting contact where the wall's curvature enters the Hertz stiffness;
+- half-pipe, rolling (Hooke, `pair granular` with `rolling sds 1e4 0 0.1`): the same
+  start; the rolling torque and displacement scale with R_eff.
+LAMMPS: `fix wall/gran <law> zcylinder 3.0` (and `fix gravity` along x), `fix nve/sphere`;
+jaxdem: `CylinderWall((0, 0))` with radius 3 (`walls`: R_eff = R_i R_w/(R_i + R_w),
+R_w = -6 here, as LAMMPS), `integrator="lammps"`, float64.
 Writes experiments/results/vs_lammps_walls.md; without `lmp` it prints jaxdem's series
 only and says so.
 
@@ -31,27 +38,45 @@ from harness import RESULTS, results_path, run_lammps_thermo, table, write_text 
 
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU, RADIUS = 2e5, 50.0, 0.5, 3.0
-START, VELOCITY, SPIN = (0.5, -0.5, 2.0), (3.0, 1.0, 0.0), (0.0, 0.0, 4.0)
 COLUMNS = ("x", "y", "v_x", "v_y", "w_z")
+PIPE = dict(start=(RADIUS - 0.5 + 1.0 / K_N, 0.0, 2.0), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
+            gravity=(1.0, 0.0, 0.0))
+GRANULAR = (f"hooke {K_N:g} {GAMMA_N:g} tangential linear_history {2.0 / 7.0 * K_N!r} 0 {MU:g} "
+            "rolling sds 1e4 0 0.1 damping mass_velocity")
+CASES = {
+    "bounce, Hooke": dict(start=(0.5, -0.5, 2.0), velocity=(3.0, 1.0, 0.0), spin=(0.0, 0.0, 4.0),
+                          gravity=(0.0, 0.0, 0.0), pair="gran/hooke/history", law=f"hooke/history {K_N!r} NULL "
+                          f"{GAMMA_N!r} 0.0 {MU!r} 1", scene=dict(), params=dict()),
+    "half-pipe, Hertz": dict(**PIPE, pair="gran/hertz/history",
+                             law=f"hertz/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1",
+                             scene=dict(normal="hertz_lammps"), params=dict()),
+    "half-pipe, rolling": dict(**PIPE, pair="granular", law=f"granular {GRANULAR}", scene=dict(rolling="sds"),
+                               params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
+}
 
 
-def lammps_input():
+def lammps_input(case):
+    x, v, w, g = case["start"], case["velocity"], case["spin"], case["gravity"]
+    if case["pair"] == "granular":
+        pair = f"pair_style granular\npair_coeff * * {GRANULAR}"
+    else:
+        pair = f"pair_style {case['pair']} {case['law'].split(' ', 1)[1]}\npair_coeff * *"
+    gravity = f"fix 3 all gravity {float(np.linalg.norm(g))!r} vector {g[0]!r} {g[1]!r} {g[2]!r}\n" if any(g) else ""
     return f"""units lj
 atom_style sphere
 atom_modify map array
 boundary f f f
 region box block -4 4 -4 4 0 4
 create_box 1 box
-create_atoms 1 single {START[0]!r} {START[1]!r} {START[2]!r}
+create_atoms 1 single {x[0]!r} {x[1]!r} {x[2]!r}
 set atom 1 diameter 1.0 density {6.0 / np.pi!r}
-velocity all set {VELOCITY[0]!r} {VELOCITY[1]!r} {VELOCITY[2]!r}
-set atom 1 omega {SPIN[0]!r} {SPIN[1]!r} {SPIN[2]!r}
-pair_style gran/hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1
-pair_coeff * *
+velocity all set {v[0]!r} {v[1]!r} {v[2]!r}
+set atom 1 omega {w[0]!r} {w[1]!r} {w[2]!r}
+{pair}
 comm_modify vel yes
 fix 1 all nve/sphere
-fix 2 all wall/gran hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1 zcylinder {RADIUS!r}
-compute om all property/atom omegaz
+fix 2 all wall/gran {case['law']} zcylinder {RADIUS!r}
+{gravity}compute om all property/atom omegaz
 variable x equal x[1]
 variable y equal y[1]
 variable v_x equal vx[1]
@@ -65,8 +90,8 @@ run {STEPS}
 """
 
 
-def run_lammps():
-    out = run_lammps_thermo(lammps_input(), "in.cylinder")
+def run_lammps(case):
+    out = run_lammps_thermo(lammps_input(case), "in.cylinder")
     if out is None:
         return None
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+(\s+\S+){5}\s*$", line)]
@@ -74,15 +99,18 @@ def run_lammps():
     return {c: table[:, k + 1] for k, c in enumerate(COLUMNS)}
 
 
-def run_jaxdem():
+def run_jaxdem(case):
     scene = jd.Scene(box=(8.0, 8.0, 4.0), boundary="free", walls=(jd.CylinderWall((0.0, 0.0)),),
-                     neighbor_method="all_pairs", integrator="lammps", tangential_damping=False)
-    params = jd.make_params(scene, k_n=K_N, gamma_n=GAMMA_N, mu=MU, gravity=(0.0, 0.0, 0.0), wall_offset=[RADIUS])
-    state = jd.init_state(scene, params, np.array([START]), 0.5, velocity=[VELOCITY], angular_velocity=[SPIN])
+                     neighbor_method="all_pairs", integrator="lammps", tangential_damping=False, **case["scene"])
+    params = jd.make_params(scene, k_n=K_N, gamma_n=GAMMA_N, mu=MU, gravity=case["gravity"], wall_offset=[RADIUS],
+                            **case["params"])
+    state = jd.init_state(scene, params, np.array([case["start"]]), 0.5, velocity=[case["velocity"]],
+                          angular_velocity=[case["spin"]])
     observe = lambda s: (s.position[0, 0], s.position[0, 1], s.velocity[0, 0], s.velocity[0, 1],
                          s.angular_velocity[0, 2])
     _, obs = jd.rollout(scene, params, state, STEPS, observe=observe, observe_every=EVERY)
-    first = dict(zip(COLUMNS, (START[0], START[1], VELOCITY[0], VELOCITY[1], SPIN[2])))
+    x, v, w = case["start"], case["velocity"], case["spin"]
+    first = dict(zip(COLUMNS, (x[0], x[1], v[0], v[1], w[2])))
     return {c: np.concatenate([[first[c]], np.asarray(v)]) for c, v in zip(COLUMNS, obs)}
 
 
@@ -90,19 +118,23 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", default=RESULTS, help="folder for vs_lammps_walls.md")
     args = ap.parse_args()
-    ours, theirs = run_jaxdem(), run_lammps()
     lines = ["# A sphere inside a cylinder wall vs LAMMPS fix wall/gran zcylinder (`experiments/vs_lammps_walls.py`)",
-             "", __doc__.split("\n\n")[1].strip(), ""] + table(
-        ["t (tau)"] + [f"{c} {code}" for c in COLUMNS for code in ("jaxdem", "LAMMPS")],
-        [[f"{i * EVERY * 1e-4:.1f}"] + [x for c in COLUMNS for x in (
-            f"{ours[c][i]:.12f}", "-" if theirs is None else f"{theirs[c][i]:.12f}")]
-         for i in range(STEPS // EVERY + 1)])
-    if theirs is None:
-        lines.append("\n`lmp` not found: LAMMPS columns not run.")
-    else:
-        diff = max(float(np.max(np.abs(ours[c] - theirs[c]))) for c in COLUMNS)
-        lines.append(f"\nlargest difference over the run: {diff:.3g}")
-    print(write_text(results_path("vs_lammps_walls.md", args.results), "\n".join(lines) + "\n"))
+             "", __doc__.split("\n\n")[1].strip(), ""]
+    for name, case in CASES.items():
+        ours, theirs = run_jaxdem(case), run_lammps(case)
+        lines += [f"## {name}", ""] + table(
+            ["t (tau)"] + [f"{c} {code}" for c in COLUMNS for code in ("jaxdem", "LAMMPS")],
+            [[f"{i * EVERY * 1e-4:.1f}"] + [x for c in COLUMNS for x in (
+                f"{ours[c][i]:.12f}", "-" if theirs is None else f"{theirs[c][i]:.12f}")]
+             for i in range(STEPS // EVERY + 1)])
+        if theirs is None:
+            lines.append("\n`lmp` not found: LAMMPS columns not run.")
+        else:
+            diff = max(float(np.max(np.abs(ours[c] - theirs[c]))) for c in COLUMNS)
+            lines.append(f"\nlargest difference over the run: {diff:.3g}")
+            print(f"{name}: largest difference {diff:.3g}", flush=True)
+        lines.append("")
+    print(write_text(results_path("vs_lammps_walls.md", args.results), "\n".join(lines)))
 
 
 if __name__ == "__main__":

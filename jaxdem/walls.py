@@ -10,10 +10,17 @@ parameter each in `Params.wall_offset` (d):
   orifice of radius offset.
 
 `surface` gives, per grain, the height of its centre above the surface (distance,
-positive on the grains' side) and the unit normal from the wall to the grain, on the
-component arrays the force code uses. The contact law treats each contact as a flat
-wall's: R_eff = R_i, m_eff = m_i. Geometry is numpy-free of jax at import (the command
-line's checks build scenes without importing jax).
+positive on the grains' side), the unit normal from the wall to the grain, on the
+component arrays the force code uses, and the wall's radius R_w in the contact's
+R_eff = R_i R_w / (R_i + R_w) (m_eff = m_i): None for a plane (R_eff = R_i), and for
+the curved walls LAMMPS's convention, R_w = -2 r with r the surface's distance from the
+axis at the contact point (negative: the grains are inside; `fix wall/gran ...
+zcylinder` and the cone of `fix wall/gran/region`). To first order in R_i / r this is
+the Hertz contact's equivalent radius sqrt(R' R'') of a sphere on a concave cylinder
+(principal radii R_i and R_i r / (r - R_i)). Only the laws that read R_eff see it:
+Hertz as LAMMPS (`hertz_lammps`), rolling and Marshall twisting. The cone's rim is a
+flat contact. Geometry is numpy-free of jax at import (the command line's checks build
+scenes without importing jax).
 """
 from __future__ import annotations
 
@@ -56,15 +63,15 @@ class PlaneWall:
         object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
 
     def surface(self, position, offset):
-        """Height n . x - offset and the constant normal n."""
+        """Height n . x - offset, the constant normal n, R_w None (flat)."""
         height = sum(p * c for p, c in zip(position, self.normal)) - offset
-        return height, tuple(_jnp().full_like(height, c) for c in self.normal)
+        return height, tuple(_jnp().full_like(height, c) for c in self.normal), None
 
 
 @dataclasses.dataclass(frozen=True)
 class CylinderWall:
     """Inside of a vertical cylinder about (cx, cy), radius = the wall's offset (d):
-    height R - rho, normal -(x - c)/rho (toward the axis)."""
+    height R - rho, normal -(x - c)/rho (toward the axis), R_w = -2 R."""
 
     center: tuple[float, float] = (0.0, 0.0)
     kind = "cylinder"
@@ -78,7 +85,7 @@ class CylinderWall:
     def surface(self, position, offset):
         jnp = _jnp()
         dx, dy, rho, inv = _radial(jnp, position, self.center)
-        return offset - rho, (-dx * inv, -dy * inv, jnp.zeros_like(rho))
+        return offset - rho, (-dx * inv, -dy * inv, jnp.zeros_like(rho)), jnp.full_like(rho, -2.0 * offset)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +94,8 @@ class ConeWall:
     height z0, R0 + (z - z0) tan(half_angle) above. In the (rho, z) plane, with
     u = (rho - R0, z - z0): on the funnel (u . t >= 0, t = (sin a, cos a)) the height is
     u . m and the normal m = (-cos a, sin a); below the rim the nearest surface point is
-    the rim: height |u|, normal u/|u|."""
+    the rim: height |u|, normal u/|u|. R_w on the funnel: -2 (rho + height cos a), the
+    contact point's distance from the axis; at the rim 0 (flat)."""
 
     center: tuple[float, float] = (0.0, 0.0)
     z0: float = 0.0
@@ -119,7 +127,8 @@ class ConeWall:
         height = jnp.where(funnel, -u_r * math.cos(a) + u_z * math.sin(a), u)
         n_r = jnp.where(funnel, -math.cos(a), u_r * inv_u)
         n_z = jnp.where(funnel, math.sin(a), u_z * inv_u)
-        return height, (n_r * dx * inv, n_r * dy * inv, n_z)
+        wall_radius = jnp.where(funnel, -2.0 * (rho + height * math.cos(a)), 0.0)
+        return height, (n_r * dx * inv, n_r * dy * inv, n_z), wall_radius
 
 
 WALLS = {w.kind: w for w in (PlaneWall, CylinderWall, ConeWall)}

@@ -1,8 +1,10 @@
-"""Cylinder and cone walls (`jaxdem.walls`): a grain hitting either along the surface's
-normal moves exactly as on the tangent plane (same contact law, flat-wall contact);
-the cone's rim pushes along the line to the rim; gradients with respect to the radius
-(cylinder) and the rim radius (cone) match central differences and are finite at zero
-overlap; run files keep the shapes."""
+"""Cylinder and cone walls (`jaxdem.walls`): with the Hooke law a grain hitting either
+along the surface's normal moves exactly as on the tangent plane; the Hertz law (LAMMPS's
+form) sees the wall as a partner of radius -2 r (LAMMPS's convention, r the surface's
+distance from the axis at the contact point), the cone's rim as flat; the cone's rim
+pushes along the line to the rim; gradients with respect to the radius (cylinder) and
+the rim radius (cone) match central differences and are finite at zero overlap, with
+either law; run files keep the shapes."""
 import math
 
 import jax
@@ -69,6 +71,60 @@ def test_cone_rim_pushes_along_the_line_to_the_rim():
     state = jd.init_state(scene, params, x[None], 0.5, dtype=jnp.float64, overlap_tolerance=0.1)
     direction = (u[0] * e_r + np.array([0.0, 0.0, u[1]])) / np.linalg.norm(u)
     np.testing.assert_allclose(np.asarray(state.force[0]), 2e5 * 0.005 * direction, rtol=1e-9)
+
+
+def hertz_force(wall, offset, x):
+    """Force on a frictionless, undamped unit sphere at x against `wall` (Hertz as LAMMPS)."""
+    scene = jd.Scene(box=(12.0, 12.0, 12.0), boundary="free", walls=(wall,), friction=False, normal="hertz_lammps")
+    params = jd.make_params(scene, k_n=2e5, gamma_n=0.0, gravity=(0.0, 0.0, 0.0), wall_offset=[offset],
+                            dtype=jnp.float64)
+    return np.asarray(jd.init_state(scene, params, x[None], 0.5, dtype=jnp.float64, overlap_tolerance=0.1).force[0])
+
+
+def test_hertz_sees_curved_walls_as_partners_of_radius_minus_two_r():
+    """F = k_n delta sqrt(delta R_eff) along the normal, R_eff = R_i R_w/(R_i + R_w) with
+    R_w = -2 r: on the cylinder r = its radius (R_eff = 0.5 x 6 / 5.5, 4.4% stiffer than
+    a plane), on the cone's funnel the radius of the contact point, at the rim R_eff = R_i."""
+    k, delta, r_i = 2e5, 0.004, 0.5
+    law = lambda r_eff: k * delta * math.sqrt(delta * r_eff)
+    partner = lambda r: r_i * (-2.0 * r) / (r_i - 2.0 * r)
+    e = np.array([math.cos(PHI), math.sin(PHI), 0.0])
+    f = hertz_force(jd.CylinderWall(tuple(CENTER)), R, np.array([*CENTER, 6.0]) + (R - r_i + delta) * e)
+    np.testing.assert_allclose(f, -law(partner(R)) * e, rtol=1e-12)
+    assert law(partner(R)) / law(r_i) > 1.04  # a flat contact would fail the line above
+    cone, a = jd.ConeWall(tuple(CENTER), z0=2.0, half_angle=30.0), math.radians(30.0)
+    m = -math.cos(a) * e + math.sin(a) * np.array([0.0, 0.0, 1.0])
+    point = np.array([*CENTER, 2.0]) + (1.0 + 1.5 * math.tan(a)) * e + np.array([0.0, 0.0, 1.5])
+    f = hertz_force(cone, 1.0, point + (r_i - delta) * m)
+    np.testing.assert_allclose(f, law(partner(1.0 + 1.5 * math.tan(a))) * m, rtol=1e-12)
+    u = (r_i - delta) * np.array([0.6, -0.8])  # below the rim (radius 1 at z0 = 2): a flat contact
+    x = np.array([*CENTER, 2.0]) + (1.0 + u[0]) * e + np.array([0.0, 0.0, u[1]])
+    np.testing.assert_allclose(f := hertz_force(cone, 1.0, x), law(r_i) * (u[0] * e + [0, 0, u[1]]) / (r_i - delta),
+                               rtol=1e-12)
+    assert np.all(np.isfinite(f))
+
+
+@pytest.mark.parametrize("gap", [0.01, 0.0])
+def test_hertz_cylinder_radius_gradient_matches_central_differences(gap):
+    """As the Hooke check below, with the Hertz law, whose stiffness now depends on the
+    radius through R_eff too (k_n = 2e6: the contact ends within the run)."""
+    e = np.array([math.cos(PHI), math.sin(PHI), 0.0])
+    scene = jd.Scene(box=(12.0, 12.0, 12.0), boundary="free", walls=(jd.CylinderWall(tuple(CENTER)),),
+                     tangential_damping=False, normal="hertz_lammps", contact_edges="window")
+    params = jd.make_params(scene, k_n=2e6, dt=5e-5, gravity=(0.0, 0.0, 0.0), wall_offset=[R], dtype=jnp.float64)
+    start = np.array([*CENTER, 6.0]) + (R - 0.5 - gap) * e
+    state = jd.init_state(scene, params, start[None], 0.5, velocity=(V_N * e)[None], dtype=jnp.float64)
+
+    def radial(radius):
+        p = params.replace(wall_offset=jnp.asarray([radius]))
+        return jd.rollout(scene, p, state, N_STEPS)[0].position[0, :2] @ e[:2]
+
+    assert float(jd.rollout(scene, params, state, N_STEPS)[0].velocity[0] @ e) < 0  # rebounded
+    g = float(jax.grad(radial)(jnp.float64(R)))
+    h = 1e-6
+    fd = (float(radial(R + h)) - float(radial(R - h))) / (2 * h)
+    assert np.isfinite(g) and abs(fd) > 0.1
+    assert g == pytest.approx(fd, rel=1e-6)
 
 
 @pytest.mark.parametrize("gap", [0.01, 0.0])

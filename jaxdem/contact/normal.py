@@ -51,7 +51,8 @@ class HookeNormal:
 class HertzNormal:
     """F = f(overlap) k_n overlap with f = sqrt(overlap/d) (d = 1), the Hertz law as the
     Silbert papers write it, or with `lammps=True` f = sqrt(overlap R_eff) as LAMMPS
-    gran/hertz/history (R_eff = R_i R_j/(R_i + R_j), R_i against a wall). For
+    gran/hertz/history (R_eff = R_i R_j/(R_i + R_j); against a wall R_i on a plane,
+    R_i R_w/(R_i + R_w) on a curved one: `walls`). For
     monodisperse d = 1 grains, k_n of the LAMMPS form = 2 k_n of the other."""
 
     lammps: bool = False

@@ -19,7 +19,8 @@ class SDSRolling:
     """Spring-dashpot-slider on the relative rolling displacement.
 
     v_roll = R_eff (w_i - w_j) x n (Wang et al. 2015, as LAMMPS; w_j = 0 for a wall,
-    R_eff = R_i there); xi (d) integrates v_roll and is kept in the tangent plane;
+    R_eff = R_i on a plane, from the wall's radius on curved walls: `walls`); xi (d)
+    integrates v_roll and is kept in the tangent plane;
     F_roll = -k_roll xi - gamma_roll v_roll, capped at mu_roll |F_n| with the spring
     truncated to the cap; torque on grain i: R_eff n x F_roll (the partner's row gives
     the opposite). A sphere rolling on a wall with the cap mobilised decelerates at

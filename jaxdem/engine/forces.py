@@ -188,22 +188,33 @@ def pair_forces(scene: Scene, params: Params, kin: Kinematics, idx, history) -> 
     return Forces(force, torque, new_hist, None)
 
 
+def _wall_r_eff(r_i, wall_radius):
+    """R_eff = R_i R_w / (R_i + R_w) of a grain against a wall of radius R_w (`walls`:
+    negative for concave walls, 0 for a flat contact: R_eff = R_i), (N, W)."""
+    den = r_i + wall_radius
+    curved = (wall_radius != 0) & (den != 0)
+    return jnp.where(curved, r_i * wall_radius / jnp.where(curved, den, 1.0), r_i)
+
+
 def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
-    """Grain-wall contact geometry on (N, W) (R_wall -> infinity, m_eff = m_i):
-    (`contact.Geometry`, `contact.Relative`)."""
+    """Grain-wall contact geometry on (N, W) (m_eff = m_i; R_eff = R_i on planes, from
+    the wall's radius on curved walls: `walls`): (`contact.Geometry`, `contact.Relative`)."""
     col = lambda a: a[:, None]
+    r_i = col(kin.radius)
     if all(w.kind == "plane" for w in scene.walls):  # constant normals: one product for all walls
         normals = [w.normal for w in scene.walls]
         n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
         height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
-    else:  # per wall: its surface's height and normal at each grain, as (N, W) columns
+        r_eff = None
+    else:  # per wall: its surface's height, normal and radius at each grain, as (N, W) columns
         columns = [w.surface(tuple(col(c) for c in kin.position), params.wall_offset[k])
                    for k, w in enumerate(scene.walls)]
-        height = jnp.concatenate([h for h, _ in columns], axis=1)
-        n = tuple(jnp.concatenate([nw[a] for _, nw in columns], axis=1) for a in range(3))
+        height = jnp.concatenate([h for h, _, _ in columns], axis=1)
+        n = tuple(jnp.concatenate([nw[a] for _, nw, _ in columns], axis=1) for a in range(3))
+        r_eff = jnp.concatenate([r_i + jnp.zeros_like(h) if rw is None else _wall_r_eff(r_i, rw)
+                                 for h, _, rw in columns], axis=1)
     if kin.residual is not None:  # compensated positions: the height moves with the normal
         height = height + C.dot(tuple(col(c) for c in kin.residual), n)
-    r_i = col(kin.radius)
     overlap_raw = r_i - height
     real = overlap_raw > -PRECONTACT_MARGIN * scene.max_diameter
     if kin.frozen is not None:
@@ -212,7 +223,8 @@ def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
     contact = real & (overlap > 0)
     m_eff = jnp.where(real, 1.0 / jnp.where(real, col(kin.inv_mass), 1.0), 0.0)
     n_full = tuple(jnp.broadcast_to(c, overlap.shape) for c in n)
-    geom = C.Geometry(n_full, overlap, contact, real, jnp.broadcast_to(r_i, overlap.shape), m_eff)
+    r_eff = jnp.broadcast_to(r_i, overlap.shape) if r_eff is None else r_eff
+    geom = C.Geometry(n_full, overlap, contact, real, r_eff, m_eff)
     dv_damp = tuple(col(c) for c in kin.v_damp)
     rel = C.Relative(C.dot(dv_damp, n_full))
     if scene.friction:
@@ -226,7 +238,7 @@ def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
 
 
 def wall_forces(scene: Scene, params: Params, kin: Kinematics, wall_history) -> Forces:
-    """Grain-wall contacts on (N, W): same law, R_wall -> infinity, m_eff = m_i."""
+    """Grain-wall contacts on (N, W): the grains' law with `wall_geometry`'s R_eff, m_eff = m_i."""
     geom, rel = wall_geometry(scene, params, kin)
     out = C.evaluate(scene.contact, params, geom, rel, components(wall_history, scene.contact))
     force, torque = _row_sums(out, geom.normal, kin.radius[:, None] if scene.rotation else None)
