@@ -1,4 +1,4 @@
-"""A sphere inside a cylinder (a silo wall) side by side with LAMMPS, three cases.
+"""A sphere inside a cylinder (a silo wall) and a cone (a hopper) side by side with LAMMPS.
 
 One unit sphere (d = 1, m = 1) inside the vertical cylinder of radius 3 about the z axis,
 k_n = 2e5, gamma_n = 50, k_t = (2/7) k_n, gamma_t = 0, mu = 0.5, dt = 1e-4, 5 tau:
@@ -10,9 +10,16 @@ k_n = 2e5, gamma_n = 50, k_t = (2/7) k_n, gamma_t = 0, mu = 0.5, dt = 1e-4, 5 ta
   lasting contact where the wall's curvature enters the Hertz stiffness;
 - half-pipe, rolling (Hooke, `pair granular` with `rolling sds 1e4 0 0.1`): the same
   start; the rolling torque and displacement scale with R_eff.
-LAMMPS: `fix wall/gran <law> zcylinder 3.0` (and `fix gravity` along x), `fix nve/sphere`;
-jaxdem: `CylinderWall((0, 0))` with radius 3 (`walls`: R_eff = R_i R_w/(R_i + R_w),
-R_w = -6 here, as LAMMPS), `integrator="lammps"`, float64.
+And the same three inside a cone (a hopper's funnel: radius 0.3 at z = 0, half-angle 30
+deg, so that the grain cannot reach the orifice's rim): a bounce from (0.5, -0.5, 3) with
+v = (3, 1, 0.2), spin w_z = 4, no gravity; and under g = 1 along -z, from rest on the
+funnel at its contact point's height 3 (the Hooke weight overlap) with v_y = 1: it
+circles down and around the funnel, Hertz and rolling as above.
+LAMMPS: `fix wall/gran <law> zcylinder 3.0` (and `fix gravity`), and `fix wall/gran/region
+<law> region` on a `region cone` with both end faces open; `fix nve/sphere`. jaxdem:
+`CylinderWall((0, 0))` with radius 3 and `ConeWall((0, 0), z0=0, half_angle=30)` with rim
+radius 0.3 (`walls`: R_eff = R_i R_w/(R_i + R_w), R_w = -2 r as LAMMPS), `integrator="lammps"`,
+float64.
 Writes experiments/results/vs_lammps_walls.md; without `lmp` it prints jaxdem's series
 only and says so.
 
@@ -39,12 +46,18 @@ from harness import RESULTS, results_path, run_lammps_thermo, table, write_text 
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU, RADIUS = 2e5, 50.0, 0.5, 3.0
 COLUMNS = ("x", "y", "v_x", "v_y", "w_z")
-PIPE = dict(start=(RADIUS - 0.5 + 1.0 / K_N, 0.0, 2.0), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
+PIPE = dict(wall="cylinder", start=(RADIUS - 0.5 + 1.0 / K_N, 0.0, 2.0), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
             gravity=(1.0, 0.0, 0.0))
 GRANULAR = (f"hooke {K_N:g} {GAMMA_N:g} tangential linear_history {2.0 / 7.0 * K_N!r} 0 {MU:g} "
             "rolling sds 1e4 0 0.1 damping mass_velocity")
+CONE_R0, CONE_ANGLE, CONE_TOP = 0.3, 30.0, 20.0
+_A = np.radians(CONE_ANGLE)
+_M = np.array([-np.cos(_A), 0.0, np.sin(_A)])  # the funnel's inward normal at azimuth 0
+_FUNNEL = np.array([CONE_R0 + 3.0 * np.tan(_A), 0.0, 3.0]) + (0.5 - 1.0 / K_N) * _M  # resting at height 3
+FUNNEL = dict(wall="cone", start=tuple(float(c) for c in _FUNNEL), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
+              gravity=(0.0, 0.0, -1.0))
 CASES = {
-    "bounce, Hooke": dict(start=(0.5, -0.5, 2.0), velocity=(3.0, 1.0, 0.0), spin=(0.0, 0.0, 4.0),
+    "bounce, Hooke": dict(wall="cylinder", start=(0.5, -0.5, 2.0), velocity=(3.0, 1.0, 0.0), spin=(0.0, 0.0, 4.0),
                           gravity=(0.0, 0.0, 0.0), pair="gran/hooke/history", law=f"hooke/history {K_N!r} NULL "
                           f"{GAMMA_N!r} 0.0 {MU!r} 1", scene=dict(), params=dict()),
     "half-pipe, Hertz": dict(**PIPE, pair="gran/hertz/history",
@@ -52,6 +65,14 @@ CASES = {
                              scene=dict(normal="hertz_lammps"), params=dict()),
     "half-pipe, rolling": dict(**PIPE, pair="granular", law=f"granular {GRANULAR}", scene=dict(rolling="sds"),
                                params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
+    "cone bounce, Hooke": dict(wall="cone", start=(0.5, -0.5, 3.0), velocity=(3.0, 1.0, 0.2), spin=(0.0, 0.0, 4.0),
+                               gravity=(0.0, 0.0, 0.0), pair="gran/hooke/history",
+                               law=f"hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1", scene=dict(), params=dict()),
+    "cone funnel, Hertz": dict(**FUNNEL, pair="gran/hertz/history",
+                               law=f"hertz/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1",
+                               scene=dict(normal="hertz_lammps"), params=dict()),
+    "cone funnel, rolling": dict(**FUNNEL, pair="granular", law=f"granular {GRANULAR}", scene=dict(rolling="sds"),
+                                 params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
 }
 
 
@@ -62,11 +83,18 @@ def lammps_input(case):
     else:
         pair = f"pair_style {case['pair']} {case['law'].split(' ', 1)[1]}\npair_coeff * *"
     gravity = f"fix 3 all gravity {float(np.linalg.norm(g))!r} vector {g[0]!r} {g[1]!r} {g[2]!r}\n" if any(g) else ""
+    if case["wall"] == "cylinder":
+        box, wall = "-4 4 -4 4 0 4", f"fix 2 all wall/gran {case['law']} zcylinder {RADIUS!r}"
+    else:
+        top = CONE_R0 + CONE_TOP * np.tan(_A)
+        box = f"-8 8 -8 8 -1 {CONE_TOP + 1:g}"
+        wall = (f"region funnel cone z 0 0 {CONE_R0!r} {float(top)!r} 0 {CONE_TOP!r} open 1 open 2 units box\n"
+                f"fix 2 all wall/gran/region {case['law']} region funnel")
     return f"""units lj
 atom_style sphere
 atom_modify map array
 boundary f f f
-region box block -4 4 -4 4 0 4
+region box block {box}
 create_box 1 box
 create_atoms 1 single {x[0]!r} {x[1]!r} {x[2]!r}
 set atom 1 diameter 1.0 density {6.0 / np.pi!r}
@@ -75,7 +103,7 @@ set atom 1 omega {w[0]!r} {w[1]!r} {w[2]!r}
 {pair}
 comm_modify vel yes
 fix 1 all nve/sphere
-fix 2 all wall/gran {case['law']} zcylinder {RADIUS!r}
+{wall}
 {gravity}compute om all property/atom omegaz
 variable x equal x[1]
 variable y equal y[1]
@@ -100,9 +128,13 @@ def run_lammps(case):
 
 
 def run_jaxdem(case):
-    scene = jd.Scene(box=(8.0, 8.0, 4.0), boundary="free", walls=(jd.CylinderWall((0.0, 0.0)),),
-                     neighbor_method="all_pairs", integrator="lammps", tangential_damping=False, **case["scene"])
-    params = jd.make_params(scene, k_n=K_N, gamma_n=GAMMA_N, mu=MU, gravity=case["gravity"], wall_offset=[RADIUS],
+    if case["wall"] == "cylinder":
+        box, wall, offset = (8.0, 8.0, 4.0), jd.CylinderWall((0.0, 0.0)), RADIUS
+    else:
+        box, wall, offset = (16.0, 16.0, CONE_TOP), jd.ConeWall((0.0, 0.0), z0=0.0, half_angle=CONE_ANGLE), CONE_R0
+    scene = jd.Scene(box=box, boundary="free", walls=(wall,), neighbor_method="all_pairs", integrator="lammps",
+                     tangential_damping=False, **case["scene"])
+    params = jd.make_params(scene, k_n=K_N, gamma_n=GAMMA_N, mu=MU, gravity=case["gravity"], wall_offset=[offset],
                             **case["params"])
     state = jd.init_state(scene, params, np.array([case["start"]]), 0.5, velocity=[case["velocity"]],
                           angular_velocity=[case["spin"]])
@@ -118,7 +150,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", default=RESULTS, help="folder for vs_lammps_walls.md")
     args = ap.parse_args()
-    lines = ["# A sphere inside a cylinder wall vs LAMMPS fix wall/gran zcylinder (`experiments/vs_lammps_walls.py`)",
+    lines = ["# A sphere inside a cylinder and a cone vs LAMMPS fix wall/gran (`experiments/vs_lammps_walls.py`)",
              "", __doc__.split("\n\n")[1].strip(), ""]
     for name, case in CASES.items():
         ours, theirs = run_jaxdem(case), run_lammps(case)
