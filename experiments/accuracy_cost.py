@@ -848,7 +848,7 @@ def recommendations(R):
                     + f" (pack, {'float32' if f32 else 'float64'}, "
                     "fastest chunks). Without rotation the frictional pile does not flow at all at this angle "
                     f"(<v_x>(T) = {cm['no_rotation']['mean_vx']:.4f}): grains that cannot roll lock; dropping rotation "
-                    "is not a speed knob for frictional flows. Hertz costs about what Hooke does; its head-on e_n at "
+                    "is not a speed knob for frictional flows. Hertz's head-on e_n at "
                     f"v = 1 is {f64['collisions']['model_e_n']['hertz']:.3f} vs "
                     f"{f64['collisions']['model_e_n']['hooke']:.3f} "
                     "with the same k_n, gamma_n: choose it for the physics, then calibrate gamma_n.")
@@ -877,8 +877,9 @@ def recommendations(R):
         f"extra_capacity 0/2/8/32 (K {', '.join(str(r['K']) for r in caps)}) it was "
         f"{cap_costs} s/tau: about proportional to K (+{slope / (slope * kk[0] + icpt):.0%} of the K = {int(kk[0])} "
         f"cost per extra slot; 1/K = {1 / kk[0]:.0%}): padded slots cost as much as real ones, and K is set by the "
-        f"most crowded grain (mean listed {caps[0]['mean_listed']:.1f} of K {caps[0]['K']} at extra_capacity 0). So: a "
-        "smaller skin (0.05) for flowing systems at these speeds, 0.1 where grains move less; keep extra_capacity "
+        f"most crowded grain (mean listed {caps[0]['mean_listed']:.1f} of K {caps[0]['K']} at extra_capacity 0). So: "
+        "the skin trades rebuilds against slots and its best value moves with the grains' speed and the host "
+        f"({best['skin']:g} on this chute, this run); keep extra_capacity "
         "small (0-2: `run` regrows on overflow, which re-runs one chunk and recompiles once) - never large.")
     # ---- gradient
     gr = f64["gradients"]["rows"]
