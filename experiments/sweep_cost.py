@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 
 import numpy as np
@@ -19,7 +18,7 @@ from jaxdem.app import chute_run as CR
 from jaxdem.scenes import chute as CH
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import RESULTS, results_path, table, timed, write_text  # noqa: E402
+from harness import RESULTS, machine_info, machine_lines, results_path, table, timed, write_text  # noqa: E402
 
 
 def warm_timed(fn):
@@ -39,6 +38,7 @@ def main():
     ap.add_argument("--settle-steps", type=int, default=60_000)
     ap.add_argument("--results", default=RESULTS, help="folder for sweep_cost.md")
     args = ap.parse_args()
+    machine = machine_info()
     chute = CH.build(CH.ChuteConfig(height=args.height, lx=args.lx, ly=args.ly), settle_steps=args.settle_steps)
     thetas = list(np.linspace(20.0, 28.0, args.members))
     n = int(np.sum(~np.asarray(chute.state.frozen)))
@@ -52,8 +52,9 @@ def main():
     rows = [("ensemble (one compiled call)", t_ens), ("sequential (one call per theta)", t_seq)]
     lines = [f"# Tilt sweep: {args.members} members x {n} flowing grains, {args.steps} steps, "
              f"box {args.lx:g} x {args.ly:g}, h = {args.height:g}", "",
-             f"Machine: {platform.machine()}, {os.cpu_count()} cores; load average before {load0[0]:.2f}, "
-             f"after {load1[0]:.2f} (`python experiments/sweep_cost.py`). Compilation excluded.", ""]
+             f"`python experiments/sweep_cost.py`; one JAX device (the ensemble maps its members in one compiled "
+             f"call); compilation excluded; load average before the timings {load0[0]:.2f}, after {load1[0]:.2f}.",
+             "", *machine_lines(machine), ""]
     lines += table(["run", "wall s", "s per member", "particle-steps/s"],
                    [[name, f"{t:.2f}", f"{t / args.members:.2f}", f"{n * args.steps * args.members / t:.3g}"]
                     for name, t in rows])
