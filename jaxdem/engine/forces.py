@@ -205,7 +205,7 @@ def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
         normals = [w.normal for w in scene.walls]
         n = tuple(jnp.asarray([nw[a] for nw in normals], dtype=kin.radius.dtype)[None, :] for a in range(3))
         height = C.dot(tuple(col(c) for c in kin.position), n) - params.wall_offset[None, :]
-        r_eff = None
+        r_eff = jnp.broadcast_to(r_i, height.shape)
     else:  # per wall: its surface's height, normal and radius at each grain, as (N, W) columns
         columns = [w.surface(tuple(col(c) for c in kin.position), params.wall_offset[k])
                    for k, w in enumerate(scene.walls)]
@@ -223,7 +223,6 @@ def wall_geometry(scene: Scene, params: Params, kin: Kinematics):
     contact = real & (overlap > 0)
     m_eff = jnp.where(real, 1.0 / jnp.where(real, col(kin.inv_mass), 1.0), 0.0)
     n_full = tuple(jnp.broadcast_to(c, overlap.shape) for c in n)
-    r_eff = jnp.broadcast_to(r_i, overlap.shape) if r_eff is None else r_eff
     geom = C.Geometry(n_full, overlap, contact, real, r_eff, m_eff)
     dv_damp = tuple(col(c) for c in kin.v_damp)
     rel = C.Relative(C.dot(dv_damp, n_full))
