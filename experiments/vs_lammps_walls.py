@@ -46,50 +46,48 @@ from harness import RESULTS, results_path, run_lammps_thermo, table, write_text 
 STEPS, EVERY = 50_000, 5_000
 K_N, GAMMA_N, MU, RADIUS = 2e5, 50.0, 0.5, 3.0
 COLUMNS = ("x", "y", "v_x", "v_y", "w_z")
-PIPE = dict(wall="cylinder", start=(RADIUS - 0.5 + 1.0 / K_N, 0.0, 2.0), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
-            gravity=(1.0, 0.0, 0.0))
+HISTORY = f"{K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1"  # gran/*/history coefficients (k_t = 2/7 k_n)
 GRANULAR = (f"hooke {K_N:g} {GAMMA_N:g} tangential linear_history {2.0 / 7.0 * K_N!r} 0 {MU:g} "
             "rolling sds 1e4 0 0.1 damping mass_velocity")
+# each law: LAMMPS pair style and coefficients, its wall/gran law, and jaxdem's scene and params for it
+LAWS = {
+    "Hooke": dict(pair_style=f"gran/hooke/history {HISTORY}", pair_coeff="", wall_law=f"hooke/history {HISTORY}",
+                  scene=dict(), params=dict()),
+    "Hertz": dict(pair_style=f"gran/hertz/history {HISTORY}", pair_coeff="", wall_law=f"hertz/history {HISTORY}",
+                  scene=dict(normal="hertz_lammps"), params=dict()),
+    "rolling": dict(pair_style="granular", pair_coeff=GRANULAR, wall_law=f"granular {GRANULAR}",
+                    scene=dict(rolling="sds"), params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
+}
 CONE_R0, CONE_ANGLE, CONE_TOP = 0.3, 30.0, 20.0
 _A = np.radians(CONE_ANGLE)
 _M = np.array([-np.cos(_A), 0.0, np.sin(_A)])  # the funnel's inward normal at azimuth 0
 _FUNNEL = np.array([CONE_R0 + 3.0 * np.tan(_A), 0.0, 3.0]) + (0.5 - 1.0 / K_N) * _M  # resting at height 3
-FUNNEL = dict(wall="cone", start=tuple(float(c) for c in _FUNNEL), velocity=(0.0, 1.0, 0.0), spin=(0.0, 0.0, 0.0),
-              gravity=(0.0, 0.0, -1.0))
-CASES = {
-    "bounce, Hooke": dict(wall="cylinder", start=(0.5, -0.5, 2.0), velocity=(3.0, 1.0, 0.0), spin=(0.0, 0.0, 4.0),
-                          gravity=(0.0, 0.0, 0.0), pair="gran/hooke/history", law=f"hooke/history {K_N!r} NULL "
-                          f"{GAMMA_N!r} 0.0 {MU!r} 1", scene=dict(), params=dict()),
-    "half-pipe, Hertz": dict(**PIPE, pair="gran/hertz/history",
-                             law=f"hertz/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1",
-                             scene=dict(normal="hertz_lammps"), params=dict()),
-    "half-pipe, rolling": dict(**PIPE, pair="granular", law=f"granular {GRANULAR}", scene=dict(rolling="sds"),
-                               params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
-    "cone bounce, Hooke": dict(wall="cone", start=(0.5, -0.5, 3.0), velocity=(3.0, 1.0, 0.2), spin=(0.0, 0.0, 4.0),
-                               gravity=(0.0, 0.0, 0.0), pair="gran/hooke/history",
-                               law=f"hooke/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1", scene=dict(), params=dict()),
-    "cone funnel, Hertz": dict(**FUNNEL, pair="gran/hertz/history",
-                               law=f"hertz/history {K_N!r} NULL {GAMMA_N!r} 0.0 {MU!r} 1",
-                               scene=dict(normal="hertz_lammps"), params=dict()),
-    "cone funnel, rolling": dict(**FUNNEL, pair="granular", law=f"granular {GRANULAR}", scene=dict(rolling="sds"),
-                                 params=dict(k_roll=1e4, gamma_roll=0.0, mu_roll=0.1)),
+# each start: the wall, the grain's start and the gravity
+STARTS = {
+    "bounce": dict(wall="cylinder", start=(0.5, -0.5, 2.0), velocity=(3.0, 1.0, 0.0), spin=(0.0, 0.0, 4.0),
+                   gravity=(0.0, 0.0, 0.0)),
+    "half-pipe": dict(wall="cylinder", start=(RADIUS - 0.5 + 1.0 / K_N, 0.0, 2.0), velocity=(0.0, 1.0, 0.0),
+                      spin=(0.0, 0.0, 0.0), gravity=(1.0, 0.0, 0.0)),
+    "cone bounce": dict(wall="cone", start=(0.5, -0.5, 3.0), velocity=(3.0, 1.0, 0.2), spin=(0.0, 0.0, 4.0),
+                        gravity=(0.0, 0.0, 0.0)),
+    "cone funnel": dict(wall="cone", start=tuple(float(c) for c in _FUNNEL), velocity=(0.0, 1.0, 0.0),
+                        spin=(0.0, 0.0, 0.0), gravity=(0.0, 0.0, -1.0)),
 }
+CASES = {f"{start}, {law}": {**STARTS[start], **LAWS[law]} for start, law in (
+    ("bounce", "Hooke"), ("half-pipe", "Hertz"), ("half-pipe", "rolling"),
+    ("cone bounce", "Hooke"), ("cone funnel", "Hertz"), ("cone funnel", "rolling"))}
 
 
 def lammps_input(case):
     x, v, w, g = case["start"], case["velocity"], case["spin"], case["gravity"]
-    if case["pair"] == "granular":
-        pair = f"pair_style granular\npair_coeff * * {GRANULAR}"
-    else:
-        pair = f"pair_style {case['pair']} {case['law'].split(' ', 1)[1]}\npair_coeff * *"
     gravity = f"fix 3 all gravity {float(np.linalg.norm(g))!r} vector {g[0]!r} {g[1]!r} {g[2]!r}\n" if any(g) else ""
     if case["wall"] == "cylinder":
-        box, wall = "-4 4 -4 4 0 4", f"fix 2 all wall/gran {case['law']} zcylinder {RADIUS!r}"
+        box, wall = "-4 4 -4 4 0 4", f"fix 2 all wall/gran {case['wall_law']} zcylinder {RADIUS!r}"
     else:
         top = CONE_R0 + CONE_TOP * np.tan(_A)
         box = f"-8 8 -8 8 -1 {CONE_TOP + 1:g}"
         wall = (f"region funnel cone z 0 0 {CONE_R0!r} {float(top)!r} 0 {CONE_TOP!r} open 1 open 2 units box\n"
-                f"fix 2 all wall/gran/region {case['law']} region funnel")
+                f"fix 2 all wall/gran/region {case['wall_law']} region funnel")
     return f"""units lj
 atom_style sphere
 atom_modify map array
@@ -100,7 +98,8 @@ create_atoms 1 single {x[0]!r} {x[1]!r} {x[2]!r}
 set atom 1 diameter 1.0 density {6.0 / np.pi!r}
 velocity all set {v[0]!r} {v[1]!r} {v[2]!r}
 set atom 1 omega {w[0]!r} {w[1]!r} {w[2]!r}
-{pair}
+pair_style {case['pair_style']}
+pair_coeff * * {case['pair_coeff']}
 comm_modify vel yes
 fix 1 all nve/sphere
 {wall}
@@ -119,7 +118,7 @@ run {STEPS}
 
 
 def run_lammps(case):
-    out = run_lammps_thermo(lammps_input(case), "in.cylinder")
+    out = run_lammps_thermo(lammps_input(case), "in.wall")
     if out is None:
         return None
     rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+(\s+\S+){5}\s*$", line)]
