@@ -23,10 +23,11 @@ V_N = 1.0
 N_STEPS = 400  # the contact (t_c = 7e-3 tau) and free flight on both sides at dt = 5e-5
 
 
-def impact(wall, offset, start, direction, **kw):
+def impact(wall, offset, start, direction, k_n=2e5, **kw):
     """A sphere (d = 1) moving at V_N along `direction` from `start`; final (position, velocity)."""
     scene = jd.Scene(box=(12.0, 12.0, 12.0), boundary="free", walls=(wall,), tangential_damping=False, **kw)
-    params = jd.make_params(scene, dt=5e-5, gravity=(0.0, 0.0, 0.0), wall_offset=[offset], dtype=jnp.float64)
+    params = jd.make_params(scene, k_n=k_n, dt=5e-5, gravity=(0.0, 0.0, 0.0), wall_offset=[offset],
+                            dtype=jnp.float64)
     state = jd.init_state(scene, params, np.asarray([start]), 0.5, velocity=np.asarray([V_N * direction]),
                           dtype=jnp.float64)
     final, _ = jd.rollout(scene, params, state, N_STEPS)
@@ -109,17 +110,15 @@ def test_hertz_cylinder_radius_gradient_matches_central_differences(gap):
     """As the Hooke check below, with the Hertz law, whose stiffness now depends on the
     radius through R_eff too (k_n = 2e6: the contact ends within the run)."""
     e = np.array([math.cos(PHI), math.sin(PHI), 0.0])
-    scene = jd.Scene(box=(12.0, 12.0, 12.0), boundary="free", walls=(jd.CylinderWall(tuple(CENTER)),),
-                     tangential_damping=False, normal="hertz_lammps", contact_edges="window")
-    params = jd.make_params(scene, k_n=2e6, dt=5e-5, gravity=(0.0, 0.0, 0.0), wall_offset=[R], dtype=jnp.float64)
     start = np.array([*CENTER, 6.0]) + (R - 0.5 - gap) * e
-    state = jd.init_state(scene, params, start[None], 0.5, velocity=(V_N * e)[None], dtype=jnp.float64)
+    scene, params, state, final = impact(jd.CylinderWall(tuple(CENTER)), R, start, e, k_n=2e6,
+                                         normal="hertz_lammps", contact_edges="window")
 
     def radial(radius):
         p = params.replace(wall_offset=jnp.asarray([radius]))
         return jd.rollout(scene, p, state, N_STEPS)[0].position[0, :2] @ e[:2]
 
-    assert float(jd.rollout(scene, params, state, N_STEPS)[0].velocity[0] @ e) < 0  # rebounded
+    assert float(final.velocity[0] @ e) < 0  # rebounded
     g = float(jax.grad(radial)(jnp.float64(R)))
     h = 1e-6
     fd = (float(radial(R + h)) - float(radial(R - h))) / (2 * h)
