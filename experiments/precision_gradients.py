@@ -7,7 +7,6 @@ against float64 from the same starts (issue 18: is float32 accurate enough to ca
    moved by X d along the normal (x), the worst axis: the overlap is the difference of
    two x coordinates. e_n, e_t and their derivatives in k_n, gamma_n, mu by forward-mode
    AD of `scenes.collision.measure` (the model of `jaxdem calibrate restitution`).
-   measure's touch times read the raw positions, so t_c is not compared.
 2. Chute means: the flow-rule fits' chute (10 x 5 d, rough base, polydispersity 0.15,
    h = 10 d, theta = 24 deg, k_n = 2e4, gamma_n = 50, mu = 0.5, dt = 6.25e-4 tau), built
    and flowed in float64 (20,000 settling steps, then --flow-tau of flow), M states one

@@ -146,6 +146,16 @@ def _peak(samples):
     return jnp.where(concave, vertex, jnp.max(samples))
 
 
+def _separation(col: Collision, state: State):
+    """Height of sphere 0's centre above the wall, or the branch vector x_0 - x_1 (d), of
+    the exact positions: with compensated positions (`State.position_residual`) the
+    difference of the stored positions plus the difference of their residuals."""
+    x, res = state.position, state.position_residual
+    if col.wall:
+        return x[0, 2] if res is None else x[0, 2] + res[0, 2]
+    return x[0] - x[1] if res is None else (x[0] - x[1]) + (res[0] - res[1])
+
+
 def _frame(col: Collision, state: State):
     """Overlap, normal, relative centre velocity and contact-point velocity."""
     x, v = state.position, state.velocity
@@ -153,11 +163,11 @@ def _frame(col: Collision, state: State):
     r = state.radius
     if col.wall:
         n = jnp.array([0.0, 0.0, 1.0], x.dtype)
-        overlap = r[0] - x[0, 2]
+        overlap = r[0] - _separation(col, state)
         vrel = v[0]
         rw = r[0] * w[0] if w is not None else jnp.zeros(3, x.dtype)
     else:
-        d = x[0] - x[1]
+        d = _separation(col, state)
         dist = jnp.sqrt(jnp.sum(d * d))
         n = d / dist
         overlap = r[0] + r[1] - dist
@@ -170,10 +180,10 @@ def _frame(col: Collision, state: State):
 def _touch_time(col: Collision, state: State, entering: bool):
     """Time (tau, relative to `state`) at which straight-line motion of the centres from
     `state` brings the overlap to 0: the first root when entering, the last when leaving."""
-    x, v, r = state.position, state.velocity, state.radius
+    v, r = state.velocity, state.radius
     if col.wall:
-        return (r[0] - x[0, 2]) / v[0, 2]
-    d, u = x[0] - x[1], v[0] - v[1]
+        return (r[0] - _separation(col, state)) / v[0, 2]
+    d, u = _separation(col, state), v[0] - v[1]
     s = r[0] + r[1]
     a, b, c = jnp.dot(u, u), jnp.dot(d, u), jnp.dot(d, d) - s * s
     disc = b * b - a * c
