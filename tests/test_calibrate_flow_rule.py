@@ -439,6 +439,51 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     assert rc == 0 and "finished fit" in err and json.loads(out.strip().splitlines()[-1])["mu"] == ref["mu"]
 
 
+
+def test_interrupted_joint_fit_of_an_older_format_resumes_to_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
+    """`--fit mu,gamma_n` with impacts of two spheres (one seed, two iterations),
+    interrupted in its second evaluation, its run file rewritten as format 3 (before
+    `restitution_wall`: the impacts read as two spheres', which these are): `--resume`
+    gives the uninterrupted fit's every key (checked to fail when a missing
+    `restitution_wall` reads as impacts on a wall: m_eff = m, not m/2, scores the second
+    iteration's impact rows otherwise, and its loss differs)."""
+    data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
+    impacts = _write(tmp_path, "v_normal,e_n\n0.5,0.8\n1.0,0.8\n", "impacts.csv")
+    one_seed = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]
+    argv = ["calibrate", "flow-rule", "--data", data, *one_seed, "--fit", "mu,gamma_n", "--restitution", impacts,
+            "--max-iterations", "2"]
+    whole = str(tmp_path / "whole.h5")
+    rc, out, err = _fit(capsys, [*argv, "--out", whole, "--json"])
+    assert rc == 0, err
+    ref = json.loads(out.strip().splitlines()[-1])
+    assert ref["iterations"] == 2 and ref["gamma_n_history"][1] != ref["gamma_n_history"][0]
+    part = str(tmp_path / "part.h5")
+    real = CM.ChuteModel.evaluate
+    calls = []
+
+    def stop_at_second(self, point, progress=None):
+        calls.append(point)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, point, progress)
+
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
+    rc, out, err = _fit(capsys, [*argv, "--out", part])
+    assert rc == 130 and f"--resume {part}" in err, err
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
+
+    def before_wall_impacts(settings):
+        assert settings.pop("restitution_wall") is False
+
+    old = _as_older_format(part, tmp_path / "format3.h5", 3, before_wall_impacts)
+    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--resume", old, "--json"])
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    for key in ("mu", "gamma_n", "mu_history", "gamma_n_history", "loss_history", "predicted",
+                "predicted_restitution", "uncertainty", "particle_steps", "converged"):
+        assert res[key] == ref[key], key
+
+
 FLOW_CLI_BAD = [
     (["--fit", "mu,gamma_n"], "--fit gamma_n needs restitution data beside the flows: --restitution CSV"),
     (["--fit", "gamma_n", "--restitution", "r.csv"], "--fit gamma_n alone: the flows do not fix it"),
