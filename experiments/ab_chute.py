@@ -6,7 +6,10 @@ Workloads (float32, friction, nothing observed):
     h 10, 10 x 5 d, rough base, monodisperse, dt 2e-4), built by `chute.build`;
   poly: the same pile with polydispersity 0.1;
   h10, h16: bench_ensemble.py's members (its data files, flowing piles at 25 deg,
-    dt 1e-4; skipped where bench_ensemble.py has not written them).
+    dt 1e-4; skipped where bench_ensemble.py has not written them);
+  fit: the chute of the flow-rule studies (flow_rule_fit.py, flow_rule_gradients.py:
+    10 x 5 d, h 10, rough base, polydispersity 0.15, k_n 2e4, gamma_n 50, dt 6.25e-4,
+    theta 24 deg), built and settled by `chute.build` (100,000 steps at most).
 Each run is this script's worker in a fresh process with PYTHONPATH at its tree (A: a
 temporary `git worktree` of --ref; B: this checkout); the worker uses public API only,
 so one script measures both. It runs --warm steps (compile, neighbour-list growth),
@@ -32,7 +35,7 @@ from bench_ensemble import data_path  # noqa: E402
 from harness import (LoadMeter, ab_order, git, machine_info, machine_lines, results_path, table,  # noqa: E402
                      worktree_of, write_json, write_text)
 
-WORKLOADS = ("quickstart", "poly", "h10", "h16")
+WORKLOADS = ("quickstart", "poly", "h10", "h16", "fit")
 MEMBERS = {"h10": 10, "h16": 16}  # bench_ensemble.py's heights
 
 
@@ -46,6 +49,9 @@ def _chute(workload):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return CH.build(config, dt=2e-4)
+    if workload == "fit":
+        config = CH.ChuteConfig(theta=24.0, height=10.0, lx=10.0, ly=5.0, polydispersity=0.15)
+        return CH.build(config, k_n=2e4, gamma_n=50.0, dt=6.25e-4)
     return CH.from_lammps_data(data_path(MEMBERS[workload]), frozen_type=2, theta=25.0)
 
 

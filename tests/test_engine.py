@@ -127,6 +127,49 @@ def test_overflow_is_recovered_and_equals_a_big_enough_run():
     np.testing.assert_allclose(np.asarray(f_small.position), np.asarray(f_big.position), rtol=0, atol=1e-9)
 
 
+def test_trimmed_list_runs_as_the_untrimmed_and_settle_trims():
+    """`rollout.trim_neighbors` gives a list with fewer slots, in the same order, whose
+    run is the untrimmed run up to the order XLA sums the shorter rows in (positions,
+    velocities, spins and every partner's history within 1e-12 over 1,000 steps in
+    float64; measured 0 here for 24 -> 16 slots and 7e-13 d over 6,000 steps for
+    24 -> 8), and `settle` returns its pile's list trimmed."""
+    from jaxdem.engine.rollout import trim_neighbors
+    from jaxdem.scenes.packing import settle
+    sc, p, s = falling_gas(extra_capacity=24)
+    v = np.random.default_rng(2).normal(0.0, 2.0, s.velocity.shape)  # sideways too: slip, so history
+    s = jd.init_state(sc, p, s.position, 0.5, velocity=v, extra_capacity=24)
+    s, _, _ = jd.run(sc, p, s, 3000, chunk=1000)  # fallen and packing: contacts with history
+    t = trim_neighbors(sc, s)
+    n = s.position.shape[0]
+    listed = int(np.max(np.sum(np.asarray(s.neighbor.idx) < n, axis=1)))
+    assert listed < t.neighbor.max_occupancy < s.neighbor.max_occupancy
+    k = t.neighbor.max_occupancy
+    assert np.array_equal(np.asarray(s.neighbor.idx)[:, :k], np.asarray(t.neighbor.idx))
+    assert np.all(np.asarray(s.neighbor.idx)[:, k:] == n)
+    assert np.max(np.abs(np.asarray(s.history))) > 0
+    a, _, _ = jd.run(sc, p, s, 1000, chunk=1000)
+    b, _, _ = jd.run(sc, p, t, 1000, chunk=1000)
+    for key in ("position", "velocity", "angular_velocity"):
+        np.testing.assert_allclose(np.asarray(getattr(b, key)), np.asarray(getattr(a, key)), rtol=0, atol=1e-12)
+    carried = nb.remap_history(b.neighbor.idx, a.neighbor.idx, b.history)
+    np.testing.assert_allclose(np.asarray(carried), np.asarray(a.history), rtol=0, atol=1e-12)
+    settled, _, _ = settle(sc, p, falling_gas(extra_capacity=24)[2], 2000)
+    assert settled.neighbor.max_occupancy < s.neighbor.max_occupancy
+    # a lattice whose cells' order the cell capacity changes (a list allocated afresh,
+    # with the measured cell capacity, lists the same partners in another order)
+    sc = jd.Scene(box=(4.2, 4.2, 4.2), boundary="periodic")
+    g = np.arange(4) * 1.05 + 0.5
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    x = x + np.random.default_rng(1).uniform(-0.05, 0.05, x.shape)
+    s = jd.init_state(sc, jd.make_params(sc, gravity=(0.0, 0.0, 0.0)), x, 0.5, extra_capacity=24)
+    fresh = nb.allocate(sc, s.position, reference=s.neighbor.reference_position)
+    t = nb.trim(sc, s.position, s.neighbor)
+    k = t.max_occupancy
+    assert k < s.neighbor.max_occupancy and t.cell_list_capacity == s.neighbor.cell_list_capacity
+    assert not np.array_equal(np.asarray(fresh.idx), np.asarray(s.neighbor.idx)[:, :k])
+    assert np.array_equal(np.asarray(t.idx), np.asarray(s.neighbor.idx)[:, :k])
+
+
 def count_eqns(jaxpr, primitive=None):
     """Equations in a jaxpr and its sub-jaxprs (only those of `primitive` when given)."""
     n = 0

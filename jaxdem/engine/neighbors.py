@@ -157,6 +157,18 @@ def remap_history(old_idx, new_idx, history):
     return jnp.sum(jnp.where(match[..., None], history[:, None, :, :], 0.0), axis=2)
 
 
+def trim(scene: Scene, position, nbrs):
+    """The list rebuilt at its reference positions with the slot count it needs there
+    (`allocate`: the most listed + spare, rounded), never more than it has; the cell
+    capacity is kept, since it orders the grains within each cell: the slots keep their
+    order, and a run goes on as it would have, up to the order XLA sums the shorter rows
+    in (bit-identical in most cases measured; tests/test_engine.py), faster where the list
+    had grown for a denser past (a pile's fall from its fill: docs/performance.md)."""
+    new = allocate(scene, position, min_cell_capacity=nbrs.cell_list_capacity or 0,
+                   reference=nbrs.reference_position)
+    return new if new.max_occupancy < nbrs.max_occupancy else nbrs
+
+
 def overflowed(nbrs) -> bool:
     """Host check of the capacity error bits."""
     return bool(int(nbrs.error.code) & OVERFLOW_BITS)

@@ -246,6 +246,16 @@ def _with_neighbor(state, new):
     return state.replace(neighbor=new, history=hist)
 
 
+def trim_neighbors(scene: Scene, state: State) -> State:
+    """`state` with its neighbour list trimmed to the slots it needs (`neighbors.trim`),
+    history carried by partner id; the run from it is the run from `state` up to the
+    order of the row sums (`neighbors.trim`). For one system (not a batch)."""
+    if state.neighbor is None:
+        return state
+    new = nb.trim(scene, state.position, state.neighbor)
+    return state if new is state.neighbor else _with_neighbor(state, new)
+
+
 def _grow(scene, state, ensemble):
     """Reallocates the neighbour list(s) with more room."""
     if not ensemble:

@@ -17,7 +17,7 @@ import numpy as np
 from jax_md import minimize, partition
 
 from ..analysis.energy import kinetic_energy
-from ..engine.rollout import run
+from ..engine.rollout import run, trim_neighbors
 
 SETTLE_KE = 1e-5  # translational kinetic energy per grain (mg d) judged settled (a chute's pile)
 SETTLE_FRACTION = 0.4  # a packing is settled below this fraction of its `weight_energy`
@@ -75,7 +75,9 @@ def weight_energy(scene, params, mass, radius) -> float:
 def settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE, progress=False):
     """Runs until the translational kinetic energy per mobile grain is below `ke` (mg d,
     checked per chunk) or max_steps, with a progress bar if asked. Returns (state, steps, energy
-    per grain at the end, inf if no step ran: a fill at rest is not settled)."""
+    per grain at the end, inf if no step ran: a fill at rest is not settled); the state's
+    neighbour list trimmed to the settled pile (`rollout.trim_neighbors`: a list grown
+    while the fill fell and packed can hold twice the slots the pile needs)."""
     done, energy = 0, float("inf")
     bar = None
     if progress:
@@ -93,7 +95,7 @@ def settle(scene, params, state, max_steps, chunk=2000, ke=SETTLE_KE, progress=F
     finally:
         if bar is not None:
             bar.close()
-    return state, done, energy
+    return trim_neighbors(scene, state), done, energy
 
 
 def slab_box(n: int, phi: float, height: float = 20.0):
