@@ -268,26 +268,27 @@ def test_measure_reads_compensated_positions():
     normal, in compensated float32, against the same impact in float64. Measured: t_c
     4.4e-6 and max_overlap 2.5e-5 relative (3.5e-4 and 2.7e-4 when the residual was
     ignored: a float32 rounding of 41 d is ~2e-6 d, 4e-4 of this overlap)."""
-    import dataclasses
-
     import jax
     import jax.numpy as jnp
 
+    import jaxdem as jd
     from jaxdem.scenes.collision import measure
 
     col = collision_setup(k_n=2e5, gamma_n=50.0, mu=0.5, v_normal=1.0, v_tangential=0.5, contact_edges="window",
                           tangential_damping=False)
-    shift = jnp.asarray([40.0, 0.0, 0.0])
     s = col.state
-    s = s.replace(position=s.position + shift,
-                  neighbor=dataclasses.replace(s.neighbor, reference_position=s.neighbor.reference_position + shift))
-    ref = measure(col._replace(state=s))
-    f32 = lambda tree: jax.tree.map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a,
-                                    tree)
-    low = f32(s)
-    low = low.replace(position_residual=(s.position - low.position.astype(jnp.float64)).astype(jnp.float32))
-    out = measure(col._replace(scene=col.scene.replace(compensated_positions=True), params=f32(col.params),
-                               state=low))
+    moved = np.asarray(s.position) + np.array([40.0, 0.0, 0.0])
+
+    def start(scene, params, dtype):  # init_state keeps a compensated scene's rounding as the residual
+        return jd.init_state(scene, params, moved, np.asarray(s.radius), velocity=np.asarray(s.velocity),
+                             angular_velocity=np.asarray(s.angular_velocity), overlap_tolerance=0.0, dtype=dtype)
+
+    ref = measure(col, state=start(col.scene, col.params, jnp.float64))
+    scene = col.scene.replace(compensated_positions=True)
+    params = jax.tree.map(lambda a: a.astype(jnp.float32), col.params)
+    low = start(scene, params, jnp.float32)
+    assert low.position_residual is not None
+    out = measure(col._replace(scene=scene, params=params), state=low)
     # tolerances: 4x the measured errors, 20x and 3x below those of ignoring the residual
     assert rel(float(out["t_c"]), float(ref["t_c"])) < 2e-5, (out["t_c"], ref["t_c"])
     assert rel(float(out["max_overlap"]), float(ref["max_overlap"])) < 1e-4, (out["max_overlap"], ref["max_overlap"])
