@@ -364,6 +364,24 @@ def _fit(capsys, argv):
     return rc, out, err
 
 
+def _interrupted(capsys, monkeypatch, argv):
+    """`_fit` of argv with a KeyboardInterrupt in the fit's second chute evaluation."""
+    real = CM.ChuteModel.evaluate
+    calls = []
+
+    def stop_at_second(self, point, progress=None):
+        calls.append(point)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, point, progress)
+
+    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
+    try:
+        return _fit(capsys, argv)
+    finally:
+        monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
+
+
 def _as_older_format(path, copy, fmt, edit):
     """A copy of the fit's run file `path` as format `fmt`: its settings (a dict) changed in
     place by `edit`. Returns the copy's path."""
@@ -392,20 +410,9 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     assert (ref["uncertainty"]["mu"] is None) == (not ref["identifiable"]["mu"])
 
     part = str(tmp_path / "part.h5")
-    real = CM.ChuteModel.evaluate
-    calls = []
-
-    def stop_at_second(self, mu, progress=None):
-        calls.append(mu)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, mu, progress)
-
-    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
-    rc, out, err = _fit(capsys, ["calibrate", "flow-rule", "--data", data, *TINY, "--max-iterations", "2",
-                                 "--out", part])
+    rc, out, err = _interrupted(capsys, monkeypatch, ["calibrate", "flow-rule", "--data", data, *TINY,
+                                                      "--max-iterations", "2", "--out", part])
     assert rc == 130 and f"continue with jaxdem calibrate flow-rule --resume {part}" in err, err
-    monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
     # the same file as the oldest format this version reads (2: one probe, max_step and bounds
     # for every fitted name, no restitution_wall setting; with mu alone fitted there are no
     # impacts, so what this checks is the plain settings): it resumes to the same fit
@@ -458,19 +465,8 @@ def test_interrupted_joint_fit_of_an_older_format_resumes_to_the_uninterrupted_f
     ref = json.loads(out.strip().splitlines()[-1])
     assert ref["iterations"] == 2 and ref["gamma_n_history"][1] != ref["gamma_n_history"][0]
     part = str(tmp_path / "part.h5")
-    real = CM.ChuteModel.evaluate
-    calls = []
-
-    def stop_at_second(self, point, progress=None):
-        calls.append(point)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, point, progress)
-
-    monkeypatch.setattr(CM.ChuteModel, "evaluate", stop_at_second)
-    rc, out, err = _fit(capsys, [*argv, "--out", part])
+    rc, out, err = _interrupted(capsys, monkeypatch, [*argv, "--out", part])
     assert rc == 130 and f"--resume {part}" in err, err
-    monkeypatch.setattr(CM.ChuteModel, "evaluate", real)
 
     def before_wall_impacts(settings):
         assert settings.pop("restitution_wall") is False
