@@ -247,9 +247,9 @@ def _with_neighbor(state, new):
 
 
 def trim_neighbors(scene: Scene, state: State) -> State:
-    """`state` with its neighbour list trimmed to the slots it needs (`neighbors.trim`),
-    history carried by partner id; the run from it is the run from `state` up to the
-    order of the row sums (`neighbors.trim`). For one system (not a batch)."""
+    """`state` with its neighbour list trimmed to the slots it needs (`neighbors.trim`:
+    the run from it is the run from `state` up to the order of the row sums), history
+    carried by partner id. For one system (not a batch)."""
     if state.neighbor is None:
         return state
     new = nb.trim(scene, state.position, state.neighbor)
