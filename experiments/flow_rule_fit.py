@@ -5,9 +5,10 @@ For each held-out mu: the targets are the mean velocities of chutes at that mu b
 other pile seeds (TARGET_SEEDS) than the fit uses (FIT_SEEDS), run 200 tau before their
 average, each target's sigma its seeds' standard error (their steady verdicts reported);
 the fit starts at mu = 0.5 and runs until converged or max_iterations evaluations. Table
-and JSON in experiments/results/flow_rule_fit.{md,json}.
+and JSON in experiments/results/flow_rule_fit.{md,json} (`--name` another stem); both
+rewritten after each truth, so a run stopped in the second keeps the first.
 
-    python experiments/flow_rule_fit.py [--truths 0.3 0.7]
+    python experiments/flow_rule_fit.py [--truths 0.3 0.7] [--box 20 10 --name flow_rule_fit_20x10]
 """
 from __future__ import annotations
 
@@ -97,10 +98,9 @@ def _identifiable(r):
     return r["sigma_mu"] is not None and not r["reason"].startswith(("dV/dmu not resolved", "one evaluation"))
 
 
-def markdown(results, machine):
-    c = CONFIG
+def markdown(results, machine, c, command):
     lines = ["# Recovery of mu from synthetic flow-rule data (secant fit)", "",
-             f"`python experiments/flow_rule_fit.py --truths {' '.join(str(r['mu_true']) for r in results)}`", "",
+             f"`{command}`", "",
              *H.machine_lines(machine), "",
              f"Chutes: {c['lx']:g} x {c['ly']:g} d, {c['base']} base, polydispersity {c['polydispersity']:g}, "
              f"h = {', '.join(f'{h:g}' for h in c['heights'])} d, theta = "
@@ -134,20 +134,36 @@ def markdown(results, machine):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--truths", type=float, nargs="+", default=[0.3, 0.7])
+    ap.add_argument("--box", type=float, nargs=2, metavar=("LX", "LY"), default=[CONFIG["lx"], CONFIG["ly"]],
+                    help="the chutes' periodic box in d (default 10 5)")
+    ap.add_argument("--name", default="flow_rule_fit",
+                    help="results stem under experiments/results/ (default flow_rule_fit)")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the saved .json")
     args = ap.parse_args()
+    if min(args.box) <= 0:
+        ap.error(f"--box: LX and LY must be > 0 d, got {args.box}")
+    json_path, md_path = H.results_path(args.name + ".json"), H.results_path(args.name + ".md")
     if args.markdown_only:
-        with open(H.results_path("flow_rule_fit.json")) as f:
+        with open(json_path) as f:
             saved = json.load(f)
-        print(H.write_text(H.results_path("flow_rule_fit.md"), markdown(saved["results"], saved["machine"])))
+        print(H.write_text(md_path, markdown(saved["results"], saved["machine"], saved["config"],
+                                             saved.get("command", "python experiments/flow_rule_fit.py --truths "
+                                                       + " ".join(str(r["mu_true"]) for r in saved["results"])))))
         return
+    CONFIG.update(lx=args.box[0], ly=args.box[1])
+    command = " ".join(["python experiments/flow_rule_fit.py --truths", *map(str, args.truths),
+                        *(["--box", *(f"{v:g}" for v in args.box)] if args.box != [10.0, 5.0] else []),
+                        *(["--name", args.name] if args.name != "flow_rule_fit" else [])])
     from jaxdem.backend import use_cpu_devices
     use_cpu_devices(min(os.cpu_count() or 1, len(FIT_SEEDS) * len(_rows())))
     machine = H.machine_info()
     log = lambda text: print(text, flush=True)
-    results = [recover(mu, log) for mu in args.truths]
-    H.write_json(H.results_path("flow_rule_fit.json"), dict(config=CONFIG, machine=machine, results=results))
-    print(H.write_text(H.results_path("flow_rule_fit.md"), markdown(results, machine)))
+    results = []
+    for mu in args.truths:
+        results.append(recover(mu, log))
+        H.write_json(json_path, dict(config=CONFIG, machine=machine, command=command, results=results))
+        H.write_text(md_path, markdown(results, machine, CONFIG, command))
+    print(open(md_path).read())
 
 
 if __name__ == "__main__":
