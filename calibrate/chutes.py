@@ -55,7 +55,7 @@ class Evaluation:
     mean_vx (d/tau; for an h_stop row after the flow rows: its stop angle, degrees), sem,
     steady (an h_stop row: every layer stopped within its ramp) and the first failing
     member's reason ('' when none); the simulated particle-steps (mobile grains x steps, all members),
-    simulated tau per member, wall time (s); `exact`: None, or the exact rows at the point
+    simulated tau of the longest-run member, wall time (s); `exact`: None, or the exact rows at the point
     (`restitution_rows.RestitutionRows`: residuals, jacobian, separated, predicted)."""
 
     point: dict
@@ -156,43 +156,47 @@ class ChuteModel:
 
     def evaluate(self, point: dict, progress=None) -> Evaluation:
         """Runs every member at the point (name -> value) from its current state (the warm start) and
-        measures; the members keep their final states for the next evaluation."""
+        measures; the members keep their final states for the next evaluation. A member whose
+        flow is not steady runs up to `setup.max_extensions` further windows of
+        `average_steps` (the window before counted as relaxation), measured on the last."""
         s = self.setup
         lead = s.develop_steps if self.evaluations == 0 else s.relax_steps
-        n_steps = lead + s.average_steps
         n = self.targets.n_rows
         values = [[] for _ in range(n)]
         errors = [[] for _ in range(n)]
         reasons = [""] * n
         steady = np.ones(n, bool)
-        particle_steps, t0 = 0, time.perf_counter()
+        particle_steps, longest, t0 = 0, 0, time.perf_counter()
         for g, chutes in enumerate(self.members):
-            if progress is not None:
-                progress(f"{show_point(point)}: h = {self.heights[g]:g} d, {len(chutes)} members, {n_steps} steps")
             chutes = [dataclasses.replace(c, params=with_parameters(c.params, point)) for c in chutes]
-            res = run_chute(chutes[0], n_steps, sample_every=s.sample_every, seeds=chutes[1:] or None,
-                            average_last=s.average_steps / n_steps)
-            series = np.asarray(res["series"]["mean_vx"]).reshape(n_steps // s.sample_every, -1)
-            window = series[-(s.average_steps // s.sample_every):]
-            if len(chutes) == 1:  # one member: run_chute's scalars
-                res = {k: [res[k]] for k in ("regime", "regime_reason")} | \
-                      dict(state=jax.tree.map(lambda a: a[None], res["state"]), n_mobile=res["n_mobile"])
-            dt = float(np.asarray(chutes[0].params.dt))
-            final = res["state"]
-            new = []
-            for j, c in enumerate(chutes):
+            todo, steps = list(range(len(chutes))), np.zeros(len(chutes), int)
+            n_steps, windows = lead + s.average_steps, {}
+            for extension in range(s.max_extensions + 1):
+                if progress is not None:
+                    progress(f"{show_point(point)}: h = {self.heights[g]:g} d, {len(todo)} members, {n_steps} steps"
+                             + (f" (extension {extension}: not steady)" if extension else ""))
+                runs, n_mobile = self._run([chutes[j] for j in todo], n_steps)
+                for j, (window, regime, reason, state) in zip(todo, runs):
+                    windows[j] = window, regime, reason
+                    c = chutes[j]
+                    chutes[j] = dataclasses.replace(c, state=state.replace(step=jnp.zeros_like(state.step)),
+                                                    flow_time=c.flow_time + n_steps * float(np.asarray(c.params.dt)))
+                    steps[j] += n_steps
+                particle_steps += n_mobile * n_steps * len(todo)
+                todo = [j for j in todo if windows[j][1] != "steady"]
+                n_steps = s.average_steps
+                if not todo:
+                    break
+            for j in range(len(chutes)):
                 r = self.row_of[g][j]
-                values[r].append(float(np.mean(window[:, j])))
-                errors[r].append(correlated_mean_error(window[:, j]))
-                if res["regime"][j] != "steady":
+                window, regime, reason = windows[j]
+                values[r].append(float(np.mean(window)))
+                errors[r].append(correlated_mean_error(window))
+                if regime != "steady":
                     steady[r] = False
-                    reasons[r] = reasons[r] or f"seed {s.seeds[j // len(self.angles[g])]}: {res['regime'][j]} " \
-                                               f"({res['regime_reason'][j]})"
-                state = jax.tree.map(lambda a, j=j: a[j], final)
-                new.append(dataclasses.replace(c, state=state.replace(step=jnp.zeros_like(state.step)),
-                                               flow_time=c.flow_time + n_steps * dt))
-            self.members[g] = new
-            particle_steps += res["n_mobile"] * n_steps * len(chutes)
+                    reasons[r] = reasons[r] or f"seed {s.seeds[j // len(self.angles[g])]}: {regime} ({reason})"
+            self.members[g] = chutes
+            longest = max(longest, int(steps.max()))
         self.evaluations += 1
         v = np.asarray([np.mean(x) for x in values])
         k = len(s.seeds)
@@ -201,8 +205,23 @@ class ChuteModel:
         sem = np.sqrt(np.maximum(spread, within) / k)
         ev = Evaluation({k: float(x) for k, x in point.items()}, v, sem, steady, tuple(reasons), int(particle_steps),
                         self.n_simulations,
-                        n_steps * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
+                        longest * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
         return ev if self.stops is None else self.stops.extend(ev, point, progress)
+
+    def _run(self, chutes, n_steps):
+        """`run_chute` of `chutes` (one ensemble) for `n_steps`: per member its averaging
+        window of mean x velocity samples (the last `average_steps`), regime, regime
+        reason and final state; and the mobile grains per member."""
+        s = self.setup
+        res = run_chute(chutes[0], n_steps, sample_every=s.sample_every, seeds=chutes[1:] or None,
+                        average_last=s.average_steps / n_steps)
+        series = np.asarray(res["series"]["mean_vx"]).reshape(n_steps // s.sample_every, -1)
+        window = series[-(s.average_steps // s.sample_every):]
+        if len(chutes) == 1:  # one member: run_chute's scalars
+            res = {k: [res[k]] for k in ("regime", "regime_reason")} | \
+                  dict(state=jax.tree.map(lambda a: a[None], res["state"]), n_mobile=res["n_mobile"])
+        return [(window[:, j], res["regime"][j], res["regime_reason"][j],
+                 jax.tree.map(lambda a, j=j: a[j], res["state"])) for j in range(len(chutes))], res["n_mobile"]
 
     # ------------------------------------------------------------ the run file's part
     GROUP = "members"  # the run file's group

@@ -74,6 +74,9 @@ def add_flow_rule(kinds, formatter):
     f.add_argument("--average-steps", type=_whole(1), default=100_000,
                    help="steps averaged for each member's mean_vx, at least 10 --sample-every")
     f.add_argument("--sample-every", type=_whole(1), default=1000, help="steps per series sample")
+    f.add_argument("--max-extensions", type=_whole(0), default=0,
+                   help="further --average-steps windows a member runs at most while its flow is not steady, "
+                        "measured on the last (default 0: none)")
     f.add_argument("--stop-margin", type=_real(0.0, low_open=True), default=3.0,
                    help="h_stop rows: each layer's ramp starts this many degrees above the row's angle and ends as "
                         "many below it, > 0")
@@ -257,7 +260,7 @@ def _checks(args):
                        seeds=tuple(args.seeds), material=material, settle_steps=args.settle_steps,
                        develop_steps=args.develop_steps, relax_steps=args.relax_steps,
                        average_steps=args.average_steps, sample_every=args.sample_every,
-                       stop_margin=args.stop_margin, stop_rate=args.stop_rate)
+                       max_extensions=args.max_extensions, stop_margin=args.stop_margin, stop_rate=args.stop_rate)
     settings = dict(fit=fit, start=start, **stepping, memory=len(fit) + 2, max_iterations=args.max_iterations,
                     float64=args.float64, restitution_wall=bool(args.restitution_wall))
     return targets, restitution, setup, settings

@@ -71,8 +71,10 @@ class ChuteSetup:
     """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
     seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
     a fit's start point overrides the fitted ones), the run lengths in steps (multiples of
-    sample_every), and the h_stop rows' ramp (`stops`): it starts `stop_margin` degrees
-    above the row's angle and lowers the tilt by `stop_rate` degrees per tau."""
+    sample_every), the further averaging windows a member not steady at the end of an
+    evaluation runs at most (`max_extensions`; `chutes.ChuteModel.evaluate`), and the
+    h_stop rows' ramp (`stops`): it starts `stop_margin` degrees above the row's angle and
+    lowers the tilt by `stop_rate` degrees per tau."""
 
     lx: float = 10.0
     ly: float = 5.0
@@ -85,6 +87,7 @@ class ChuteSetup:
     relax_steps: int = 50_000
     average_steps: int = 100_000
     sample_every: int = 1000
+    max_extensions: int = 0
     stop_margin: float = 3.0
     stop_rate: float = 0.1
 

@@ -24,7 +24,7 @@ import harness as H
 CONFIG = dict(lx=10.0, ly=5.0, base="rough", polydispersity=0.15, heights=(10.0,), thetas=(23.0, 24.0, 25.0),
               material=dict(k_n=2e4, gamma_n=50.0, dt=6.25e-4, normal="hooke"),  # flow_rule_gradients' grain
               settle_steps=100_000, develop_steps=96_000, relax_steps=24_000, average_steps=48_000,
-              sample_every=800, start=0.5, max_iterations=7, probe=0.1, max_step=0.2,
+              sample_every=800, start=0.5, max_iterations=7, probe=0.1, max_step=0.2, max_extensions=0,
               target_develop_steps=320_000)  # 200 tau: 10 flow times h/V for V >= 0.5 (the steady verdict)
 TARGET_SEEDS = (10, 11)
 FIT_SEEDS = (0, 1)
@@ -35,7 +35,8 @@ def _setup(seeds, develop_steps):
     c = CONFIG
     return ChuteSetup(lx=c["lx"], ly=c["ly"], base=c["base"], polydispersity=c["polydispersity"], seeds=seeds,
                       material=dict(c["material"]), settle_steps=c["settle_steps"], develop_steps=develop_steps,
-                      relax_steps=c["relax_steps"], average_steps=c["average_steps"], sample_every=c["sample_every"])
+                      relax_steps=c["relax_steps"], average_steps=c["average_steps"], sample_every=c["sample_every"],
+                      max_extensions=c["max_extensions"])
 
 
 def _rows():
@@ -53,13 +54,44 @@ def synthetic_targets(mu):
     return FlowRuleTargets(probe.theta_deg, probe.h, ev.mean_vx, ev.sem, source=f"synthetic mu = {mu:g}"), ev, model
 
 
-def recover(mu_true, log):
+def _target_keys(c):
+    """What the targets depend on (not the fit's run lengths, extensions or iterations)."""
+    return {k: c[k] for k in ("lx", "ly", "base", "polydispersity", "heights", "thetas", "material", "settle_steps",
+                              "average_steps", "sample_every", "target_develop_steps")}
+
+
+def earlier_targets(path, mu_true):
+    """The targets of truth `mu_true` from an earlier results file of this script with the
+    same chutes and target runs (`_target_keys`): (FlowRuleTargets, steady, reasons,
+    particle-steps), or None when it has none."""
+    from calibrate.targets import FlowRuleTargets
+    with open(path) as f:
+        saved = json.load(f)
+    if json.loads(json.dumps(_target_keys(saved["config"]))) != json.loads(json.dumps(_target_keys(CONFIG))):
+        raise SystemExit(f"--targets-from {path}: its chutes or target runs differ from this run's")
+    for r in saved["results"]:
+        if r["mu_true"] == mu_true:
+            t = r["targets"]
+            targets = FlowRuleTargets(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"],
+                                      source=f"synthetic mu = {mu_true:g}")
+            return targets, t["steady"], t["reasons"], r["target_particle_steps"]
+    return None
+
+
+def recover(mu_true, log, targets_from=None):
     from calibrate.chutes import ChuteModel
     from calibrate.secant import fit
     t0 = time.perf_counter()
-    targets, truth_ev, truth_model = synthetic_targets(mu_true)
+    earlier = targets_from and earlier_targets(targets_from, mu_true)
+    if earlier:
+        targets, steady, reasons, target_particle_steps = earlier
+        log(f"targets at mu = {mu_true} from {targets_from}")
+    else:
+        targets, truth_ev, truth_model = synthetic_targets(mu_true)
+        steady, reasons = truth_ev.steady.tolist(), list(truth_ev.reasons)
+        target_particle_steps = truth_model.settle_particle_steps + truth_ev.particle_steps
     log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
-        f"{np.round(targets.sigma, 4).tolist()}, steady {truth_ev.steady.tolist()} ({time.perf_counter() - t0:.0f} s)")
+        f"{np.round(targets.sigma, 4).tolist()}, steady {steady} ({time.perf_counter() - t0:.0f} s)")
     c = CONFIG
     model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), {"mu": c["start"]})
     iterations = []
@@ -79,8 +111,8 @@ def recover(mu_true, log):
     fitted = evs[-1].point["mu"]
     return dict(mu_true=mu_true, targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
                                               mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
-                                              steady=truth_ev.steady.tolist(), reasons=list(truth_ev.reasons)),
-                target_particle_steps=truth_model.settle_particle_steps + truth_ev.particle_steps,
+                                              steady=steady, reasons=reasons),
+                targets_from=targets_from if earlier else None, target_particle_steps=target_particle_steps,
                 fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma and p.sigma["mu"],
                 identifiable=p.identifiable["mu"], converged=p.converged,
                 reason=p.reason, iterations=iterations, simulations=sum(e.simulations for e in evs),
@@ -108,7 +140,10 @@ def markdown(results, machine, c, command):
              f"{c['material']['gamma_n']:g}, dt = {c['material']['dt']:g}. Targets from seeds {TARGET_SEEDS}, "
              f"({c['target_develop_steps']} + {c['average_steps']} steps), the fit on seeds {FIT_SEEDS}; "
              f"first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
-             f"later ones {c['relax_steps']} + {c['average_steps']} (warm start); start mu = {c['start']}.", "",
+             f"later ones {c['relax_steps']} + {c['average_steps']} (warm start)"
+             + (f", a member not steady runs up to {c['max_extensions']} further windows of {c['average_steps']} "
+                "(measured on the last)" if c.get("max_extensions") else "")
+             + f"; start mu = {c['start']}, at most {c['max_iterations']} iterations.", "",
              *H.table(["mu true", "fitted", "error", "within 5%", "sigma_mu", "converged", "iterations",
                        "simulations", "particle-steps", "fit wall s"],
                       [[r["mu_true"], f"{r['fitted']:.4f}", f"{100 * r['error']:+.1f}%",
@@ -138,10 +173,18 @@ def main():
                     help="the chutes' periodic box in d (default 10 5)")
     ap.add_argument("--name", default="flow_rule_fit",
                     help="results stem under experiments/results/ (default flow_rule_fit)")
+    ap.add_argument("--max-extensions", type=int, default=CONFIG["max_extensions"],
+                    help="further averaging windows of a member not steady (ChuteSetup.max_extensions; default 0)")
+    ap.add_argument("--max-iterations", type=int, default=CONFIG["max_iterations"],
+                    help=f"evaluations per fit (default {CONFIG['max_iterations']})")
+    ap.add_argument("--targets-from", default=None, metavar="JSON",
+                    help="reuse each truth's targets from an earlier results file of the same chutes")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the saved .json")
     args = ap.parse_args()
     if min(args.box) <= 0:
         ap.error(f"--box: LX and LY must be > 0 d, got {args.box}")
+    if args.max_extensions < 0 or args.max_iterations < 1:
+        ap.error("--max-extensions must be >= 0 and --max-iterations >= 1")
     json_path, md_path = H.results_path(args.name + ".json"), H.results_path(args.name + ".md")
     if args.markdown_only:
         with open(json_path) as f:
@@ -150,17 +193,25 @@ def main():
                                              saved.get("command", "python experiments/flow_rule_fit.py --truths "
                                                        + " ".join(str(r["mu_true"]) for r in saved["results"])))))
         return
-    CONFIG.update(lx=args.box[0], ly=args.box[1])
-    command = " ".join(["python experiments/flow_rule_fit.py --truths", *map(str, args.truths),
-                        *(["--box", *(f"{v:g}" for v in args.box)] if args.box != [10.0, 5.0] else []),
-                        *(["--name", args.name] if args.name != "flow_rule_fit" else [])])
+    given = dict(lx=args.box[0], ly=args.box[1], max_extensions=args.max_extensions,
+                 max_iterations=args.max_iterations)
+    command = ["python experiments/flow_rule_fit.py --truths", *map(str, args.truths)]
+    if args.box != [CONFIG["lx"], CONFIG["ly"]]:
+        command += ["--box", *(f"{v:g}" for v in args.box)]
+    command += [f"--{k.replace('_', '-')} {v}" for k, v in given.items() if k.startswith("max") and v != CONFIG[k]]
+    command += [f"--{k.replace('_', '-')} {v}" for k, v in (("targets_from", args.targets_from), ("name", args.name))
+                if v not in (None, "flow_rule_fit")]
+    command = " ".join(command)
+    CONFIG.update(given)
+    if args.targets_from and os.path.abspath(args.targets_from) == os.path.abspath(json_path):
+        ap.error("--targets-from must not be this run's own results file (--name): it is rewritten")
     from jaxdem.backend import use_cpu_devices
     use_cpu_devices(min(os.cpu_count() or 1, len(FIT_SEEDS) * len(_rows())))
     machine = H.machine_info()
     log = lambda text: print(text, flush=True)
     results = []
     for mu in args.truths:
-        results.append(recover(mu, log))
+        results.append(recover(mu, log, args.targets_from))
         H.write_json(json_path, dict(config=CONFIG, machine=machine, command=command, results=results))
         H.write_text(md_path, markdown(results, machine, CONFIG, command))
     print(open(md_path).read())

@@ -396,6 +396,79 @@ def _as_older_format(path, copy, fmt, edit):
     return str(copy)
 
 
+def test_members_not_steady_run_further_windows_measured_on_the_last(monkeypatch):
+    """The extension rule (ChuteSetup.max_extensions) on scripted verdicts: only the members
+    still not steady run again, each measured on its last window, at most that many times."""
+    from calibrate.setup import ChuteSetup
+    targets = FlowRuleTargets([24.0, 26.0], [7.0, 7.0], np.ones(2))
+    setup = ChuteSetup(seeds=(0, 1), develop_steps=300, relax_steps=100, average_steps=200, sample_every=100,
+                       max_extensions=2)
+
+    verdicts = {0: ["steady"], 1: ["transient", "steady"], 2: ["transient", "transient", "transient"],
+                3: ["accelerating", "steady"]}
+    calls = []
+
+    def scripted(self, chutes, n_steps):
+        calls.append(([c.j for c in chutes], n_steps))
+        k = len([1 for members, _ in calls if chutes[0].j in members]) - 1
+        return [(np.full(2, 10.0 * c.j + len(calls)), verdicts[c.j][min(k, len(verdicts[c.j]) - 1)], "why",
+                 _State()) for c in chutes], 5
+
+    monkeypatch.setattr(CM.ChuteModel, "_run", scripted)
+    monkeypatch.setattr(CM, "with_parameters", lambda params, point: params)
+    model = CM.ChuteModel(targets, setup, [7.0], [[24.0, 26.0]], [[_Member(j) for j in range(4)]], 0)
+    ev = model.evaluate({"mu": 0.5})
+    # one ensemble of all four, then the three not steady, then the one still not
+    assert calls == [([0, 1, 2, 3], 500), ([1, 2, 3], 200), ([2], 200)]
+    # member j measured on its last run (the call number is in its window's value)
+    last = {0: 1, 1: 2, 2: 3, 3: 2}
+    values = {j: 10.0 * j + last[j] for j in range(4)}
+    np.testing.assert_allclose(ev.mean_vx, [(values[0] + values[2]) / 2, (values[1] + values[3]) / 2])
+    assert ev.steady.tolist() == [False, True] and ev.reasons[0] == "seed 1: transient (why)"
+    assert ev.particle_steps == 5 * (500 * 4 + 200 * 3 + 200)
+    assert [m.flow_time for m in model.members[0]] == [500 * 0.5, 700 * 0.5, 900 * 0.5, 700 * 0.5]
+    assert ev.tau == 900 * 0.5
+
+
+class _Params:
+    dt = 0.5
+
+
+class _State:
+    step = np.zeros(())
+
+    def replace(self, **kw):
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class _Member:
+    """What ChuteModel.evaluate reads of a chute (the scripted `_run` stands for the engine)."""
+    j: int
+    flow_time: float = 0.0
+    params: _Params = _Params()
+    state: _State = _State()
+
+
+def test_an_extended_member_ends_as_one_run_straight_through():
+    """A member extended twice (ChuteSetup.max_extensions) runs and is measured as the same
+    member run straight through the same steps: its last window's mean, flow time, state."""
+    from calibrate.setup import ChuteSetup
+    targets = FlowRuleTargets([24.0], [7.0], np.ones(1))
+    kw = dict(lx=4.0, ly=4.0, seeds=(0, 1), material=dict(k_n=2e5, dt=2e-4), settle_steps=2000, relax_steps=1000,
+              average_steps=2000, sample_every=200)
+    extended = CM.ChuteModel.build(targets, ChuteSetup(develop_steps=2000, max_extensions=2, **kw), {"mu": 0.5})
+    straight = CM.ChuteModel(targets, ChuteSetup(develop_steps=6000, **kw), extended.heights, extended.angles,
+                             [list(m) for m in extended.members], extended.settle_particle_steps)
+    a, b = extended.evaluate({"mu": 0.5}), straight.evaluate({"mu": 0.5})
+    assert not a.steady[0] and "transient" in a.reasons[0]  # 1.6 tau of flow: not steady, so extended twice
+    assert a.mean_vx.tolist() == b.mean_vx.tolist() and a.sem.tolist() == b.sem.tolist()
+    assert a.particle_steps == b.particle_steps and a.tau == b.tau == 8000 * 2e-4
+    for x, y in zip(extended.members[0], straight.members[0]):
+        assert x.flow_time == y.flow_time
+        np.testing.assert_array_equal(np.asarray(x.state.position), np.asarray(y.state.position))
+
+
 def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, monkeypatch):
     data = _write(tmp_path, "theta_deg,h,mean_vx\n24,7,0.5\n26,7,1.0\n")
     whole = str(tmp_path / "whole.h5")

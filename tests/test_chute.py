@@ -587,7 +587,7 @@ def test_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path, capsy
         np.testing.assert_allclose(np.asarray(own[key], float), np.asarray(here[key], float), rtol=1e-12, atol=1e-12,
                                    err_msg=key)
     assert main([*DEVICES_SWEEP, "--devices", "3", "--out", str(tmp_path / "x.h5")]) == 2
-    assert "--devices 3: the sweep has 2 member(s); give 1 to 2" in capsys.readouterr().err
+    assert "--devices 3: the run has 2 ensemble member(s); give 1 to 2" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
     assert main([*DEVICES_SWEEP, "--devices", "0", "--out", str(tmp_path / "x.h5")]) == 2
     assert "--devices" in capsys.readouterr().err

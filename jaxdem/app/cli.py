@@ -571,12 +571,13 @@ def _cores():
 
 
 def _use_devices(args, n_members):
-    """Splits the CPU into XLA devices for a sweep's members (`backend.use_cpu_devices`):
-    --devices, or one per core up to the member count. Only in a process of its own (a
-    program calling `main` in-process keeps its jax configuration)."""
+    """Splits the CPU into XLA devices for an ensemble's members (a sweep's, a flow-rule
+    fit's; `backend.use_cpu_devices`): --devices, or one per core up to the member count.
+    Only in a process of its own (a program calling `main` in-process keeps its jax
+    configuration)."""
     given = getattr(args, "devices", None)  # (jaxdem chute --resume of a sweep file: the default)
     if given is not None and given > n_members:
-        raise UsageError(f"--devices {given}: the sweep has {n_members} member(s); give 1 to {n_members}")
+        raise UsageError(f"--devices {given}: the run has {n_members} ensemble member(s); give 1 to {n_members}")
     wanted = min(_cores(), n_members) if given is None else given
     if not args.own_process:
         if given is not None:
