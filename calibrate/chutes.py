@@ -8,7 +8,9 @@ evaluation: `develop_steps`, the flow developing from the settled pile) and then
 `average_steps` with `jaxdem.run_chute`; each member's V is the mean of its mean x
 velocity samples over the last `average_steps`, sem_i that mean's error
 (`analysis.correlated_mean_error`), and its regime `jaxdem.analysis.steady_flow`'s verdict
-(on the run's averaging window, the same last `average_steps`). A target's
+(on the run's averaging window, the same last `average_steps`); a member not steady then
+runs up to `max_extensions` further windows of `average_steps` and is measured on its
+last (the ones before count as relaxation). A target's
 prediction is the mean over its seeds' members, with the standard error
 
     sem = sqrt(max(s^2, mean(sem_i^2)) / n_seeds),
