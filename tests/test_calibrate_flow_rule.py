@@ -450,6 +450,7 @@ class _Member:
     state: _State = _State()
 
 
+@pytest.mark.filterwarnings("ignore:the pile did not settle")  # (2,000 settling steps: a tiny pile, on purpose)
 def test_an_extended_member_ends_as_one_run_straight_through():
     """A member extended twice (ChuteSetup.max_extensions) runs and is measured as the same
     member run straight through the same steps: its last window's mean, flow time, state."""
