@@ -171,7 +171,7 @@ class ChuteModel:
         particle_steps, longest, t0 = 0, 0, time.perf_counter()
         for g, chutes in enumerate(self.members):
             chutes = [dataclasses.replace(c, params=with_parameters(c.params, point)) for c in chutes]
-            todo, steps = list(range(len(chutes))), np.zeros(len(chutes), int)
+            todo = list(range(len(chutes)))
             n_steps, windows = lead + s.average_steps, {}
             for extension in range(s.max_extensions + 1):
                 if progress is not None:
@@ -183,7 +183,6 @@ class ChuteModel:
                     c = chutes[j]
                     chutes[j] = dataclasses.replace(c, state=state.replace(step=jnp.zeros_like(state.step)),
                                                     flow_time=c.flow_time + n_steps * float(np.asarray(c.params.dt)))
-                    steps[j] += n_steps
                 particle_steps += n_mobile * n_steps * len(todo)
                 todo = [j for j in todo if windows[j][1] != "steady"]
                 n_steps = s.average_steps
@@ -198,7 +197,7 @@ class ChuteModel:
                     steady[r] = False
                     reasons[r] = reasons[r] or f"seed {s.seeds[j // len(self.angles[g])]}: {regime} ({reason})"
             self.members[g] = chutes
-            longest = max(longest, int(steps.max()))
+            longest = max(longest, lead + (extension + 1) * s.average_steps)  # (the last round run)
         self.evaluations += 1
         v = np.asarray([np.mean(x) for x in values])
         k = len(s.seeds)

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import sys
 import time
 
 import numpy as np
@@ -193,16 +195,9 @@ def main():
                                              saved.get("command", "python experiments/flow_rule_fit.py --truths "
                                                        + " ".join(str(r["mu_true"]) for r in saved["results"])))))
         return
-    given = dict(lx=args.box[0], ly=args.box[1], max_extensions=args.max_extensions,
-                 max_iterations=args.max_iterations)
-    command = ["python experiments/flow_rule_fit.py --truths", *map(str, args.truths)]
-    if args.box != [CONFIG["lx"], CONFIG["ly"]]:
-        command += ["--box", *(f"{v:g}" for v in args.box)]
-    command += [f"--{k.replace('_', '-')} {v}" for k, v in given.items() if k.startswith("max") and v != CONFIG[k]]
-    command += [f"--{k.replace('_', '-')} {v}" for k, v in (("targets_from", args.targets_from), ("name", args.name))
-                if v not in (None, "flow_rule_fit")]
-    command = " ".join(command)
-    CONFIG.update(given)
+    command = "python experiments/flow_rule_fit.py " + shlex.join(sys.argv[1:])  # as run
+    CONFIG.update(lx=args.box[0], ly=args.box[1], max_extensions=args.max_extensions,
+                  max_iterations=args.max_iterations)
     if args.targets_from and os.path.abspath(args.targets_from) == os.path.abspath(json_path):
         ap.error("--targets-from must not be this run's own results file (--name): it is rewritten")
     from jaxdem.backend import use_cpu_devices
