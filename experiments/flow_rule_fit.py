@@ -6,7 +6,8 @@ other pile seeds (TARGET_SEEDS) than the fit uses (FIT_SEEDS), run 200 tau befor
 average, each target's sigma its seeds' standard error (their steady verdicts reported);
 the fit starts at mu = 0.5 and runs until converged or max_iterations evaluations. Table
 and JSON in experiments/results/flow_rule_fit.{md,json} (`--name` another stem); both
-rewritten after each truth, so a run stopped in the second keeps the first.
+rewritten after each truth's targets and after every iteration of its fit, so a run
+stopped part way keeps what it had done (its targets reusable by `--targets-from`).
 
     python experiments/flow_rule_fit.py [--truths 0.3 0.7] [--box 20 10 --name flow_rule_fit_20x10]
 """
@@ -80,7 +81,9 @@ def earlier_targets(path, mu_true):
     return None
 
 
-def recover(mu_true, log, targets_from=None):
+def recover(mu_true, log, save, targets_from=None):
+    """The fit of truth `mu_true`; `save(result)` is called with the result so far after
+    the targets and after every iteration (`complete` False), then with the final one."""
     from calibrate.chutes import ChuteModel
     from calibrate.secant import fit
     t0 = time.perf_counter()
@@ -95,33 +98,43 @@ def recover(mu_true, log, targets_from=None):
     log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
         f"{np.round(targets.sigma, 4).tolist()}, steady {steady} ({time.perf_counter() - t0:.0f} s)")
     c = CONFIG
+    result = dict(mu_true=mu_true, complete=False,
+                  targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
+                               mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
+                               steady=steady, reasons=reasons),
+                  targets_from=targets_from if earlier else None, target_particle_steps=target_particle_steps,
+                  iterations=[])
+    save(result)
     model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), {"mu": c["start"]})
-    iterations = []
 
-    def progress(k, ev, p):
-        iterations.append(dict(iteration=k, mu=ev.point["mu"], loss=p.loss, steady=int(ev.steady.sum()),
-                               mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_point["mu"],
-                               step=p.step and p.step["mu"], sigma_mu=p.sigma and p.sigma["mu"], reason=p.reason,
-                               wall_s=ev.wall_time,
-                               particle_steps=ev.particle_steps))
-        log(f"  iteration {k}: mu = {ev.point['mu']:.4f}, loss {p.loss:.3g}, "
+    def summary(evs, p):
+        fitted = evs[-1].point["mu"]
+        return dict(fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma and p.sigma["mu"],
+                    identifiable=p.identifiable["mu"], converged=p.converged, reason=p.reason,
+                    simulations=sum(e.simulations for e in evs),
+                    particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evs),
+                    cold_particle_steps=model.settle_particle_steps + evs[0].particle_steps,
+                    warm_particle_steps=evs[1].particle_steps if len(evs) > 1 else None,
+                    fit_wall_s=sum(e.wall_time for e in evs), wall_s=time.perf_counter() - t0)
+
+    def checkpoint(evs, p):
+        ev = evs[-1]
+        result["iterations"].append(dict(
+            iteration=len(evs), mu=ev.point["mu"], loss=p.loss, steady=int(ev.steady.sum()),
+            mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_point["mu"],
+            step=p.step and p.step["mu"], sigma_mu=p.sigma and p.sigma["mu"], reason=p.reason,
+            wall_s=ev.wall_time, particle_steps=ev.particle_steps))
+        result.update(summary(evs, p))
+        save(result)
+        log(f"  iteration {len(evs)}: mu = {ev.point['mu']:.4f}, loss {p.loss:.3g}, "
             f"steady {int(ev.steady.sum())}/{len(ev.steady)}, next {p.next_point['mu']:.4f} ({p.reason}) "
             f"[{ev.wall_time:.0f} s]")
 
     evs, p = fit(model, {"mu": c["start"]}, targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
-                    progress=progress, probe=c["probe"], max_step=c["max_step"])
-    fitted = evs[-1].point["mu"]
-    return dict(mu_true=mu_true, targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
-                                              mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
-                                              steady=steady, reasons=reasons),
-                targets_from=targets_from if earlier else None, target_particle_steps=target_particle_steps,
-                fitted=fitted, error=(fitted - mu_true) / mu_true, sigma_mu=p.sigma and p.sigma["mu"],
-                identifiable=p.identifiable["mu"], converged=p.converged,
-                reason=p.reason, iterations=iterations, simulations=sum(e.simulations for e in evs),
-                particle_steps=model.settle_particle_steps + sum(e.particle_steps for e in evs),
-                cold_particle_steps=model.settle_particle_steps + evs[0].particle_steps,
-                warm_particle_steps=evs[1].particle_steps if len(evs) > 1 else None,
-                fit_wall_s=sum(e.wall_time for e in evs), wall_s=time.perf_counter() - t0)
+                 checkpoint=checkpoint, probe=c["probe"], max_step=c["max_step"])
+    result.update(summary(evs, p), complete=True)
+    save(result)
+    return result
 
 
 def _identifiable(r):
@@ -130,6 +143,18 @@ def _identifiable(r):
     if "identifiable" in r:
         return r["identifiable"]
     return r["sigma_mu"] is not None and not r["reason"].startswith(("dV/dmu not resolved", "one evaluation"))
+
+
+def _summary_row(r):
+    """One truth's row of the summary table; a fit in flight or stopped (`complete` False:
+    the results are rewritten after every iteration) says so in its `converged` cell."""
+    if not r["iterations"]:
+        return [r["mu_true"], *["-"] * 5, "none yet (targets only)", "-", "-", "-"]
+    converged = "yes" if r["converged"] else "no"
+    return [r["mu_true"], f"{r['fitted']:.4f}", f"{100 * r['error']:+.1f}%", "yes" if abs(r["error"]) <= 0.05 else "no",
+            f"{r['sigma_mu']:.3f}" if _identifiable(r) else "n/a (slope not resolved)",
+            converged if r.get("complete", True) else f"{converged} (fit in flight or stopped)",
+            len(r["iterations"]), r["simulations"], f"{r['particle_steps']:.3g}", f"{r['fit_wall_s']:.0f}"]
 
 
 def markdown(results, machine, c, command):
@@ -148,18 +173,16 @@ def markdown(results, machine, c, command):
              + f"; start mu = {c['start']}, at most {c['max_iterations']} iterations.", "",
              *H.table(["mu true", "fitted", "error", "within 5%", "sigma_mu", "converged", "iterations",
                        "simulations", "particle-steps", "fit wall s"],
-                      [[r["mu_true"], f"{r['fitted']:.4f}", f"{100 * r['error']:+.1f}%",
-                        "yes" if abs(r["error"]) <= 0.05 else "no",
-                        f"{r['sigma_mu']:.3f}" if _identifiable(r) else "n/a (slope not resolved)",
-                        "yes" if r["converged"] else "no", len(r["iterations"]), r["simulations"],
-                        f"{r['particle_steps']:.3g}", f"{r['fit_wall_s']:.0f}"] for r in results]), ""]
+                      [_summary_row(r) for r in results]), ""]
     for r in results:
         t = r["targets"]
-        lines += [f"## mu = {r['mu_true']}", "",
+        lines += [f"## mu = {r['mu_true']}" + ("" if r.get("complete", True) else " (in progress or stopped)"), "",
                   "Targets: " + "; ".join(f"theta {a:g}, h {h:g}: {v:.4f} +- {s:.4f}{'' if st else ' (not steady)'}"
                                           for a, h, v, s, st in zip(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"],
-                                                                    t["steady"])), "",
-                  f"Warm start: a cold evaluation (settling + development + averaging) {r['cold_particle_steps']:.3g} "
+                                                                    t["steady"])), ""]
+        if not r["iterations"]:
+            continue
+        lines += [f"Warm start: a cold evaluation (settling + development + averaging) {r['cold_particle_steps']:.3g} "
                   f"particle-steps, a warm one {r['warm_particle_steps'] or float('nan'):.3g}.", "",
                   *H.table(["iteration", "mu", "loss", "steady", "mean_vx", "next mu", "reason"],
                            [[i["iteration"], f"{i['mu']:.4f}", f"{i['loss']:.3g}", i["steady"],
@@ -205,10 +228,14 @@ def main():
     machine = H.machine_info()
     log = lambda text: print(text, flush=True)
     results = []
+
+    def save(result):  # the truths done and the one in flight, rewritten as it goes
+        so_far = results + [result]
+        H.write_json(json_path, dict(config=CONFIG, machine=machine, command=command, results=so_far))
+        H.write_text(md_path, markdown(so_far, machine, CONFIG, command))
+
     for mu in args.truths:
-        results.append(recover(mu, log, args.targets_from))
-        H.write_json(json_path, dict(config=CONFIG, machine=machine, command=command, results=results))
-        H.write_text(md_path, markdown(results, machine, CONFIG, command))
+        results.append(recover(mu, log, save, args.targets_from))
     print(open(md_path).read())
 
 
