@@ -17,7 +17,7 @@ import numpy as np
 from jax_md import partition
 
 from ..scene import Scene
-from .space import make_space
+from .space import make_space, minimum_image
 
 OVERFLOW_BITS = int(partition.PEC.NEIGHBOR_LIST_OVERFLOW | partition.PEC.CELL_LIST_OVERFLOW)
 
@@ -110,29 +110,42 @@ def update(scene: Scene, nbrs, position):
     grain kept where the scene's metric puts them within the cutoff, compacted in
     candidate order (the list jax-md's `update` gives, slot order included;
     tests/test_engine.py), without jax-md's second distance pass over every candidate
-    (docs/performance.md). Overflow of either capacity sets the same error bits as jax-md
-    (sticky).
+    (docs/performance.md). The distances are taken per component and the compaction
+    finds each slot's cell and place within it from per-cell counts, instead of a
+    running count over all 27 x cell-capacity candidates and a scatter (the same list;
+    docs/performance.md). Overflow of either capacity sets the same error bits as
+    jax-md (sticky).
     """
     if nbrs.cell_list_fn is None:
         return nbrs.update(position)
     n, k_slots = position.shape[0], nbrs.max_occupancy
     cl = nbrs.cell_list_fn.update(position, nbrs.cell_list_capacity)
+    cap = cl.id_buffer.shape[3]
     cells = cl.id_buffer.shape[:3]  # (z, y, x) cells: jax-md hashes x fastest
     per_side = jnp.asarray(cells[::-1], jnp.int32)
     neighbour_cells = jnp.mod(cl.particle_cell_id[:, None, :] + _SHIFTS[None], per_side)
     cell_1d = jnp.sum(neighbour_cells * jnp.asarray([1, cells[2], cells[2] * cells[1]], jnp.int32), axis=2)
-    cand = cl.id_buffer.reshape(-1, cl.id_buffer.shape[3])[cell_1d.reshape(-1)].reshape(n, -1)
-    displacement_fn, _ = make_space(scene.box, scene.periodic)
-    d = displacement_fn(position[:, None, :], position[jnp.minimum(cand, n - 1)])
-    keep = ((jnp.sum(d * d, axis=-1) < scene.cutoff ** 2) & (cand < n)
+    cand = cl.id_buffer.reshape(-1, cap)[cell_1d.reshape(-1)].reshape(n, -1)  # (n, 27 cap), cell-major
+    partner = jnp.minimum(cand, n - 1)
+    d = [minimum_image(position[:, a][:, None] - position[:, a][partner], scene.box[a], scene.periodic[a])
+         for a in range(3)]
+    keep = ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < scene.cutoff ** 2) & (cand < n)
             & (cand != jnp.arange(n, dtype=cand.dtype)[:, None]))
-    count = jnp.cumsum(keep, axis=1)
-    slot = jnp.where(keep & (count <= k_slots), count - 1, k_slots)  # slot k_slots: dropped
-    rows = jnp.arange(n)[:, None]
-    idx = jnp.full((n, k_slots + 1), n, nbrs.idx.dtype).at[rows, slot].set(cand.astype(nbrs.idx.dtype))
+    # slot s holds the (s + 1)-th kept candidate: its cell is the first whose running
+    # count of kept candidates exceeds s, its place in that cell where the cell's own
+    # running count passes s minus the cells before
+    within = jnp.cumsum(keep.reshape(n, len(_SHIFTS), cap).astype(jnp.int32), axis=2)
+    per_cell = within[:, :, -1]
+    ends = jnp.cumsum(per_cell, axis=1)
+    slots = jnp.arange(k_slots, dtype=jnp.int32)
+    cell = jnp.minimum(jnp.sum(ends[:, None, :] <= slots[None, :, None], axis=2), len(_SHIFTS) - 1)
+    rank = slots[None, :] - jnp.take_along_axis(ends - per_cell, cell, axis=1)
+    place = jnp.sum(jnp.take_along_axis(within, cell[:, :, None], axis=1) <= rank[:, :, None], axis=2)
+    found = jnp.take_along_axis(cand, cell * cap + place, axis=1)
+    idx = jnp.where(slots[None, :] < ends[:, -1:], found, n).astype(nbrs.idx.dtype)
     err = nbrs.error.update(partition.PEC.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
-    err = err.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, count[:, -1].max() > k_slots)
-    return dataclasses.replace(nbrs, idx=idx[:, :k_slots], reference_position=position, error=err)
+    err = err.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, ends[:, -1].max() > k_slots)
+    return dataclasses.replace(nbrs, idx=idx, reference_position=position, error=err)
 
 
 def needs_rebuild(scene: Scene, position, nbrs):
