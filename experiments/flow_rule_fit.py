@@ -130,9 +130,9 @@ def recover(mu_true, log, save, targets_from=None):
             f"steady {int(ev.steady.sum())}/{len(ev.steady)}, next {p.next_point['mu']:.4f} ({p.reason}) "
             f"[{ev.wall_time:.0f} s]")
 
-    evs, p = fit(model, {"mu": c["start"]}, targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
-                 checkpoint=checkpoint, probe=c["probe"], max_step=c["max_step"])
-    result.update(summary(evs, p), complete=True)
+    fit(model, {"mu": c["start"]}, targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
+        checkpoint=checkpoint, probe=c["probe"], max_step=c["max_step"])
+    result.update(complete=True, wall_s=time.perf_counter() - t0)  # the rest as the last checkpoint wrote it
     save(result)
     return result
 
