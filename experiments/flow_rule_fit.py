@@ -7,9 +7,13 @@ average, each target's sigma its seeds' standard error (their steady verdicts re
 the fit starts at mu = 0.5 and runs until converged or max_iterations evaluations. Table
 and JSON in experiments/results/flow_rule_fit.{md,json} (`--name` another stem); both
 rewritten after each truth's targets and after every iteration of its fit, so a run
-stopped part way keeps what it had done (its targets reusable by `--targets-from`).
+stopped part way keeps what it had done (its targets reusable by `--targets-from`); each
+fit's run file (`calibrate.fitfile`: evaluations and the piles' warm states) is kept in
+experiments/results/cache/flow_rule_fit/, and `--resume` continues a stopped run from its
+results and run files (losing at most the iteration in flight).
 
     python experiments/flow_rule_fit.py [--truths 0.3 0.7] [--box 20 10 --name flow_rule_fit_20x10]
+        [--thetas 24 25 26] [--heights 10] [--resume]
 """
 from __future__ import annotations
 
@@ -81,12 +85,26 @@ def earlier_targets(path, mu_true):
     return None
 
 
-def recover(mu_true, log, save, targets_from=None):
+def run_file(name, mu_true):
+    """Where the fit of truth `mu_true` in the run `name` keeps its `calibrate.fitfile`."""
+    return os.path.join(H.CACHE, "flow_rule_fit", f"{name}_mu{mu_true:g}.h5")
+
+
+def _fit_settings(c):
+    return dict(fit=["mu"], start={"mu": c["start"]}, probe=c["probe"], max_step=c["max_step"],
+                max_iterations=c["max_iterations"], float64=False)
+
+
+def recover(mu_true, log, save, targets_from=None, path=None, earlier_result=None):
     """The fit of truth `mu_true`; `save(result)` is called with the result so far after
-    the targets and after every iteration (`complete` False), then with the final one."""
+    the targets and after every iteration (`complete` False), then with the final one;
+    `path` its run file (rewritten after every iteration). `earlier_result`: this truth's
+    entry of a stopped run, continued from its targets and (when it has iterations) from
+    the run file's evaluations and warm states."""
     from calibrate.chutes import ChuteModel
-    from calibrate.secant import fit
     t0 = time.perf_counter()
+    if earlier_result is not None:
+        return _resume(earlier_result, log, save, path, t0)
     earlier = targets_from and earlier_targets(targets_from, mu_true)
     if earlier:
         targets, steady, reasons, target_particle_steps = earlier
@@ -105,7 +123,43 @@ def recover(mu_true, log, save, targets_from=None):
                   targets_from=targets_from if earlier else None, target_particle_steps=target_particle_steps,
                   iterations=[])
     save(result)
-    model = ChuteModel.build(targets, _setup(FIT_SEEDS, c["develop_steps"]), {"mu": c["start"]})
+    setup = _setup(FIT_SEEDS, c["develop_steps"])
+    model = ChuteModel.build(targets, setup, {"mu": c["start"]})
+    return _fit(result, targets, setup, model, [], log, save, path, t0)
+
+
+def _resume(result, log, save, path, t0):
+    """Continues `result` (a stopped run's entry of one truth) from its run file."""
+    from calibrate import fitfile
+    from calibrate.chutes import ChuteModel
+    from calibrate.targets import FlowRuleTargets
+    mu_true, t, c = result["mu_true"], result["targets"], CONFIG
+    targets = FlowRuleTargets(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"], source=f"synthetic mu = {mu_true:g}")
+    t0 -= result.get("wall_s", 0.0)  # the stopped run's time counts
+    if result["iterations"]:
+        if not os.path.exists(path):
+            raise SystemExit(f"--resume: {path} (the run file of mu = {mu_true:g}'s fit) is gone: run again "
+                             "without --resume (--targets-from keeps the targets)")
+        _, setup, _, _, evaluations, _, read_model = fitfile.read(path)
+        if len(evaluations) != len(result["iterations"]):
+            raise SystemExit(f"--resume: {path} holds {len(evaluations)} iteration(s), the results file "
+                             f"{len(result['iterations'])}: not the same fit")
+        model = read_model()
+        log(f"resuming mu = {mu_true:g}: {len(evaluations)} iteration(s) done")
+    else:
+        setup, evaluations = _setup(FIT_SEEDS, c["develop_steps"]), []
+        log(f"resuming mu = {mu_true:g}: its targets were done, its fit not started")
+        model = ChuteModel.build(targets, setup, {"mu": c["start"]})
+    return _fit(result, targets, setup, model, evaluations, log, save, path, t0)
+
+
+def _fit(result, targets, setup, model, history, log, save, path, t0):
+    """The secant fit of `result`'s truth from `history`; run file and results rewritten
+    after every iteration."""
+    from calibrate import fitfile
+    from calibrate.secant import fit
+    c, mu_true = CONFIG, result["mu_true"]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
 
     def summary(evs, p):
         fitted = evs[-1].point["mu"]
@@ -118,6 +172,7 @@ def recover(mu_true, log, save, targets_from=None):
                     fit_wall_s=sum(e.wall_time for e in evs), wall_s=time.perf_counter() - t0)
 
     def checkpoint(evs, p):
+        fitfile.write(path, _fit_settings(c), setup, targets, model, evs)
         ev = evs[-1]
         result["iterations"].append(dict(
             iteration=len(evs), mu=ev.point["mu"], loss=p.loss, steady=int(ev.steady.sum()),
@@ -131,7 +186,7 @@ def recover(mu_true, log, save, targets_from=None):
             f"[{ev.wall_time:.0f} s]")
 
     fit(model, {"mu": c["start"]}, targets.mean_vx, targets.sigma, max_iterations=c["max_iterations"],
-        checkpoint=checkpoint, probe=c["probe"], max_step=c["max_step"])
+        history=history, checkpoint=checkpoint, probe=c["probe"], max_step=c["max_step"])
     result.update(complete=True, wall_s=time.perf_counter() - t0)  # the rest as the last checkpoint wrote it
     save(result)
     return result
@@ -204,12 +259,24 @@ def main():
                     help=f"evaluations per fit (default {CONFIG['max_iterations']})")
     ap.add_argument("--targets-from", default=None, metavar="JSON",
                     help="reuse each truth's targets from an earlier results file of the same chutes")
+    ap.add_argument("--thetas", type=float, nargs="+", default=list(CONFIG["thetas"]), metavar="DEG",
+                    help=f"the targets' angles (default {' '.join(f'{t:g}' for t in CONFIG['thetas'])})")
+    ap.add_argument("--heights", type=float, nargs="+", default=list(CONFIG["heights"]), metavar="H",
+                    help=f"the targets' layers in d (default {' '.join(f'{h:g}' for h in CONFIG['heights'])})")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the stopped run of this --name (its results and run files) with the same options")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the saved .json")
     args = ap.parse_args()
     if min(args.box) <= 0:
         ap.error(f"--box: LX and LY must be > 0 d, got {args.box}")
     if args.max_extensions < 0 or args.max_iterations < 1:
         ap.error("--max-extensions must be >= 0 and --max-iterations >= 1")
+    if not all(0 < t < 90 for t in args.thetas):
+        ap.error(f"--thetas: every angle must be in (0, 90) deg, got {args.thetas}")
+    if not all(h > 0 for h in args.heights):
+        ap.error(f"--heights: every thickness must be > 0 d, got {args.heights}")
+    if args.resume and args.targets_from:
+        ap.error("--resume continues a run with its own targets: drop --targets-from")
     json_path, md_path = H.results_path(args.name + ".json"), H.results_path(args.name + ".md")
     if args.markdown_only:
         with open(json_path) as f:
@@ -220,12 +287,22 @@ def main():
         return
     command = "python experiments/flow_rule_fit.py " + shlex.join(sys.argv[1:])  # as run
     CONFIG.update(lx=args.box[0], ly=args.box[1], max_extensions=args.max_extensions,
-                  max_iterations=args.max_iterations)
+                  max_iterations=args.max_iterations, thetas=tuple(args.thetas), heights=tuple(args.heights))
     if args.targets_from and os.path.abspath(args.targets_from) == os.path.abspath(json_path):
         ap.error("--targets-from must not be this run's own results file (--name): it is rewritten")
+    stopped = _stopped_run(json_path, args) if args.resume else {}
+    if not args.resume and os.path.exists(json_path):
+        with open(json_path) as f:
+            if not all(r.get("complete", True) for r in json.load(f)["results"]):
+                ap.error(f"{json_path} holds a stopped run: continue it with --resume (and its options), "
+                         "or give another --name")
+        for mu in args.truths:
+            if os.path.exists(run_file(args.name, mu)):
+                os.remove(run_file(args.name, mu))  # a new run of this name: its old run files go with its results
     from jaxdem.backend import use_cpu_devices
     use_cpu_devices(min(os.cpu_count() or 1, len(FIT_SEEDS) * len(_rows())))
-    machine = H.machine_info()
+    machine = stopped.get("machine") or H.machine_info()
+    command = stopped.get("command", command) + (f" (resumed: {command})" if args.resume else "")
     log = lambda text: print(text, flush=True)
     results = []
 
@@ -234,9 +311,33 @@ def main():
         H.write_json(json_path, dict(config=CONFIG, machine=machine, command=command, results=so_far))
         H.write_text(md_path, markdown(so_far, machine, CONFIG, command))
 
+    earlier = {r["mu_true"]: r for r in stopped.get("results", [])}
     for mu in args.truths:
-        results.append(recover(mu, log, save, args.targets_from))
+        r = earlier.get(mu)
+        if r is not None and r.get("complete", True):
+            log(f"mu = {mu:g}: done in the stopped run (kept)")
+            results.append(r)
+            continue
+        results.append(recover(mu, log, save, args.targets_from, run_file(args.name, mu), r))
     print(open(md_path).read())
+
+
+def _stopped_run(json_path, args):
+    """The saved results of the run `--resume` continues, checked to be this run's (the
+    same chutes, fit options and truths; --max-iterations may differ)."""
+    if not os.path.exists(json_path):
+        raise SystemExit(f"--resume: no results file {json_path} (--name {args.name}) to continue")
+    with open(json_path) as f:
+        saved = json.load(f)
+    same = lambda c: json.loads(json.dumps({k: v for k, v in c.items() if k != "max_iterations"}))
+    if same(saved["config"]) != same(CONFIG):
+        diff = sorted(k for k in CONFIG if same(saved["config"]).get(k) != same(CONFIG).get(k))
+        raise SystemExit(f"--resume: {json_path} was run with other options ({', '.join(diff)} differ): "
+                         "give the same ones, or a new --name")
+    unknown = [r["mu_true"] for r in saved["results"] if r["mu_true"] not in args.truths]
+    if unknown:
+        raise SystemExit(f"--resume: {json_path} also holds truths {unknown}: give --truths with them")
+    return saved
 
 
 if __name__ == "__main__":
