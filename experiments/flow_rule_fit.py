@@ -10,10 +10,12 @@ rewritten after each truth's targets and after every iteration of its fit, so a 
 stopped part way keeps what it had done (its targets reusable by `--targets-from`); each
 fit's run file (`calibrate.fitfile`: evaluations and the piles' warm states) is kept in
 experiments/results/cache/flow_rule_fit/, and `--resume` continues a stopped run from its
-results and run files (losing at most the iteration in flight).
+results and run files (losing at most the iteration in flight). `--at-truth` also runs the
+fit's piles at the truth by the targets' protocol: the offset of the data from the best fit
+the fit's piles allow (chi2 per row about 1 when the piles' errors cover it).
 
     python experiments/flow_rule_fit.py [--truths 0.3 0.7] [--box 20 10 --name flow_rule_fit_20x10]
-        [--thetas 24 25 26] [--heights 10] [--resume]
+        [--thetas 24 25 26] [--heights 10] [--resume] [--at-truth]
 """
 from __future__ import annotations
 
@@ -50,13 +52,14 @@ def _rows():
     return [(t, h) for h in CONFIG["heights"] for t in CONFIG["thetas"]]
 
 
-def synthetic_targets(mu):
-    """Targets measured on TARGET_SEEDS' piles at friction mu: (FlowRuleTargets, the evaluation)."""
+def synthetic_targets(mu, seeds=TARGET_SEEDS):
+    """Targets measured on `seeds`' piles (default TARGET_SEEDS) at friction mu:
+    (FlowRuleTargets, the evaluation, the model)."""
     from calibrate.chutes import ChuteModel
     from calibrate.targets import FlowRuleTargets
     rows = _rows()
     probe = FlowRuleTargets([t for t, _ in rows], [h for _, h in rows], np.ones(len(rows)), source="synthetic")
-    model = ChuteModel.build(probe, _setup(TARGET_SEEDS, CONFIG["target_develop_steps"]), {"mu": mu})
+    model = ChuteModel.build(probe, _setup(seeds, CONFIG["target_develop_steps"]), {"mu": mu})
     ev = model.evaluate({"mu": mu})
     return FlowRuleTargets(probe.theta_deg, probe.h, ev.mean_vx, ev.sem, source=f"synthetic mu = {mu:g}"), ev, model
 
@@ -192,6 +195,23 @@ def _fit(result, targets, setup, model, history, log, save, path, t0):
     return result
 
 
+def fit_piles_at_truth(result, log):
+    """The fit's piles (FIT_SEEDS) run at the truth by the targets' own protocol: how far
+    the best the fit could do is from its data, whatever the fit's steps. Per row V, sem,
+    steady and z = (V - V_data) / sqrt(sem^2 + sigma^2); chi2 / n over the rows (about 1
+    when the piles' errors cover their differences)."""
+    t0 = time.perf_counter()
+    t = result["targets"]
+    _, ev, model = synthetic_targets(result["mu_true"], FIT_SEEDS)
+    z = (ev.mean_vx - np.asarray(t["mean_vx"])) / np.sqrt(ev.sem ** 2 + np.asarray(t["sigma"]) ** 2)
+    out = dict(mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), steady=ev.steady.tolist(), z=z.tolist(),
+               chi2_per_row=float(np.mean(z ** 2)), particle_steps=model.settle_particle_steps + ev.particle_steps,
+               wall_s=time.perf_counter() - t0)
+    log(f"fit piles at mu = {result['mu_true']:g}: V = {np.round(ev.mean_vx, 4).tolist()} +- "
+        f"{np.round(ev.sem, 4).tolist()}, z = {np.round(z, 2).tolist()} ({out['wall_s']:.0f} s)")
+    return out
+
+
 def _identifiable(r):
     """The last proposal's verdict (secant.Proposal.identifiable); results written before
     that key was stored (2026-12-23) carry it only in the reason text."""
@@ -235,6 +255,14 @@ def markdown(results, machine, c, command):
                   "Targets: " + "; ".join(f"theta {a:g}, h {h:g}: {v:.4f} +- {s:.4f}{'' if st else ' (not steady)'}"
                                           for a, h, v, s, st in zip(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"],
                                                                     t["steady"])), ""]
+        a = r.get("fit_piles_at_truth")
+        if a:
+            lines += [f"The fit's piles (seeds {FIT_SEEDS}) at the truth, by the targets' protocol (`--at-truth`): "
+                      + "; ".join(f"theta {th:g}: {v:.4f} +- {e:.4f}{'' if st else ' (not steady)'}, z = {zz:+.2f}"
+                                  for th, v, e, st, zz in zip(t["theta_deg"], a["mean_vx"], a["sem"], a["steady"],
+                                                              a["z"]))
+                      + f"; chi2 per row {a['chi2_per_row']:.2f} ({a['particle_steps']:.3g} particle-steps, "
+                      f"{a['wall_s']:.0f} s).", ""]
         if not r["iterations"]:
             continue
         lines += [f"Warm start: a cold evaluation (settling + development + averaging) {r['cold_particle_steps']:.3g} "
@@ -265,6 +293,9 @@ def main():
                     help=f"the targets' layers in d (default {' '.join(f'{h:g}' for h in CONFIG['heights'])})")
     ap.add_argument("--resume", action="store_true",
                     help="continue the stopped run of this --name (its results and run files) with the same options")
+    ap.add_argument("--at-truth", action="store_true",
+                    help="after each fit, run the fit's piles at the truth by the targets' protocol (the data's "
+                         "offset from the best fit possible); with --resume, added to finished fits")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the saved .json")
     args = ap.parse_args()
     if min(args.box) <= 0:
@@ -316,9 +347,12 @@ def main():
         r = earlier.get(mu)
         if r is not None and r.get("complete", True):
             log(f"mu = {mu:g}: done in the stopped run (kept)")
-            results.append(r)
-            continue
-        results.append(recover(mu, log, save, args.targets_from, run_file(args.name, mu), r))
+        else:
+            r = recover(mu, log, save, args.targets_from, run_file(args.name, mu), r)
+        if args.at_truth and "fit_piles_at_truth" not in r:
+            r["fit_piles_at_truth"] = fit_piles_at_truth(r, log)
+            save(r)
+        results.append(r)
     print(open(md_path).read())
 
 
