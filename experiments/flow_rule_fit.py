@@ -74,7 +74,6 @@ def earlier_targets(path, mu_true):
     """The targets of truth `mu_true` from an earlier results file of this script with the
     same chutes and target runs (`_target_keys`): (FlowRuleTargets, steady, reasons,
     particle-steps), or None when it has none."""
-    from calibrate.targets import FlowRuleTargets
     with open(path) as f:
         saved = json.load(f)
     if json.loads(json.dumps(_target_keys(saved["config"]))) != json.loads(json.dumps(_target_keys(CONFIG))):
@@ -82,10 +81,15 @@ def earlier_targets(path, mu_true):
     for r in saved["results"]:
         if r["mu_true"] == mu_true:
             t = r["targets"]
-            targets = FlowRuleTargets(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"],
-                                      source=f"synthetic mu = {mu_true:g}")
-            return targets, t["steady"], t["reasons"], r["target_particle_steps"]
+            return _saved_targets(r), t["steady"], t["reasons"], r["target_particle_steps"]
     return None
+
+
+def _saved_targets(r):
+    """The FlowRuleTargets of a results entry `r`."""
+    from calibrate.targets import FlowRuleTargets
+    t = r["targets"]
+    return FlowRuleTargets(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"], source=f"synthetic mu = {r['mu_true']:g}")
 
 
 def run_file(name, mu_true):
@@ -98,7 +102,7 @@ def _fit_settings(c):
                 max_iterations=c["max_iterations"], float64=False)
 
 
-def recover(mu_true, log, save, targets_from=None, path=None, earlier_result=None):
+def recover(mu_true, log, save, path, targets_from=None, earlier_result=None):
     """The fit of truth `mu_true`; `save(result)` is called with the result so far after
     the targets and after every iteration (`complete` False), then with the final one;
     `path` its run file (rewritten after every iteration). `earlier_result`: this truth's
@@ -135,9 +139,8 @@ def _resume(result, log, save, path, t0):
     """Continues `result` (a stopped run's entry of one truth) from its run file."""
     from calibrate import fitfile
     from calibrate.chutes import ChuteModel
-    from calibrate.targets import FlowRuleTargets
-    mu_true, t, c = result["mu_true"], result["targets"], CONFIG
-    targets = FlowRuleTargets(t["theta_deg"], t["h"], t["mean_vx"], t["sigma"], source=f"synthetic mu = {mu_true:g}")
+    mu_true, c = result["mu_true"], CONFIG
+    targets = _saved_targets(result)
     t0 -= result.get("wall_s", 0.0)  # the stopped run's time counts
     if result["iterations"]:
         if not os.path.exists(path):
@@ -348,7 +351,7 @@ def main():
         if r is not None and r.get("complete", True):
             log(f"mu = {mu:g}: done in the stopped run (kept)")
         else:
-            r = recover(mu, log, save, args.targets_from, run_file(args.name, mu), r)
+            r = recover(mu, log, save, run_file(args.name, mu), args.targets_from, r)
         if args.at_truth and "fit_piles_at_truth" not in r:
             r["fit_piles_at_truth"] = fit_piles_at_truth(r, log)
             save(r)
