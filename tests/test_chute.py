@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import subprocess
+import warnings
 import sys
 
 import jax
@@ -281,9 +282,34 @@ def test_short_real_run_is_not_called_steady(chute):
 
 def test_chute_config_errors():
     for kw, match in ((dict(theta=95.0), "theta"), (dict(height=0.0), "height"), (dict(lx=2.0), "lx"),
-                      (dict(base="bumpy"), "base"), (dict(polydispersity=0.6), "polydispersity")):
+                      (dict(base="bumpy"), "base"), (dict(polydispersity=0.6), "polydispersity"),
+                      (dict(base_seed=-1), "base_seed"), (dict(base_seed=1.5), "base_seed")):
         with pytest.raises(ValueError, match=match):
             CH.ChuteConfig(**kw)
+
+
+def test_base_seed_fixes_the_base_and_not_the_fill():
+    """Piles of two seeds with one base_seed share every base grain and differ in the fill;
+    without base_seed the base is the seed's own (base_seed = seed gives the same pile)."""
+    def pile(**kw):
+        config = CH.ChuteConfig(lx=4.0, ly=4.0, height=2.0, polydispersity=0.1, **kw)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # not settled: no settling steps
+            c = CH.build(config, settle_steps=0)
+        frozen = np.asarray(c.state.frozen)
+        return np.asarray(c.state.position)[frozen], np.asarray(c.state.position)[~frozen], \
+            np.asarray(c.state.radius)[~frozen]
+    base_a, fill_a, r_a = pile(seed=1, base_seed=7)
+    base_b, fill_b, r_b = pile(seed=2, base_seed=7)
+    base_own, fill_own, _ = pile(seed=7)
+    base_same, fill_same, _ = pile(seed=7, base_seed=7)
+    np.testing.assert_array_equal(base_a, base_b)
+    np.testing.assert_array_equal(base_a, base_own)
+    assert np.abs(fill_a - fill_b).max() > 0.1 and np.abs(r_a - r_b).max() > 0.01
+    np.testing.assert_array_equal(fill_own, fill_same)
+    np.testing.assert_array_equal(base_own, base_same)
+    base_1, _, _ = pile(seed=1)
+    assert base_1.shape == base_a.shape and np.abs(base_1 - base_a).max() > 0.1
 
 
 @pytest.mark.slow

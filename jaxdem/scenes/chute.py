@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Literal
+from typing import Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +40,9 @@ Base = Literal["rough", "ordered", "smooth"]
 
 @dataclasses.dataclass(frozen=True)
 class ChuteConfig:
-    """Geometry of a chute (lengths in d, angle in degrees)."""
+    """Geometry of a chute (lengths in d, angle in degrees). `seed` draws the fill (grain
+    positions and diameters) and, unless `base_seed` is given, the rough base; a fixed
+    `base_seed` gives piles of different seeds the same base surface."""
 
     theta: float = 24.0
     height: float = 20.0
@@ -49,6 +51,7 @@ class ChuteConfig:
     base: Base = "rough"
     polydispersity: float = 0.0
     seed: int = 0
+    base_seed: Optional[int] = None
 
     def __post_init__(self):
         if not 0.0 <= self.theta < 90.0:
@@ -59,6 +62,8 @@ class ChuteConfig:
             raise ValueError(f"base must be 'rough', 'ordered' or 'smooth', got {self.base!r}")
         if not 0.0 <= self.polydispersity < 0.5:
             raise ValueError(f"polydispersity must be in [0, 0.5), got {self.polydispersity}")
+        if self.base_seed is not None and not (isinstance(self.base_seed, (int, np.integer)) and self.base_seed >= 0):
+            raise ValueError(f"base_seed must be None or an integer >= 0, got {self.base_seed!r}")
         for name in ("lx", "ly"):
             if not getattr(self, name) >= 3.5:
                 raise ValueError(f"{name} must be >= 3.5 d (3 neighbour cutoffs), got {getattr(self, name)}")
@@ -181,7 +186,7 @@ def build(config: ChuteConfig = ChuteConfig(), *, k_n=2e5, gamma_n=50.0, k_t=Non
         V.check_time_step(scene, params, extremes ** 3, 0.5 * extremes, np.zeros(2, bool), force=force_dt)
     rng = np.random.default_rng([config.seed, 2])
     if config.base == "rough":
-        base = rough_base(config.lx, config.ly, config.seed)
+        base = rough_base(config.lx, config.ly, config.seed if config.base_seed is None else config.base_seed)
     elif config.base == "ordered":
         base = ordered_base(config.lx, config.ly)
     else:
