@@ -58,7 +58,10 @@ class Evaluation:
     steady (an h_stop row: every layer stopped within its ramp) and the first failing
     member's reason ('' when none); the simulated particle-steps (mobile grains x steps, all members),
     simulated tau of the longest-run member, wall time (s); `exact`: None, or the exact rows at the point
-    (`restitution_rows.RestitutionRows`: residuals, jacobian, separated, predicted)."""
+    (`restitution_rows.RestitutionRows`: residuals, jacobian, separated, predicted);
+    `per_seed`: None, or (n_seeds, n_rows) each seed's own value per row (its members'
+    V, an h_stop row's stop angle), whose mean is mean_vx: the piles of one seed share
+    its base at every row, so their deviations are correlated across rows (`secant`)."""
 
     point: dict
     mean_vx: np.ndarray
@@ -70,18 +73,20 @@ class Evaluation:
     tau: float
     wall_time: float
     exact: Optional[dict] = None
+    per_seed: Optional[np.ndarray] = None
 
     def to_dict(self) -> dict:
         return dict(point=dict(self.point), mean_vx=self.mean_vx.tolist(), sem=self.sem.tolist(),
                     steady=self.steady.tolist(), reasons=list(self.reasons), particle_steps=self.particle_steps,
-                    simulations=self.simulations, tau=self.tau, wall_time=self.wall_time, exact=self.exact)
+                    simulations=self.simulations, tau=self.tau, wall_time=self.wall_time, exact=self.exact,
+                    per_seed=None if self.per_seed is None else np.asarray(self.per_seed).tolist())
 
     @classmethod
     def from_dict(cls, d) -> "Evaluation":
         return cls({k: float(v) for k, v in d["point"].items()}, np.asarray(d["mean_vx"], float),
                    np.asarray(d["sem"], float), np.asarray(d["steady"], bool), tuple(d["reasons"]),
                    int(d["particle_steps"]), int(d["simulations"]), float(d["tau"]), float(d["wall_time"]),
-                   d.get("exact"))
+                   d.get("exact"), None if d.get("per_seed") is None else np.asarray(d["per_seed"], float))
 
 
 class ChuteModel:
@@ -206,7 +211,8 @@ class ChuteModel:
         sem = np.sqrt(np.maximum(spread, within) / k)
         ev = Evaluation({k: float(x) for k, x in point.items()}, v, sem, steady, tuple(reasons), int(particle_steps),
                         self.n_simulations,
-                        longest * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0)
+                        longest * float(np.asarray(self.members[0][0].params.dt)), time.perf_counter() - t0,
+                        per_seed=np.asarray(values, float).T)  # (a row's members are in seed order)
         return ev if self.stops is None else self.stops.extend(ev, point, progress)
 
     def _run(self, chutes, n_steps):

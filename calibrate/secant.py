@@ -17,6 +17,22 @@ r_t = V_t(p_k) - V_t^data and the information matrix F = sum_t w_t J_t J_t^T,
 (the Gauss-Newton step of the loss and the parameters' covariance from the errors of data
 and predictions; one parameter: step = -sum w b r / sum w b^2, sigma = 1/sqrt(sum w b^2)).
 
+F^-1 treats the rows' prediction errors as independent. They are not: a seed's pile (its
+rough base, `jaxdem.scenes.chute`) is the same at every angle of its height, so a pile
+that flows fast at one angle flows fast at the others (measured: experiments/results/
+pile_variance.md), and the errors do not average down over rows. With the seeds'
+values per row (`Evaluation.per_seed`, k >= 2 seeds), the error of the gradient
+g = J^T W r has two estimates: rows independent, A_rows = J^T W diag(sem^2) W J, and
+seeds as clusters (the cluster-robust estimate), A_seeds = J^T W C W J with C the
+covariance of the seeds' mean from their deviations, sum_j d_j d_j^T / (k (k - 1)). The
+covariance takes the larger in every direction: the sandwich
+
+    cov(p) = F^-1 (F + max(A_seeds - A_rows, 0)) F^-1 = F^-1 + F^-1 X F^-1,
+
+X the positive part of A_seeds - A_rows (its eigen-decomposition, negative eigenvalues
+dropped): equal to F^-1 when the seeds' deviations are no more correlated than the
+rows' errors allow. A_seeds from k seeds has k - 1 degrees of freedom.
+
 Exact rows (`Evaluation.exact`, e.g. `restitution_rows.RestitutionRows`): deterministic
 residuals e_i (already in units of their sigma) with their exact Jacobian E = de/dp at
 the evaluated point (automatic differentiation). They add to the same least squares,
@@ -134,6 +150,21 @@ def _planes(points, values, errors):
     return np.asarray(slopes), np.asarray(variances)
 
 
+def _pile_excess(ev, jac, w):
+    """What the seeds' correlation across rows adds to the information's inverse (P, P):
+    the part of A_seeds - A_rows that is positive (module text), zero without per-seed values."""
+    per_seed = ev.per_seed
+    if per_seed is None or len(per_seed) < 2:
+        return np.zeros((jac.shape[1], jac.shape[1]))
+    k = len(per_seed)
+    a = jac * w[:, None]                                        # (n, P): W J
+    dev = np.nan_to_num(per_seed - per_seed.mean(axis=0)) @ a   # (k, P): each seed's deviation of J^T W r
+    seeds = dev.T @ dev / (k * (k - 1))                         # J^T W C_seeds W J
+    rows = a.T @ (ev.sem[:, None] ** 2 * a)                     # J^T W diag(sem^2) W J
+    lam, vec = np.linalg.eigh(seeds - rows)
+    return (vec * np.maximum(lam, 0.0)) @ vec.T
+
+
 def _exact_step(e, jac_e, columns, fixed_change):
     """The exact rows' Gauss-Newton step over `columns` (bool (P,)), the other parameters
     changing by `fixed_change` (P,)."""
@@ -218,6 +249,7 @@ def secant_step(evaluations, target_vx, sigma=None, *, names=("mu",), probe=0.1,
     step = probe * (-vec[:, keep] @ ((vec[:, keep].T @ (probe * g)) / lam[keep]))
     if keep.all():
         cov = np.linalg.inv(info)
+        cov = cov + cov @ _pile_excess(last, jac, w) @ cov
         sigma_p = np.sqrt(np.diag(cov))
         inflation = np.diag(info) * np.diag(cov)
     else:  # (almost) no information along some direction: its combination is not moved

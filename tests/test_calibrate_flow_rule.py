@@ -136,6 +136,40 @@ def test_fit_of_data_that_do_not_depend_on_mu_is_never_converged():
     assert len(evs) == 5 and not p.converged and not p.identifiable["mu"]
 
 
+def _coverage(common, per_seed=True, k=8, trials=600, s_p=0.05, s_w=0.01, truth=0.55):
+    """Fraction of secant fits whose next point is within one sigma of the truth, on piles
+    (k seeds, four rows) whose offsets N(0, s_p) are one per seed at every row (`common`)
+    or one per seed and row, persisting over the evaluations (the same piles, warm-started),
+    plus window noise s_w; sems as `ChuteModel.evaluate` forms them."""
+    a, b = np.array([2.0, 3.0, 1.5, 2.5]), np.array([-2.0, -3.5, -1.0, -2.5])
+    rng = np.random.default_rng(3)
+    hits = 0
+    for _ in range(trials):
+        offset = rng.normal(0.0, s_p, (k, 1 if common else 4)) * np.ones((1, 4))
+        evs = []
+        for mu in (0.45, 0.5, 0.6):
+            v = a + b * mu + offset + rng.normal(0.0, s_w, (k, 4))
+            sem = np.sqrt(np.maximum(np.var(v, axis=0, ddof=1), s_w ** 2) / k)
+            evs.append(Evaluation({"mu": mu}, v.mean(axis=0), sem, np.ones(4, bool), ("",) * 4, 1, 4, 1.0, 0.0,
+                                  per_seed=v if per_seed else None))
+        p = secant_step(evs, a + b * truth, np.full(4, 1e-3), max_step=1.0)
+        hits += abs(p.next_point["mu"] - truth) <= p.sigma["mu"]
+    return hits / trials
+
+
+def test_sigma_covers_the_truth_when_a_seed_is_fast_at_every_row():
+    """A pile's offset shared by its rows does not average down over rows: sigma from
+    the seeds' deviations covers the truth about as often as one sigma of a t with k - 1
+    = 7 degrees of freedom does (0.65; binomial sd 0.02 over 600 fits), where the rows
+    taken as independent cover it 0.40 of the time; with offsets independent per row it
+    stays at the independent rows' coverage (no inflation)."""
+    assert 0.58 <= _coverage(common=True) <= 0.72
+    assert _coverage(common=True, per_seed=False) < 0.48
+    independent = _coverage(common=False)
+    assert 0.56 <= independent <= 0.72
+    assert abs(independent - _coverage(common=False, per_seed=False)) < 0.06
+
+
 # two coefficients: V_t = A_t + B_t mu + C_t mu_roll (C not parallel to B)
 C = np.array([-0.5, -3.0, -2.0])
 TWO = ("mu", "mu_roll")
@@ -424,6 +458,7 @@ def test_members_not_steady_run_further_windows_measured_on_the_last(monkeypatch
     last = {0: 1, 1: 2, 2: 3, 3: 2}
     values = {j: 10.0 * j + last[j] for j in range(4)}
     np.testing.assert_allclose(ev.mean_vx, [(values[0] + values[2]) / 2, (values[1] + values[3]) / 2])
+    np.testing.assert_allclose(ev.per_seed, [[values[0], values[1]], [values[2], values[3]]])  # (seeds, rows)
     assert ev.steady.tolist() == [False, True] and ev.reasons[0] == "seed 1: transient (why)"
     assert ev.particle_steps == 5 * (500 * 4 + 200 * 3 + 200)
     assert [m.flow_time for m in model.members[0]] == [500 * 0.5, 700 * 0.5, 900 * 0.5, 700 * 0.5]
@@ -706,6 +741,7 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
     rows = RestitutionRows(restitution, setup.material, settings["fit"], wall=settings["restitution_wall"])
     for ev in evaluations:
         assert rows(ev.point)["residuals"] == pytest.approx(ev.exact["residuals"], rel=1e-12)
+        assert ev.per_seed.shape == (1, 3) and ev.per_seed[0].tolist() == ev.mean_vx.tolist()  # flows, then stop
     # the same file as format 3 (before impacts on a wall: no restitution_wall setting) reads as
     # impacts of two spheres
     older = _as_older_format(out, tmp_path / "format3.h5", 3, lambda settings: settings.pop("restitution_wall"))
