@@ -73,7 +73,7 @@ def _target_keys(c):
 def earlier_targets(path, mu_true):
     """The targets of truth `mu_true` from an earlier results file of this script with the
     same chutes and target runs (`_target_keys`): (FlowRuleTargets, steady, reasons,
-    particle-steps), or None when it has none."""
+    particle-steps, per-seed values or None), or None when it has none."""
     with open(path) as f:
         saved = json.load(f)
     if json.loads(json.dumps(_target_keys(saved["config"]))) != json.loads(json.dumps(_target_keys(CONFIG))):
@@ -81,7 +81,7 @@ def earlier_targets(path, mu_true):
     for r in saved["results"]:
         if r["mu_true"] == mu_true:
             t = r["targets"]
-            return _saved_targets(r), t["steady"], t["reasons"], r["target_particle_steps"]
+            return _saved_targets(r), t["steady"], t["reasons"], r["target_particle_steps"], t.get("per_seed")
     return None
 
 
@@ -114,11 +114,12 @@ def recover(mu_true, log, save, path, targets_from=None, earlier_result=None):
         return _resume(earlier_result, log, save, path, t0)
     earlier = targets_from and earlier_targets(targets_from, mu_true)
     if earlier:
-        targets, steady, reasons, target_particle_steps = earlier
+        targets, steady, reasons, target_particle_steps, per_seed = earlier
         log(f"targets at mu = {mu_true} from {targets_from}")
     else:
         targets, truth_ev, truth_model = synthetic_targets(mu_true)
         steady, reasons = truth_ev.steady.tolist(), list(truth_ev.reasons)
+        per_seed = truth_ev.per_seed.tolist()
         target_particle_steps = truth_model.settle_particle_steps + truth_ev.particle_steps
     log(f"targets at mu = {mu_true}: V = {np.round(targets.mean_vx, 4).tolist()} +- "
         f"{np.round(targets.sigma, 4).tolist()}, steady {steady} ({time.perf_counter() - t0:.0f} s)")
@@ -126,7 +127,7 @@ def recover(mu_true, log, save, path, targets_from=None, earlier_result=None):
     result = dict(mu_true=mu_true, complete=False,
                   targets=dict(theta_deg=targets.theta_deg.tolist(), h=targets.h.tolist(),
                                mean_vx=targets.mean_vx.tolist(), sigma=targets.sigma.tolist(),
-                               steady=steady, reasons=reasons),
+                               steady=steady, reasons=reasons, per_seed=per_seed),
                   targets_from=targets_from if earlier else None, target_particle_steps=target_particle_steps,
                   iterations=[])
     save(result)
@@ -182,7 +183,7 @@ def _fit(result, targets, setup, model, history, log, save, path, t0):
         ev = evs[-1]
         result["iterations"].append(dict(
             iteration=len(evs), mu=ev.point["mu"], loss=p.loss, steady=int(ev.steady.sum()),
-            mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), next_mu=p.next_point["mu"],
+            mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), per_seed=ev.per_seed.tolist(), next_mu=p.next_point["mu"],
             step=p.step and p.step["mu"], sigma_mu=p.sigma and p.sigma["mu"], reason=p.reason,
             wall_s=ev.wall_time, particle_steps=ev.particle_steps))
         result.update(summary(evs, p))
@@ -207,7 +208,8 @@ def fit_piles_at_truth(result, log):
     t = result["targets"]
     _, ev, model = synthetic_targets(result["mu_true"], FIT_SEEDS)
     z = (ev.mean_vx - np.asarray(t["mean_vx"])) / np.sqrt(ev.sem ** 2 + np.asarray(t["sigma"]) ** 2)
-    out = dict(mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), steady=ev.steady.tolist(), z=z.tolist(),
+    out = dict(mean_vx=ev.mean_vx.tolist(), sem=ev.sem.tolist(), per_seed=ev.per_seed.tolist(),
+               steady=ev.steady.tolist(), z=z.tolist(),
                chi2_per_row=float(np.mean(z ** 2)), particle_steps=model.settle_particle_steps + ev.particle_steps,
                wall_s=time.perf_counter() - t0)
     log(f"fit piles at mu = {result['mu_true']:g}: V = {np.round(ev.mean_vx, 4).tolist()} +- "
