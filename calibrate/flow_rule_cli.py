@@ -407,7 +407,8 @@ def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dic
     losses = [secant_step(evaluations[:k + 1], values, errors, signs=signs, **_step_options(settings)).loss
               for k in range(len(evaluations))]
     per_name = lambda d: {n: None if d is None else d[n] for n in names}
-    return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", iterations=len(evaluations),
+    return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", seeds=list(model.setup.seeds),
+                iterations=len(evaluations),
                 simulations=sum(e.simulations for e in evaluations),
                 particle_steps=model.total_settle_particle_steps + sum(e.particle_steps for e in evaluations),
                 loss_history=losses, **{f"{n}_history": [e.point[n] for e in evaluations] for n in names},
@@ -432,7 +433,11 @@ def _report(args, summary, path):
         return
     for name in summary["fit"]:
         u = summary["uncertainty"][name]
-        print(f"{name} = {summary[name]:.6g}" + (f" +- {u:.2g}" if u is not None else " (no error: not identifiable)"))
+        k = len(summary["seeds"])
+        basis = (f"{k} seeds' piles: {k - 1} degree{'s' * (k > 2)} of freedom" if k > 1 else
+                 "one seed's piles: their window noise only, the spread between piles not measured")
+        print(f"{name} = {summary[name]:.6g}" + (f" +- {u:.2g} (one standard error; {basis})" if u is not None
+                                                 else " (no error: not identifiable)"))
     print(f"{'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']}")
     n = summary["iterations"]
     print(f"{n} iteration{'' if n == 1 else 's'}, {summary['simulations']} simulations, "

@@ -170,6 +170,18 @@ def test_sigma_covers_the_truth_when_a_seed_is_fast_at_every_row():
     assert abs(independent - _coverage(common=False, per_seed=False)) < 0.06
 
 
+@pytest.mark.parametrize("seeds, basis", [([0, 1], "2 seeds' piles: 1 degree of freedom"),
+                                          ([0, 1, 2], "3 seeds' piles: 2 degrees of freedom"),
+                                          ([4], "one seed's piles: their window noise only")])
+def test_printed_error_says_how_many_seeds_it_rests_on(capsys, seeds, basis):
+    import argparse
+    from calibrate.flow_rule_cli import _report
+    summary = dict(mu=0.61, fit=["mu"], seeds=seeds, uncertainty={"mu": 0.05}, converged=True, reason="why",
+                   iterations=3, simulations=6, particle_steps=1e6, wall_time=1.0, predicted=[])
+    _report(argparse.Namespace(plot=False, json=False), summary, "fit.h5")
+    assert f"mu = 0.61 +- 0.05 (one standard error; {basis}" in capsys.readouterr().out
+
+
 # two coefficients: V_t = A_t + B_t mu + C_t mu_roll (C not parallel to B)
 C = np.array([-0.5, -3.0, -2.0])
 TWO = ("mu", "mu_roll")
