@@ -20,7 +20,7 @@ and predictions; one parameter: step = -sum w b r / sum w b^2, sigma = 1/sqrt(su
 F^-1 treats the rows' prediction errors as independent. They are not: a seed's pile (its
 rough base, `jaxdem.scenes.chute`) is the same at every angle of its height, so a pile
 that flows fast at one angle flows fast at the others (measured: experiments/results/
-pile_variance.md), and the errors do not average down over rows. With the seeds'
+pile_variance.md, pile_variance_angles.md), and the errors do not average down over rows. With the seeds'
 values per row (`Evaluation.per_seed`, k >= 2 seeds), the error of the gradient
 g = J^T W r has two estimates: rows independent, A_rows = J^T W diag(sem^2) W J, and
 seeds as clusters (the cluster-robust estimate), A_seeds = J^T W C W J with C the

@@ -16,10 +16,17 @@ the window means of the mean x velocity; from them
 
     python experiments/pile_variance.py [--bases 10 11 0 --fills 10 0] [--theta 26 --height 10 --mu 0.7]
         [--box 20 10] [--windows 3] [--name pile_variance]
+    python experiments/pile_variance.py --angles NAME [NAME ...] [--name pile_variance_angles]
+
+`--angles` reads runs of this script (results NAME.json) with the same bases at other
+angles and tabulates each base's offset from its angle's mean of bases (fills averaged):
+whether a base that is fast at one angle is fast at the others (its offset shared by
+the rows of a fit), with the correlation of the offsets between each pair of angles.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -101,6 +108,41 @@ def markdown(r, machine, command):
     return "\n".join(L)
 
 
+def angles(names, name):
+    """The `--angles` table of runs `names` (module text)."""
+    runs = []
+    for n in names:
+        path = H.results_path(n + ".json")
+        if not os.path.exists(path):
+            raise SystemExit(f"--angles: no results {path} (a run of this script's --name {n})")
+        with open(path) as f:
+            runs.append(json.load(f)["result"])
+    bases = runs[0]["bases"]
+    if any(r["bases"] != bases for r in runs):
+        raise SystemExit(f"--angles: the runs' bases differ ({[r['bases'] for r in runs]}): "
+                         "give runs of the same bases")
+    runs.sort(key=lambda r: r["theta"])
+    means = np.asarray([np.mean(r["analysis"]["pile_v"], axis=1) for r in runs])  # (angles, bases)
+    offset = means - means.mean(axis=1, keepdims=True)
+    rows = [[str(b)] + [f"{means[a, i]:.3f} ({offset[a, i]:+.3f}, {100 * offset[a, i] / means[a].mean():+.1f}%)"
+                        for a in range(len(runs))] for i, b in enumerate(bases)]
+    noise = [r["analysis"].get("base_spread_from_noise", r["analysis"]["pile_v_error"]) for r in runs]
+    L = ["# A base's offset at each angle (experiments/pile_variance.py --angles)", "",
+         f"Produced by `python experiments/pile_variance.py --angles {' '.join(names)}"
+         + (f" --name {name}`" if name != "pile_variance_angles" else "`") + f" from {', '.join(names)}.", "",
+         "Per base: its V (mean of its piles, d/tau) and its offset from the angle's mean over the bases.", ""]
+    L += H.table(["base seed"] + [f"{r['theta']:g} deg" for r in runs], rows)
+    L += ["", "- noise of a base's mean from the windows alone: "
+          + ", ".join(f"{x:.3f} at {r['theta']:g} deg" for x, r in zip(noise, runs))]
+    for a in range(len(runs)):
+        for b in range(a + 1, len(runs)):
+            c = float(np.corrcoef(offset[a], offset[b])[0, 1])
+            L.append(f"- correlation of the offsets, {runs[a]['theta']:g} and {runs[b]['theta']:g} deg: {c:+.2f} "
+                     f"({len(bases)} bases)")
+    L.append("")
+    print(H.write_text(H.results_path(name + ".md"), "\n".join(L)))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bases", type=int, nargs="+", default=[10, 11, 0])
@@ -110,8 +152,13 @@ def main():
     ap.add_argument("--mu", type=float, default=0.7)
     ap.add_argument("--box", type=float, nargs=2, default=[20.0, 10.0], metavar=("LX", "LY"))
     ap.add_argument("--windows", type=int, default=3)
-    ap.add_argument("--name", default="pile_variance")
+    ap.add_argument("--name", default=None, help="results stem (default pile_variance, with --angles "
+                                                  "pile_variance_angles)")
+    ap.add_argument("--angles", nargs="+", metavar="NAME", help="tabulate earlier runs' bases over their angles")
     args = ap.parse_args()
+    if args.angles:
+        return angles(args.angles, args.name or "pile_variance_angles")
+    args.name = args.name or "pile_variance"
     if args.windows < 2:
         raise SystemExit(f"--windows must be >= 2 (the window noise needs two), got {args.windows}")
     if min(args.bases + args.fills) < 0:
