@@ -42,7 +42,8 @@ Base = Literal["rough", "ordered", "smooth"]
 class ChuteConfig:
     """Geometry of a chute (lengths in d, angle in degrees). `seed` draws the fill (grain
     positions and diameters) and, unless `base_seed` is given, the rough base; a fixed
-    `base_seed` gives piles of different seeds the same base surface."""
+    `base_seed` gives piles of different seeds the same base surface (rough bases only:
+    the ordered and smooth ones do not depend on a seed)."""
 
     theta: float = 24.0
     height: float = 20.0
