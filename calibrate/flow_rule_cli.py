@@ -431,11 +431,11 @@ def _report(args, summary, path):
     if args.json:
         print(json.dumps(out))
         return
+    k = len(summary["seeds"])
+    basis = (f"{k} seeds' piles: {k - 1} degree{'s' * (k > 2)} of freedom" if k > 1 else
+             "one seed's piles: their window noise only, the spread between piles not measured")
     for name in summary["fit"]:
         u = summary["uncertainty"][name]
-        k = len(summary["seeds"])
-        basis = (f"{k} seeds' piles: {k - 1} degree{'s' * (k > 2)} of freedom" if k > 1 else
-                 "one seed's piles: their window noise only, the spread between piles not measured")
         print(f"{name} = {summary[name]:.6g}" + (f" +- {u:.2g} (one standard error; {basis})" if u is not None
                                                  else " (no error: not identifiable)"))
     print(f"{'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']}")

@@ -158,7 +158,7 @@ def _pile_excess(ev, jac, w):
         return np.zeros((jac.shape[1], jac.shape[1]))
     k = len(per_seed)
     a = jac * w[:, None]                                        # (n, P): W J
-    dev = np.nan_to_num(per_seed - per_seed.mean(axis=0)) @ a   # (k, P): each seed's deviation of J^T W r
+    dev = (per_seed - per_seed.mean(axis=0)) @ a                # (k, P): each seed's deviation of J^T W r
     seeds = dev.T @ dev / (k * (k - 1))                         # J^T W C_seeds W J
     rows = a.T @ (ev.sem[:, None] ** 2 * a)                     # J^T W diag(sem^2) W J
     lam, vec = np.linalg.eigh(seeds - rows)

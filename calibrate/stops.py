@@ -84,8 +84,8 @@ class StopModel(ChuteModel):
         """`ev` (the flow rows at `point`) with the h_stop rows' stop angles appended."""
         t0 = time.perf_counter()
         theta, sem, stopped, reasons, steps, per_seed = self.measure(point, progress)
-        per_seed = None if ev.per_seed is None else np.concatenate([ev.per_seed, np.asarray(per_seed, float).T], axis=1)
-        return dataclasses.replace(ev, mean_vx=np.concatenate([ev.mean_vx, theta]), per_seed=per_seed,
+        return dataclasses.replace(ev, mean_vx=np.concatenate([ev.mean_vx, theta]),
+                                   per_seed=np.concatenate([ev.per_seed, np.asarray(per_seed, float).T], axis=1),
                                    sem=np.concatenate([ev.sem, sem]), steady=np.concatenate([ev.steady, stopped]),
                                    reasons=ev.reasons + reasons, particle_steps=ev.particle_steps + steps,
                                    simulations=ev.simulations, wall_time=ev.wall_time + time.perf_counter() - t0)
