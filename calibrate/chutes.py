@@ -135,7 +135,8 @@ class ChuteModel:
                 if progress is not None:
                     progress(f"building the pile h = {h:g} d, seed {seed}{cls.LABEL}")
                 config = CH.ChuteConfig(theta=cls.start_angle(setup, angles_h[0]), height=h, lx=setup.lx,
-                                        ly=setup.ly, base=setup.base, polydispersity=setup.polydispersity, seed=seed)
+                                        ly=setup.ly, base=setup.base, polydispersity=setup.polydispersity, seed=seed,
+                                        base_seed=setup.base_seed)
                 pile = CH.build(config, **material, settle_steps=setup.settle_steps)
                 settle += pile.settle_steps * int(np.asarray(pile.state.position).shape[0])
                 piles.append(pile)

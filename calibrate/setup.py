@@ -69,7 +69,8 @@ def material_names(setup: ImpactSetup) -> tuple:
 @dataclasses.dataclass(frozen=True)
 class ChuteSetup:
     """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
-    seeds, the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
+    seeds (each draws its pile's fill and, unless `base_seed` is given, its rough base:
+    `jaxdem.scenes.chute.ChuteConfig`), the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
     a fit's start point overrides the fitted ones), the run lengths in steps (multiples of
     sample_every), the further averaging windows a member not steady at the end of an
     evaluation runs at most (`max_extensions`; `chutes.ChuteModel.evaluate`), and the
@@ -81,6 +82,7 @@ class ChuteSetup:
     base: str = "rough"
     polydispersity: float = 0.0
     seeds: tuple = (0, 1)
+    base_seed: Optional[int] = None
     material: dict = dataclasses.field(default_factory=dict)
     settle_steps: int = 100_000
     develop_steps: int = 200_000

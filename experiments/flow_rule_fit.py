@@ -34,7 +34,8 @@ CONFIG = dict(lx=10.0, ly=5.0, base="rough", polydispersity=0.15, heights=(10.0,
               material=dict(k_n=2e4, gamma_n=50.0, dt=6.25e-4, normal="hooke"),  # flow_rule_gradients' grain
               settle_steps=100_000, develop_steps=96_000, relax_steps=24_000, average_steps=48_000,
               sample_every=800, start=0.5, max_iterations=7, probe=0.1, max_step=0.2, max_extensions=0,
-              target_develop_steps=320_000)  # 200 tau: 10 flow times h/V for V >= 0.5 (the steady verdict)
+              target_develop_steps=320_000,  # 200 tau: 10 flow times h/V for V >= 0.5 (the steady verdict)
+              base_seed=None)  # None: each seed its own rough base; an integer: every pile (data and fit) on that one
 TARGET_SEEDS = (10, 11)
 FIT_SEEDS = (0, 1)
 
@@ -43,7 +44,8 @@ def _setup(seeds, develop_steps):
     from calibrate.setup import ChuteSetup
     c = CONFIG
     return ChuteSetup(lx=c["lx"], ly=c["ly"], base=c["base"], polydispersity=c["polydispersity"], seeds=seeds,
-                      material=dict(c["material"]), settle_steps=c["settle_steps"], develop_steps=develop_steps,
+                      base_seed=c["base_seed"], material=dict(c["material"]), settle_steps=c["settle_steps"],
+                      develop_steps=develop_steps,
                       relax_steps=c["relax_steps"], average_steps=c["average_steps"], sample_every=c["sample_every"],
                       max_extensions=c["max_extensions"])
 
@@ -66,8 +68,8 @@ def synthetic_targets(mu, seeds=TARGET_SEEDS):
 
 def _target_keys(c):
     """What the targets depend on (not the fit's run lengths, extensions or iterations)."""
-    return {k: c[k] for k in ("lx", "ly", "base", "polydispersity", "heights", "thetas", "material", "settle_steps",
-                              "average_steps", "sample_every", "target_develop_steps")}
+    return {k: c.get(k) for k in ("lx", "ly", "base", "polydispersity", "heights", "thetas", "material",
+                                  "settle_steps", "average_steps", "sample_every", "target_develop_steps", "base_seed")}
 
 
 def earlier_targets(path, mu_true):
@@ -245,7 +247,9 @@ def markdown(results, machine, c, command):
              f"h = {', '.join(f'{h:g}' for h in c['heights'])} d, theta = "
              f"{', '.join(f'{t:g}' for t in c['thetas'])} deg; k_n = {c['material']['k_n']:g}, gamma_n = "
              f"{c['material']['gamma_n']:g}, dt = {c['material']['dt']:g}. Targets from seeds {TARGET_SEEDS}, "
-             f"({c['target_develop_steps']} + {c['average_steps']} steps), the fit on seeds {FIT_SEEDS}; "
+             f"({c['target_develop_steps']} + {c['average_steps']} steps), the fit on seeds {FIT_SEEDS}"
+             + (f", every pile on the rough base of seed {c['base_seed']} (the fills differ)" if c.get("base_seed")
+                is not None else " (each seed its own base)") + "; "
              f"first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
              f"later ones {c['relax_steps']} + {c['average_steps']} (warm start)"
              + (f", a member not steady runs up to {c['max_extensions']} further windows of {c['average_steps']} "
@@ -296,6 +300,9 @@ def main():
                     help=f"the targets' angles (default {' '.join(f'{t:g}' for t in CONFIG['thetas'])})")
     ap.add_argument("--heights", type=float, nargs="+", default=list(CONFIG["heights"]), metavar="H",
                     help=f"the targets' layers in d (default {' '.join(f'{h:g}' for h in CONFIG['heights'])})")
+    ap.add_argument("--base-seed", type=int, default=None, metavar="B",
+                    help="every pile, the data's and the fit's, on the rough base of seed B (ChuteSetup.base_seed); "
+                         "default: each seed its own base")
     ap.add_argument("--resume", action="store_true",
                     help="continue the stopped run of this --name (its results and run files) with the same options")
     ap.add_argument("--at-truth", action="store_true",
@@ -311,6 +318,8 @@ def main():
         ap.error(f"--thetas: every angle must be in (0, 90) deg, got {args.thetas}")
     if not all(h > 0 for h in args.heights):
         ap.error(f"--heights: every thickness must be > 0 d, got {args.heights}")
+    if args.base_seed is not None and args.base_seed < 0:
+        ap.error(f"--base-seed must be an integer >= 0, got {args.base_seed}")
     if args.resume and args.targets_from:
         ap.error("--resume continues a run with its own targets: drop --targets-from")
     json_path, md_path = H.results_path(args.name + ".json"), H.results_path(args.name + ".md")
@@ -323,7 +332,8 @@ def main():
         return
     command = "python experiments/flow_rule_fit.py " + shlex.join(sys.argv[1:])  # as run
     CONFIG.update(lx=args.box[0], ly=args.box[1], max_extensions=args.max_extensions,
-                  max_iterations=args.max_iterations, thetas=tuple(args.thetas), heights=tuple(args.heights))
+                  max_iterations=args.max_iterations, thetas=tuple(args.thetas), heights=tuple(args.heights),
+                  base_seed=args.base_seed)
     if args.targets_from and os.path.abspath(args.targets_from) == os.path.abspath(json_path):
         ap.error("--targets-from must not be this run's own results file (--name): it is rewritten")
     stopped = _stopped_run(json_path, args) if args.resume else {}
@@ -368,7 +378,8 @@ def _stopped_run(json_path, args):
         raise SystemExit(f"--resume: no results file {json_path} (--name {args.name}) to continue")
     with open(json_path) as f:
         saved = json.load(f)
-    same = lambda c: json.loads(json.dumps({k: v for k, v in c.items() if k != "max_iterations"}))
+    same = lambda c: json.loads(json.dumps({"base_seed": None,  # (runs from before the option: None)
+                                            **{k: v for k, v in c.items() if k != "max_iterations"}}))
     if same(saved["config"]) != same(CONFIG):
         diff = sorted(k for k in CONFIG if same(saved["config"]).get(k) != same(CONFIG).get(k))
         raise SystemExit(f"--resume: {json_path} was run with other options ({', '.join(diff)} differ): "
