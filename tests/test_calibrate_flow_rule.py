@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -758,3 +759,29 @@ def test_cli_fits_rolling_friction_and_gamma_n_beside_friction(capsys, tmp_path)
     # impacts of two spheres
     older = _as_older_format(out, tmp_path / "format3.h5", 3, lambda settings: settings.pop("restitution_wall"))
     assert fitfile.read(older)[0]["restitution_wall"] is False
+
+
+def test_setup_base_seed_puts_every_seed_on_one_base_and_survives_the_run_file():
+    """ChuteSetup.base_seed: the members of both seeds share every base grain (and differ in
+    the fill); it round-trips through the run file's JSON, and a setup stored before the
+    field existed reads back as None (each seed its own base)."""
+    from calibrate.setup import ChuteSetup
+    targets = FlowRuleTargets([24.0], [7.0], np.ones(1))
+    kw = dict(lx=4.0, ly=4.0, seeds=(0, 1), polydispersity=0.1, material=dict(k_n=2e5, dt=2e-4), settle_steps=0)
+
+    def members(setup):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # no settling steps: not settled, on purpose
+            m = CM.ChuteModel.build(targets, setup, {"mu": 0.5}).members[0]
+        return [(np.asarray(c.state.position)[np.asarray(c.state.frozen)],
+                 np.asarray(c.state.position)[~np.asarray(c.state.frozen)]) for c in m]
+    (base0, fill0), (base1, fill1) = members(ChuteSetup(base_seed=7, **kw))
+    np.testing.assert_array_equal(base0, base1)
+    assert np.abs(fill0 - fill1).max() > 0.1
+    (own0, _), (own1, _) = members(ChuteSetup(**kw))
+    assert own0.shape == own1.shape and np.abs(own0 - own1).max() > 0.1  # default: each seed its own base
+    setup = ChuteSetup(base_seed=7, **kw)
+    assert ChuteSetup.from_json(setup.to_json()) == setup
+    old = json.loads(setup.to_json())
+    del old["base_seed"]
+    assert ChuteSetup.from_json(json.dumps(old)).base_seed is None
