@@ -380,8 +380,11 @@ def target_vector(targets):
 
 def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dict:
     """The --json object (keys are a contract): each fitted name's last value and its
-    `<name>_history`, and per name `uncertainty` (None unless identifiable),
-    `identifiable`, `slope`, `slope_error` (None where the flows did not measure it);
+    `<name>_history`, and per name `uncertainty` (None unless identifiable) and
+    `interval_95` (None unless identifiable and two seeds or more: value -+ t95(dof)
+    uncertainty, Student's t with `uncertainty_dof` = seeds - 1 degrees of freedom, the
+    piles the error rests on), `identifiable`, `slope`, `slope_error` (None where the
+    flows did not measure it);
     with restitution rows `predicted_restitution` (one row per impact); with h_stop rows
     `predicted_h_stop` (one per row: theta_deg, h_stop, theta_stop, sem, stopped, reason)."""
     last = evaluations[-1]
@@ -402,18 +405,24 @@ def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dic
                                                 last.sem[n:], last.steady[n:], last.reasons[n:])]
     cold = model.total_settle_particle_steps + evaluations[0].particle_steps
     warm = evaluations[1].particle_steps if len(evaluations) > 1 else None
+    from jaxdem.analysis.statistics import t95
+
     from .secant import secant_step
     values, errors, signs = target_vector(targets)
     losses = [secant_step(evaluations[:k + 1], values, errors, signs=signs, **_step_options(settings)).loss
               for k in range(len(evaluations))]
     per_name = lambda d: {n: None if d is None else d[n] for n in names}
+    uncertainty = {n: proposal.sigma[n] if proposal.identifiable[n] else None for n in names}
+    dof = len(model.setup.seeds) - 1 or None
+    interval = {n: None if uncertainty[n] is None or dof is None else
+                [last.point[n] - t95(dof) * uncertainty[n], last.point[n] + t95(dof) * uncertainty[n]] for n in names}
     return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", seeds=list(model.setup.seeds),
                 iterations=len(evaluations),
                 simulations=sum(e.simulations for e in evaluations),
                 particle_steps=model.total_settle_particle_steps + sum(e.particle_steps for e in evaluations),
                 loss_history=losses, **{f"{n}_history": [e.point[n] for e in evaluations] for n in names},
                 predicted=predicted,
-                uncertainty={n: proposal.sigma[n] if proposal.identifiable[n] else None for n in names},
+                uncertainty=uncertainty, uncertainty_dof=dof, interval_95=interval,
                 identifiable=dict(proposal.identifiable), slope=per_name(proposal.slope),
                 slope_error=per_name(proposal.slope_error), converged=proposal.converged, reason=proposal.reason,
                 warm_start=dict(cold_particle_steps=cold, warm_particle_steps=warm,
@@ -435,9 +444,10 @@ def _report(args, summary, path):
     basis = (f"{k} seeds' piles: {k - 1} degree{'s' * (k > 2)} of freedom" if k > 1 else
              "one seed's piles: their window noise only, the spread between piles not measured")
     for name in summary["fit"]:
-        u = summary["uncertainty"][name]
+        u, band = summary["uncertainty"][name], summary.get("interval_95", {}).get(name)
         print(f"{name} = {summary[name]:.6g}" + (f" +- {u:.2g} (one standard error; {basis})" if u is not None
-                                                 else " (no error: not identifiable)"))
+                                                 else " (no error: not identifiable)")
+              + ("" if band is None else f"; 95% interval {band[0]:.3g} to {band[1]:.3g} (Student's t)"))
     print(f"{'converged' if summary['converged'] else 'NOT converged'}: {summary['reason']}")
     n = summary["iterations"]
     print(f"{n} iteration{'' if n == 1 else 's'}, {summary['simulations']} simulations, "

@@ -20,6 +20,7 @@ from calibrate import chutes as CM
 from calibrate.chutes import Evaluation
 from calibrate.secant import MAX_VARIANCE_INFLATION, fit, secant_step
 from calibrate.targets import FlowRuleTargets, TargetError
+from jaxdem.analysis.statistics import t95
 from jaxdem.app.cli import main
 
 
@@ -137,8 +138,8 @@ def test_fit_of_data_that_do_not_depend_on_mu_is_never_converged():
     assert len(evs) == 5 and not p.converged and not p.identifiable["mu"]
 
 
-def _coverage(common, per_seed=True, k=8, trials=600, s_p=0.05, s_w=0.01, truth=0.55):
-    """Fraction of secant fits whose next point is within one sigma of the truth, on piles
+def _coverage(common, per_seed=True, k=8, trials=600, s_p=0.05, s_w=0.01, truth=0.55, width=1.0):
+    """Fraction of secant fits whose next point is within `width` sigma of the truth, on piles
     (k seeds, four rows) whose offsets N(0, s_p) are one per seed at every row (`common`)
     or one per seed and row, persisting over the evaluations (the same piles, warm-started),
     plus window noise s_w; sems as `ChuteModel.evaluate` forms them."""
@@ -154,7 +155,7 @@ def _coverage(common, per_seed=True, k=8, trials=600, s_p=0.05, s_w=0.01, truth=
             evs.append(Evaluation({"mu": mu}, v.mean(axis=0), sem, np.ones(4, bool), ("",) * 4, 1, 4, 1.0, 0.0,
                                   per_seed=v if per_seed else None))
         p = secant_step(evs, a + b * truth, np.full(4, 1e-3), max_step=1.0)
-        hits += abs(p.next_point["mu"] - truth) <= p.sigma["mu"]
+        hits += abs(p.next_point["mu"] - truth) <= width * p.sigma["mu"]
     return hits / trials
 
 
@@ -177,10 +178,45 @@ def test_sigma_covers_the_truth_when_a_seed_is_fast_at_every_row():
 def test_printed_error_says_how_many_seeds_it_rests_on(capsys, seeds, basis):
     import argparse
     from calibrate.flow_rule_cli import _report
-    summary = dict(mu=0.61, fit=["mu"], seeds=seeds, uncertainty={"mu": 0.05}, converged=True, reason="why",
-                   iterations=3, simulations=6, particle_steps=1e6, wall_time=1.0, predicted=[])
+    band = [0.61 - 0.05 * t95(len(seeds) - 1), 0.61 + 0.05 * t95(len(seeds) - 1)] if len(seeds) > 1 else None
+    summary = dict(mu=0.61, fit=["mu"], seeds=seeds, uncertainty={"mu": 0.05}, interval_95={"mu": band},
+                   converged=True, reason="why", iterations=3, simulations=6, particle_steps=1e6, wall_time=1.0,
+                   predicted=[])
     _report(argparse.Namespace(plot=False, json=False), summary, "fit.h5")
-    assert f"mu = 0.61 +- 0.05 (one standard error; {basis}" in capsys.readouterr().out
+    line = capsys.readouterr().out.splitlines()[0]
+    assert line.startswith(f"mu = 0.61 +- 0.05 (one standard error; {basis}")
+    assert ("95% interval" in line) == (band is not None)
+    if band is not None:
+        assert line.endswith(f"; 95% interval {band[0]:.3g} to {band[1]:.3g} (Student's t)")
+
+
+def test_interval_95_is_students_t_on_the_seeds_degrees_of_freedom():
+    """`calibrate flow-rule`'s interval_95: the last point -+ t95(seeds - 1) sigma (12.71 for
+    2 seeds, 4.303 for 3); none for one seed (the spread between piles not measured) or
+    where the coefficient is not identifiable. On the offset model above (one offset per
+    seed at every row) the t interval covers the truth at least at its 95% (binomial sd
+    0.009; measured 0.98 with 2 seeds, 0.95 with 8), where 1.96 sigma covers 0.66 of the
+    time with 2 seeds."""
+    from types import SimpleNamespace
+
+    from calibrate.flow_rule_cli import summarize
+    targets = FlowRuleTargets([23.0, 24.0, 25.0], [10.0, 10.0, 10.0], A + B * 0.42, np.full(3, 0.01))
+    settings = dict(fit=["mu"], start={"mu": 0.3}, probe={"mu": 0.1}, max_step={"mu": 0.2},
+                    bounds={"mu": [0.02, 2.0]}, memory=3)
+    evs = [_ev(0.3, A + B * 0.3, 0.02), _ev(0.5, A + B * 0.5, 0.02)]
+    flat = [_ev(0.3, A, 0.5), _ev(0.4, A + 0.01, 0.5)]
+    for seeds, t in (((0, 1), 12.71), ((0, 1, 2), 4.303), ((4,), None)):
+        model = SimpleNamespace(setup=SimpleNamespace(seeds=seeds), total_settle_particle_steps=0)
+        p = secant_step(evs, targets.mean_vx, targets.sigma, names=("mu",), probe=0.1, max_step=0.2, memory=3)
+        s = summarize(targets, model, evs, p, settings)
+        u = s["uncertainty"]["mu"]
+        assert u == p.sigma["mu"] > 0 and s["uncertainty_dof"] == (None if t is None else len(seeds) - 1)
+        assert s["interval_95"]["mu"] == (None if t is None else pytest.approx([0.5 - t * u, 0.5 + t * u]))
+        p = secant_step(flat, A, names=("mu",), memory=3)
+        assert summarize(targets, model, flat, p, settings)["interval_95"] == {"mu": None}
+    assert _coverage(common=True, k=2, width=12.71) >= 0.93
+    assert 0.92 <= _coverage(common=True, k=8, width=2.365) <= 0.98
+    assert _coverage(common=True, k=2, width=1.96) < 0.75
 
 
 # two coefficients: V_t = A_t + B_t mu + C_t mu_roll (C not parallel to B)
@@ -527,9 +563,10 @@ def test_interrupted_fit_resumed_equals_the_uninterrupted_fit(capsys, tmp_path, 
     ref = json.loads(out.strip().splitlines()[-1])
     assert ref["iterations"] == 2 and ref["simulations"] == 8 and len(ref["loss_history"]) == 2
     assert set(ref) >= {"mu", "iterations", "simulations", "particle_steps", "loss_history", "predicted",
-                        "uncertainty", "converged"}
+                        "uncertainty", "uncertainty_dof", "interval_95", "converged"}
     assert not ref["converged"] and not ref["predicted"][0]["steady"]  # 0.4 tau of flow: never steady
     assert (ref["uncertainty"]["mu"] is None) == (not ref["identifiable"]["mu"])
+    assert ref["uncertainty_dof"] == 1 and (ref["interval_95"]["mu"] is None) == (ref["uncertainty"]["mu"] is None)
 
     part = str(tmp_path / "part.h5")
     rc, out, err = _interrupted(capsys, monkeypatch, ["calibrate", "flow-rule", "--data", data, *TINY,
