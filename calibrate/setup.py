@@ -70,8 +70,9 @@ def material_names(setup: ImpactSetup) -> tuple:
 class ChuteSetup:
     """What every member shares: geometry (lx, ly in d, base, polydispersity), the pile
     seeds (each draws its pile's fill and, unless `base_seed` is given, its rough base:
-    `jaxdem.scenes.chute.ChuteConfig`), the contact law (`material`: `jaxdem.scenes.chute.build`'s keyword arguments;
-    a fit's start point overrides the fitted ones), the run lengths in steps (multiples of
+    `jaxdem.scenes.chute.ChuteConfig`), the contact law (`material`:
+    `jaxdem.scenes.chute.build`'s keyword arguments; a fit's start point overrides the
+    fitted ones), the run lengths in steps (multiples of
     sample_every), the further averaging windows a member not steady at the end of an
     evaluation runs at most (`max_extensions`; `chutes.ChuteModel.evaluate`), and the
     h_stop rows' ramp (`stops`): it starts `stop_margin` degrees above the row's angle and

@@ -12,10 +12,11 @@ fit's run file (`calibrate.fitfile`: evaluations and the piles' warm states) is 
 experiments/results/cache/flow_rule_fit/, and `--resume` continues a stopped run from its
 results and run files (losing at most the iteration in flight). `--at-truth` also runs the
 fit's piles at the truth by the targets' protocol: the offset of the data from the best fit
-the fit's piles allow (chi2 per row about 1 when the piles' errors cover it).
+the fit's piles allow (chi2 per row about 1 when the piles' errors cover it). `--base-seed`
+puts every pile, the data's and the fit's, on one rough base (their fills still differ).
 
     python experiments/flow_rule_fit.py [--truths 0.3 0.7] [--box 20 10 --name flow_rule_fit_20x10]
-        [--thetas 24 25 26] [--heights 10] [--resume] [--at-truth]
+        [--thetas 24 25 26] [--heights 10] [--base-seed B] [--resume] [--at-truth]
 """
 from __future__ import annotations
 
