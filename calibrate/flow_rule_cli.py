@@ -414,8 +414,8 @@ def summarize(targets, model, evaluations, proposal, settings, rows=None) -> dic
     per_name = lambda d: {n: None if d is None else d[n] for n in names}
     uncertainty = {n: proposal.sigma[n] if proposal.identifiable[n] else None for n in names}
     dof = len(model.setup.seeds) - 1 or None
-    interval = {n: None if uncertainty[n] is None or dof is None else
-                [last.point[n] - t95(dof) * uncertainty[n], last.point[n] + t95(dof) * uncertainty[n]] for n in names}
+    half = {n: None if uncertainty[n] is None or dof is None else t95(dof) * uncertainty[n] for n in names}
+    interval = {n: None if half[n] is None else [last.point[n] - half[n], last.point[n] + half[n]] for n in names}
     return dict({n: last.point[n] for n in names}, fit=list(names), method="secant", seeds=list(model.setup.seeds),
                 iterations=len(evaluations),
                 simulations=sum(e.simulations for e in evaluations),

@@ -37,6 +37,7 @@ CONFIG = dict(lx=10.0, ly=5.0, base="rough", polydispersity=0.15, heights=(10.0,
               sample_every=800, start=0.5, max_iterations=7, probe=0.1, max_step=0.2, max_extensions=0,
               target_develop_steps=320_000,  # 200 tau: 10 flow times h/V for V >= 0.5 (the steady verdict)
               base_seed=None)  # None: each seed its own rough base; an integer: every pile (data and fit) on that one
+ADDED = dict(base_seed=None)  # options added since the first runs: what a results file without them ran with
 TARGET_SEEDS = (10, 11)
 FIT_SEEDS = (0, 1)
 
@@ -69,16 +70,22 @@ def synthetic_targets(mu, seeds=TARGET_SEEDS):
 
 def _target_keys(c):
     """What the targets depend on (not the fit's run lengths, extensions or iterations)."""
-    return {k: c.get(k) for k in ("lx", "ly", "base", "polydispersity", "heights", "thetas", "material",
-                                  "settle_steps", "average_steps", "sample_every", "target_develop_steps", "base_seed")}
+    return {k: c[k] for k in ("lx", "ly", "base", "polydispersity", "heights", "thetas", "material", "settle_steps",
+                              "average_steps", "sample_every", "target_develop_steps", "base_seed")}
+
+
+def _read(path):
+    """A results file of this script, its config completed with `ADDED`."""
+    with open(path) as f:
+        saved = json.load(f)
+    return dict(saved, config={**ADDED, **saved["config"]})
 
 
 def earlier_targets(path, mu_true):
     """The targets of truth `mu_true` from an earlier results file of this script with the
     same chutes and target runs (`_target_keys`): (FlowRuleTargets, steady, reasons,
     particle-steps, per-seed values or None), or None when it has none."""
-    with open(path) as f:
-        saved = json.load(f)
+    saved = _read(path)
     if json.loads(json.dumps(_target_keys(saved["config"]))) != json.loads(json.dumps(_target_keys(CONFIG))):
         raise SystemExit(f"--targets-from {path}: its chutes or target runs differ from this run's")
     for r in saved["results"]:
@@ -249,7 +256,7 @@ def markdown(results, machine, c, command):
              f"{', '.join(f'{t:g}' for t in c['thetas'])} deg; k_n = {c['material']['k_n']:g}, gamma_n = "
              f"{c['material']['gamma_n']:g}, dt = {c['material']['dt']:g}. Targets from seeds {TARGET_SEEDS}, "
              f"({c['target_develop_steps']} + {c['average_steps']} steps), the fit on seeds {FIT_SEEDS}"
-             + (f", every pile on the rough base of seed {c['base_seed']} (the fills differ)" if c.get("base_seed")
+             + (f", every pile on the rough base of seed {c['base_seed']} (the fills differ)" if c["base_seed"]
                 is not None else " (each seed its own base)") + "; "
              f"first evaluation {c['develop_steps']} + {c['average_steps']} steps, "
              f"later ones {c['relax_steps']} + {c['average_steps']} (warm start)"
@@ -325,8 +332,7 @@ def main():
         ap.error("--resume continues a run with its own targets: drop --targets-from")
     json_path, md_path = H.results_path(args.name + ".json"), H.results_path(args.name + ".md")
     if args.markdown_only:
-        with open(json_path) as f:
-            saved = json.load(f)
+        saved = _read(json_path)
         print(H.write_text(md_path, markdown(saved["results"], saved["machine"], saved["config"],
                                              saved.get("command", "python experiments/flow_rule_fit.py --truths "
                                                        + " ".join(str(r["mu_true"]) for r in saved["results"])))))
@@ -377,10 +383,8 @@ def _stopped_run(json_path, args):
     same chutes, fit options and truths; --max-iterations may differ)."""
     if not os.path.exists(json_path):
         raise SystemExit(f"--resume: no results file {json_path} (--name {args.name}) to continue")
-    with open(json_path) as f:
-        saved = json.load(f)
-    same = lambda c: json.loads(json.dumps({"base_seed": None,  # (runs from before the option: None)
-                                            **{k: v for k, v in c.items() if k != "max_iterations"}}))
+    saved = _read(json_path)
+    same = lambda c: json.loads(json.dumps({k: v for k, v in c.items() if k != "max_iterations"}))
     if same(saved["config"]) != same(CONFIG):
         diff = sorted(k for k in CONFIG if same(saved["config"]).get(k) != same(CONFIG).get(k))
         raise SystemExit(f"--resume: {json_path} was run with other options ({', '.join(diff)} differ): "

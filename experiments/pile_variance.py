@@ -126,7 +126,7 @@ def angles(names, name):
     offset = means - means.mean(axis=1, keepdims=True)
     rows = [[str(b)] + [f"{means[a, i]:.3f} ({offset[a, i]:+.3f}, {100 * offset[a, i] / means[a].mean():+.1f}%)"
                         for a in range(len(runs))] for i, b in enumerate(bases)]
-    noise = [r["analysis"].get("base_spread_from_noise", r["analysis"]["pile_v_error"]) for r in runs]
+    noise = [r["analysis"]["pile_v_error"] / np.sqrt(len(r["fills"])) for r in runs]  # of a base's mean
     L = ["# A base's offset at each angle (experiments/pile_variance.py --angles)", "",
          f"Produced by `python experiments/pile_variance.py --angles {' '.join(names)}"
          + (f" --name {name}`" if name != "pile_variance_angles" else "`") + f" from {', '.join(names)}.", "",
